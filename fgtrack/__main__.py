@@ -1,0 +1,5 @@
+import sys
+
+from fgtrack.cli import main
+
+sys.exit(main())

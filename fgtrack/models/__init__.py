@@ -1,0 +1,12 @@
+"""Measurement and process models shared by the EKF and the smoother.
+
+Pure, vectorised numpy functions with analytic Jacobians; they know nothing of
+either estimator. Orientation perturbations are on the right (GTSAM's
+convention): ``R <- R Exp(dtheta)``.
+
+- :mod:`fgtrack.models.magnetic` -- earth field + magnet dipole (eq. 7-15);
+- :mod:`fgtrack.models.inertial` -- gravity inclination (eq. 16), relative accelerometer (eq. 17);
+- :mod:`fgtrack.models.constraints` -- zero velocity (eq. 18), measurement volume;
+- :mod:`fgtrack.models.kinematics` -- relative strapdown (eq. 19-22) with rotating-frame terms;
+- :mod:`fgtrack.models.stillness` -- the GLRT stillness detector.
+"""

@@ -1,0 +1,287 @@
+"""Magnetometer model: earth field plus the magnet's dipole field (paper eq. 7-15).
+
+Magnetometer ``l`` on the base reads, in its own frame,
+
+    y_l = A_l R_bl^T ( R_gb^T B_g + k J(r_l) m_b )
+    r_l = p_tb + R_bt p_tm - p_bl                      (magnet relative to magnetometer, frame b)
+    m_b = s R_bt R_tm m_m                              (moment in frame b)
+    J(r) = (3 r r^T - |r|^2 I) / |r|^5
+
+with ``k`` the field scale (:attr:`fgtrack.types.Setup.field_scale`: mu0/4pi in the
+unit of /mag), ``s`` a moment scale (1 nominal), ``A_l`` a residual linear
+calibration map (identity nominal: scale and misalignment left over after the
+magnetometer calibration). Orientation perturbations are on the right:
+``R_bt <- R_bt Exp(dtheta_bt)``, ``R_gb <- R_gb Exp(dtheta_gb)``.
+
+All functions are vectorised over leading sample dimensions ``...`` and do no
+input checking.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fgtrack.rotations import quat_to_rot, skew
+
+
+@dataclass
+class MagneticParams:
+    """Parameters of the magnetometer model (setup values, possibly being estimated).
+
+    Attributes
+    ----------
+    mag_position : (L, 3) array, m
+        p^b_l.
+    mag_rotation : (L, 3, 3) array
+        R_bl.
+    magnet_position : (3,) array, m
+        p^t_m.
+    magnet_rotation : (3, 3) array
+        R_tm.
+    magnet_moment : (3,) array, A m^2
+        m_m, in the magnet frame.
+    field_scale : float
+        k: mu0/4pi in the unit of /mag per (A m^2 / m^3).
+    moment_scale : float
+        s, multiplies the moment (1 nominal).
+    calibration : (L, 3, 3) array
+        A_l, residual calibration maps (identity nominal).
+    """
+
+    mag_position: np.ndarray
+    mag_rotation: np.ndarray
+    magnet_position: np.ndarray
+    magnet_rotation: np.ndarray
+    magnet_moment: np.ndarray
+    field_scale: float
+    moment_scale: float = 1.0
+    calibration: np.ndarray | None = None
+
+    def __post_init__(self):
+        self.mag_position = np.asarray(self.mag_position, dtype=float).reshape(-1, 3)
+        L = self.mag_position.shape[0]
+        self.mag_rotation = np.asarray(self.mag_rotation, dtype=float).reshape(L, 3, 3)
+        if self.calibration is None:
+            self.calibration = np.tile(np.eye(3), (L, 1, 1))
+        self.calibration = np.asarray(self.calibration, dtype=float).reshape(L, 3, 3)
+
+    @property
+    def n_mag(self) -> int:
+        return self.mag_position.shape[0]
+
+    @classmethod
+    def from_setup(cls, setup) -> "MagneticParams":
+        """Nominal parameters from a :class:`fgtrack.types.Setup`."""
+        return cls(
+            mag_position=setup.mag_position,
+            mag_rotation=quat_to_rot(setup.mag_orientation),
+            magnet_position=setup.magnet_position,
+            magnet_rotation=quat_to_rot(setup.magnet_orientation),
+            magnet_moment=setup.magnet_moment,
+            field_scale=setup.field_scale,
+        )
+
+    def subset(self, mags) -> "MagneticParams":
+        mags = list(mags)
+        return MagneticParams(
+            self.mag_position[mags], self.mag_rotation[mags], self.magnet_position,
+            self.magnet_rotation, self.magnet_moment, self.field_scale,
+            self.moment_scale, self.calibration[mags],
+        )
+
+
+def dipole_matrix(r: np.ndarray) -> np.ndarray:
+    """Dipole matrix ``J(r) = (3 r r^T - |r|^2 I) / |r|^5`` (paper eq. 8).
+
+    Parameters
+    ----------
+    r : (..., 3) array, m
+        Position of the field point relative to the dipole (or vice versa: J is even).
+
+    Returns
+    -------
+    (..., 3, 3) array, 1/m^3
+    """
+    r = np.asarray(r, dtype=float)
+    rho2 = np.sum(r * r, axis=-1)[..., None, None]
+    rr = r[..., :, None] * r[..., None, :]
+    return (3.0 * rr - rho2 * np.eye(3)) / rho2**2.5
+
+
+def dipole_field(r: np.ndarray, m: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """Dipole field ``scale * J(r) m`` at offset ``r`` from a dipole of moment ``m``.
+
+    Parameters
+    ----------
+    r : (..., 3) array, m
+    m : (..., 3) array, A m^2
+    scale : float
+        1e-7 gives tesla (mu0/4pi); 0.1 gives microtesla.
+
+    Returns
+    -------
+    (..., 3) array
+    """
+    r = np.asarray(r, dtype=float)
+    m = np.asarray(m, dtype=float)
+    rho2 = np.sum(r * r, axis=-1, keepdims=True)
+    rm = np.sum(r * m, axis=-1, keepdims=True)
+    return scale * (3.0 * r * rm - rho2 * m) / rho2**2.5
+
+
+def dipole_field_gradient(r: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Jacobian of ``J(r) m`` with respect to ``r``.
+
+    ``d/dr [J(r) m] = 3/|r|^5 ((r.m) I + r m^T + m r^T) - 15 (r.m)/|r|^7 r r^T`` (symmetric).
+
+    Parameters
+    ----------
+    r : (..., 3) array, m
+    m : (..., 3) array, A m^2
+
+    Returns
+    -------
+    (..., 3, 3) array, A m^2 / m^4
+    """
+    rho2 = np.sum(r * r, axis=-1)[..., None, None]
+    rm = np.sum(r * m, axis=-1)[..., None, None]
+    rmT = r[..., :, None] * m[..., None, :]
+    return (3.0 * (rm * np.eye(3) + rmT + np.swapaxes(rmT, -1, -2)) / rho2**2.5
+            - 15.0 * rm * (r[..., :, None] * r[..., None, :]) / rho2**3.5)
+
+
+@dataclass
+class MagneticJacobians:
+    """Jacobians of :func:`magnetometer_model`, one block per magnetometer.
+
+    Shapes are ``(..., L, 3, n)`` with ``n`` the dimension of the variable;
+    units are those of /mag per unit of the variable (m, rad, 1, A m^2).
+
+    Attributes
+    ----------
+    p_tb : (..., L, 3, 3)
+    theta_bt : (..., L, 3, 3)
+        Right perturbation of R_bt.
+    theta_gb : (..., L, 3, 3)
+        Right perturbation of R_gb.
+    earth_field : (..., L, 3, 3)
+        w.r.t. B_g.
+    moment_scale : (..., L, 3, 1)
+    magnet_moment : (..., L, 3, 3)
+        w.r.t. m_m (in the magnet frame), at the current moment scale.
+    magnet_position : (..., L, 3, 3)
+        w.r.t. p^t_m.
+    mag_position : (..., L, 3, 3)
+        w.r.t. p^b_l of the same magnetometer l (the others do not enter y_l).
+    calibration : (..., L, 3, 9)
+        w.r.t. the row-major entries of A_l.
+    """
+
+    p_tb: np.ndarray
+    theta_bt: np.ndarray
+    theta_gb: np.ndarray
+    earth_field: np.ndarray
+    moment_scale: np.ndarray
+    magnet_moment: np.ndarray
+    magnet_position: np.ndarray
+    mag_position: np.ndarray
+    calibration: np.ndarray
+
+
+def magnetometer_model(p_tb, R_bt, R_gb, B_g, params: MagneticParams, jacobians: bool = False):
+    """Predicted readings of all L magnetometers (paper eq. 7-15, with R_bl and A_l).
+
+    Parameters
+    ----------
+    p_tb : (..., 3) array, m
+        Target (hand IMU) position in the base frame.
+    R_bt : (..., 3, 3) array
+        Relative orientation, target to base.
+    R_gb : (..., 3, 3) array
+        Global trunk orientation.
+    B_g : (..., 3) array, unit of /mag
+        Earth field in the global frame.
+    params : MagneticParams
+    jacobians : bool
+        Also return :class:`MagneticJacobians`.
+
+    Returns
+    -------
+    y : (..., L, 3) array, unit of /mag
+        Readings in each magnetometer's frame.
+    jac : MagneticJacobians
+        Only when ``jacobians`` is true.
+    """
+    p_tb = np.asarray(p_tb, dtype=float)
+    R_bt = np.asarray(R_bt, dtype=float)
+    R_gb = np.asarray(R_gb, dtype=float)
+    B_g = np.asarray(B_g, dtype=float)
+    k = params.field_scale
+    s = params.moment_scale
+    m_t = params.magnet_rotation @ params.magnet_moment              # (3,)
+    p_mb = p_tb + R_bt @ params.magnet_position                       # (..., 3) magnet in b
+    r = p_mb[..., None, :] - params.mag_position                      # (..., L, 3)
+    m_b = s * (R_bt @ m_t)                                            # (..., 3)
+    m_bL = np.broadcast_to(m_b[..., None, :], r.shape)
+    B_b = np.einsum("...ji,...j->...i", R_gb, B_g)                    # R_gb^T B_g
+    z = B_b[..., None, :] + dipole_field(r, m_bL, k)                  # (..., L, 3) in b
+    M = params.calibration @ np.swapaxes(params.mag_rotation, -1, -2)  # A_l R_bl^T, (L, 3, 3)
+    y = np.einsum("lij,...lj->...li", M, z)
+    if not jacobians:
+        return y
+
+    G = k * dipole_field_gradient(r, m_bL)                            # (..., L, 3, 3)
+    Jr = k * dipole_matrix(r)                                         # (..., L, 3, 3)
+    R_btL = R_bt[..., None, :, :]
+    MG = M @ G
+    MJ = M @ Jr
+    d_p = MG
+    d_bt = -(MG @ R_btL @ skew(params.magnet_position)) - MJ @ R_btL @ skew(s * m_t)
+    d_gb = M @ skew(B_b)[..., None, :, :]
+    d_B = M @ np.swapaxes(R_gb, -1, -2)[..., None, :, :]
+    d_s = (MJ @ (R_bt @ m_t)[..., None, :, None])
+    d_m = s * (MJ @ R_btL @ params.magnet_rotation)
+    d_pm = MG @ R_btL
+    d_pl = -MG
+    zl = np.einsum("lji,...lj->...li", params.mag_rotation, z)         # R_bl^T z
+    d_A = np.zeros(y.shape + (9,))
+    for i in range(3):
+        d_A[..., i, 3 * i:3 * i + 3] = zl
+    return y, MagneticJacobians(
+        p_tb=d_p, theta_bt=d_bt, theta_gb=d_gb, earth_field=d_B, moment_scale=d_s,
+        magnet_moment=d_m, magnet_position=d_pm, mag_position=d_pl, calibration=d_A,
+    )
+
+
+def magnet_offsets(p_tb, R_bt, params: MagneticParams) -> np.ndarray:
+    """Offsets r_l from each magnetometer to the magnet centre, frame b.
+
+    Parameters
+    ----------
+    p_tb : (..., 3) array, m
+    R_bt : (..., 3, 3) array
+    params : MagneticParams
+
+    Returns
+    -------
+    (..., L, 3) array, m
+    """
+    p_mb = np.asarray(p_tb) + np.asarray(R_bt) @ params.magnet_position
+    return p_mb[..., None, :] - params.mag_position
+
+
+def snr_db(mag_normalized: np.ndarray) -> np.ndarray:
+    """The paper's SNR (eq. 23), ``20 log10 ||y_l||`` of normalized readings.
+
+    Parameters
+    ----------
+    mag_normalized : (..., 3) array
+        Readings in units of the undisturbed earth-field norm.
+
+    Returns
+    -------
+    (...) array, dB (NaN where the reading is missing)
+    """
+    return 20.0 * np.log10(np.linalg.norm(mag_normalized, axis=-1))

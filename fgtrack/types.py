@@ -1,0 +1,203 @@
+"""In-memory forms of the recording and estimate files (format version 1).
+
+The file contract is in README.md ("File formats"); these dataclasses hold
+exactly what the files hold, in SI units, quaternions (w, x, y, z).
+Reading, writing and validation live in :mod:`fgtrack.recording`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: Standard gravity [m/s^2], the default of ``/setup/gravity``.
+GRAVITY = 9.81
+
+
+@dataclass
+class Setup:
+    """Geometry and constants of one recording (the ``/setup`` group).
+
+    Attributes
+    ----------
+    mag_position : (L, 3) array, m
+        p^b_l, magnetometer l's position in the base frame.
+    mag_orientation : (L, 4) array
+        q_bl, magnetometer l's orientation w.r.t. the base (identity if absent in the file).
+    magnet_position : (3,) array, m
+        p^t_m, the magnet's centre in the target frame.
+    magnet_orientation : (4,) array
+        q_tm (identity if absent in the file).
+    magnet_moment : (3,) array, A m^2
+        Dipole moment in the magnet frame.
+    earth_field_uT : float, uT
+        Norm of the local earth field.
+    mag_unit : str
+        ``"normalized"`` or ``"uT"``: the unit of ``/mag``.
+    gravity : float, m/s^2
+        Norm of gravity; gravity in frame g is (0, 0, -gravity).
+    mag_range : float or None
+        A magnetometer component whose magnitude reaches this (unit of /mag) is saturated.
+    sigma : dict
+        1-sigma uncertainties of the setup values (``/setup/sigma/*``); see
+        :data:`fgtrack.recording.DEFAULT_SIGMA` for the keys and defaults.
+    """
+
+    mag_position: np.ndarray
+    magnet_position: np.ndarray
+    magnet_moment: np.ndarray
+    earth_field_uT: float
+    mag_unit: str = "normalized"
+    mag_orientation: np.ndarray | None = None
+    magnet_orientation: np.ndarray | None = None
+    gravity: float = GRAVITY
+    mag_range: float | None = None
+    sigma: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.mag_position = np.asarray(self.mag_position, dtype=float).reshape(-1, 3)
+        L = self.mag_position.shape[0]
+        if self.mag_orientation is None:
+            self.mag_orientation = np.tile([1.0, 0.0, 0.0, 0.0], (L, 1))
+        self.mag_orientation = np.asarray(self.mag_orientation, dtype=float).reshape(L, 4)
+        if self.magnet_orientation is None:
+            self.magnet_orientation = np.array([1.0, 0.0, 0.0, 0.0])
+        self.magnet_orientation = np.asarray(self.magnet_orientation, dtype=float).reshape(4)
+        self.magnet_position = np.asarray(self.magnet_position, dtype=float).reshape(3)
+        self.magnet_moment = np.asarray(self.magnet_moment, dtype=float).reshape(3)
+        self.earth_field_uT = float(self.earth_field_uT)
+        self.gravity = float(self.gravity)
+
+    @property
+    def n_mag(self) -> int:
+        """Number of magnetometers L."""
+        return self.mag_position.shape[0]
+
+    @property
+    def field_scale(self) -> float:
+        """Factor k such that the dipole field in the unit of /mag is ``k * J(r) m``.
+
+        mu0 / (4 pi) = 1e-7 T m / A, so with r in m and m in A m^2 the field is
+        ``1e-7 * J(r) m`` tesla, ``0.1 * J(r) m`` microtesla.
+        """
+        k_uT = 0.1
+        return k_uT if self.mag_unit == "uT" else k_uT / self.earth_field_uT
+
+    def subset(self, mags) -> "Setup":
+        """The same setup restricted to the magnetometers with indices ``mags``."""
+        mags = list(mags)
+        return Setup(
+            mag_position=self.mag_position[mags],
+            mag_orientation=self.mag_orientation[mags],
+            magnet_position=self.magnet_position,
+            magnet_orientation=self.magnet_orientation,
+            magnet_moment=self.magnet_moment,
+            earth_field_uT=self.earth_field_uT,
+            mag_unit=self.mag_unit,
+            gravity=self.gravity,
+            mag_range=self.mag_range,
+            sigma={k: (np.asarray(v)[mags] if np.ndim(v) >= 1 and np.shape(v)[0] == self.n_mag and k.startswith("mag_") else v)
+                   for k, v in self.sigma.items()},
+        )
+
+
+@dataclass
+class Reference:
+    """Reference trajectory (``/reference``): optical system or simulation truth.
+
+    Attributes
+    ----------
+    time : (M,) array, s
+    p_tb : (M, 3) array, m
+    q_bt : (M, 4) array
+    q_gb : (M, 4) array
+    setup : Setup or None
+        True setup values (simulations only, ``/reference/setup``).
+    extra : dict
+        Further truth datasets a simulator may add (e.g. ``v_tb``, biases).
+    """
+
+    time: np.ndarray
+    p_tb: np.ndarray
+    q_bt: np.ndarray
+    q_gb: np.ndarray
+    setup: Setup | None = None
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class Recording:
+    """One trial (the recording file).
+
+    Attributes
+    ----------
+    time : (N,) array, s
+    base_acc, target_acc : (N, 3) arrays, m/s^2, specific force in the IMU's frame
+    base_gyr, target_gyr : (N, 3) arrays, rad/s
+    mag : (N, L, 3) array, unit ``setup.mag_unit``, in each magnetometer's frame
+    setup : Setup
+    reference : Reference or None
+    attrs : dict
+        Further file attributes (e.g. simulator condition and seed).
+    """
+
+    time: np.ndarray
+    base_acc: np.ndarray
+    base_gyr: np.ndarray
+    target_acc: np.ndarray
+    target_gyr: np.ndarray
+    mag: np.ndarray
+    setup: Setup
+    reference: Reference | None = None
+    attrs: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return self.time.shape[0]
+
+    @property
+    def dt(self) -> float:
+        """Median sample period [s]."""
+        return float(np.median(np.diff(self.time)))
+
+    def select_magnetometers(self, mags) -> "Recording":
+        """A copy using only the magnetometers with indices ``mags`` (e.g. ``[0]``)."""
+        mags = list(mags)
+        return Recording(
+            time=self.time, base_acc=self.base_acc, base_gyr=self.base_gyr,
+            target_acc=self.target_acc, target_gyr=self.target_gyr,
+            mag=self.mag[:, mags], setup=self.setup.subset(mags),
+            reference=self.reference, attrs=dict(self.attrs),
+        )
+
+
+@dataclass
+class Estimate:
+    """One estimated trajectory (the estimate file).
+
+    Attributes
+    ----------
+    time : (N,) array, s
+    p_tb, v_tb : (N, 3) arrays, m and m/s, in frame b
+    q_bt, q_gb : (N, 4) arrays
+    method : str
+        ``"ekf"``, ``"smoother"``, ...
+    earth_field : (N, 3) or (3,) array, unit of the recording's /mag
+    cov_p_tb : (N, 3, 3) array or None, m^2
+    extra : dict
+        Further named datasets (biases, calibration, diagnostics) written as they are.
+    attrs : dict
+        Further file attributes (options, iterations, cost).
+    """
+
+    time: np.ndarray
+    p_tb: np.ndarray
+    v_tb: np.ndarray
+    q_bt: np.ndarray
+    q_gb: np.ndarray
+    method: str
+    earth_field: np.ndarray
+    cov_p_tb: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
+    attrs: dict = field(default_factory=dict)
