@@ -285,3 +285,23 @@ def snr_db(mag_normalized: np.ndarray) -> np.ndarray:
     (...) array, dB (NaN where the reading is missing)
     """
     return 20.0 * np.log10(np.linalg.norm(mag_normalized, axis=-1))
+
+
+def earth_field_reading(R_gb, B_g, params: MagneticParams) -> np.ndarray:
+    """The earth-field part of every magnetometer's reading, ``A_l R_bl^T R_gb^T B_g``.
+
+    The magnet's part is ``magnetometer_model(...) - earth_field_reading(...)``.
+
+    Parameters
+    ----------
+    R_gb : (..., 3, 3) array
+    B_g : (..., 3) array, unit of /mag
+    params : MagneticParams
+
+    Returns
+    -------
+    (..., L, 3) array, unit of /mag
+    """
+    B_b = np.einsum("...ji,...j->...i", np.asarray(R_gb, dtype=float), np.asarray(B_g, dtype=float))
+    M = params.calibration @ np.swapaxes(params.mag_rotation, -1, -2)
+    return np.einsum("lij,...j->...li", M, B_b)
