@@ -1,0 +1,108 @@
+"""``fgtrack info RECORDING [--json]``: validate a recording and summarise it.
+
+The statistics come from :func:`fgtrack.summary.summarize`; this module only
+formats them. An invalid file raises InputError, which the CLI framework turns
+into one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import json
+
+from fgtrack.recording import read_recording
+from fgtrack.summary import summarize
+
+
+def register(subparsers) -> None:
+    """Add the ``info`` subcommand."""
+    parser = subparsers.add_parser(
+        "info",
+        help="validate a recording and print a summary",
+        description="Validate a recording file and print its duration, sample rate, dropouts, "
+        "magnetometer saturation and SNR and, with a reference, the magnet-magnetometer distances.",
+    )
+    parser.add_argument("recording", metavar="RECORDING", help="recording file (.h5)")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.set_defaults(func=run)
+
+
+def run(args) -> int:
+    """Read and validate ``args.recording``, print its summary; 0 on success."""
+    summary = summarize(read_recording(args.recording))
+    if args.json:
+        print(json.dumps(summary, indent=2, allow_nan=False))
+    else:
+        print("\n".join(format_summary(summary, args.recording)))
+    return 0
+
+
+def format_summary(s: dict, path: str) -> list[str]:
+    """The human-readable summary, one string per line."""
+    lines = [f"{path}: valid fgtrack recording"]
+    lines += _format_overview(s)
+    lines += _format_dropouts(s)
+    lines += _format_saturation(s["saturation"])
+    lines += _format_snr(s["snr"])
+    lines += _format_reference(s["reference"])
+    return lines
+
+
+def _mag_name(l: int) -> str:
+    return f"magnetometer {l}"
+
+
+def _format_overview(s: dict) -> list[str]:
+    lines = [
+        f"  samples        N = {s['n_samples']} over {s['duration_s']:.3f} s, "
+        f"{s['sample_rate_hz']:.2f} Hz (median period {1e3 * s['sample_period_s']:.3f} ms), "
+        f"{s['time_gaps']} gaps in /time",
+        f"  magnetometers  L = {s['n_mag']}, unit {s['mag_unit']}, earth field {s['earth_field_uT']:g} uT",
+    ]
+    if s["attrs"]:
+        lines.append("  attributes     " + ", ".join(f"{k}={v}" for k, v in s["attrs"].items()))
+    return lines
+
+
+def _format_dropouts(s: dict) -> list[str]:
+    rows = [("base IMU", s["dropouts"]["base"]), ("target IMU", s["dropouts"]["target"])]
+    rows += [(_mag_name(l), d) for l, d in enumerate(s["dropouts"]["mag"])]
+    lines = [f"dropouts         {'missing':>8} {'%':>7} {'longest gap':>12}"]
+    for name, d in rows:
+        lines.append(f"  {name:<15}{d['count']:>8} {d['percent']:>6.2f}% {d['longest_gap_s']:>10.3f} s")
+    return lines
+
+
+def _format_saturation(sat: dict | None) -> list[str]:
+    if sat is None:
+        return ["saturation       not checked (no /setup/mag_range)"]
+    per_mag = ", ".join(f"{c}" for c in sat["count"])
+    return [f"saturation       {sat['total']} samples reach mag_range {sat['mag_range']:g} "
+            f"(per magnetometer: {per_mag})"]
+
+
+def _percent(x) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f}%"
+
+
+def _format_snr(snr: dict) -> list[str]:
+    lines = [f"SNR above {snr['threshold_db']:g} dB (share of valid samples)"]
+    for l, (frac, med) in enumerate(zip(snr["fraction_above"], snr["median_db"])):
+        median = "n/a" if med is None else f"{med:.2f} dB"
+        lines.append(f"  {_mag_name(l):<15}{_percent(frac):>8}   median SNR {median}")
+    lines.append(f"  {'any':<15}{_percent(snr['fraction_above_any']):>8}")
+    return lines
+
+
+def _format_reference(ref: dict | None) -> list[str]:
+    if ref is None:
+        return ["reference        none"]
+    setup = "true setup values" if ref["true_setup"] else "setup values"
+    lines = [f"reference        M = {ref['n_samples']} over {ref['duration_s']:.3f} s (distances use the {setup})"]
+    if ref["extra"]:
+        lines.append("  extra          " + ", ".join(ref["extra"]))
+    lines.append(f"distance magnet to magnetometer [m] {'min':>8} {'median':>8} {'max':>8}")
+    rows = [(_mag_name(l), d) for l, d in enumerate(ref["distance_m"]["mag"])]
+    rows.append(("nearest", ref["distance_m"]["nearest"]))
+    for name, d in rows:
+        lines.append(f"  {name:<34}{d['min']:>8.3f} {d['median']:>8.3f} {d['max']:>8.3f}")
+    return lines

@@ -1,0 +1,667 @@
+"""Read, validate and write recording and estimate files (format version 1).
+
+The file contract is ``recording-format.md`` ("fgtrack file formats"). Readers
+validate everything and raise :class:`~fgtrack.errors.InputError` whose
+message begins with the HDF5 path of the first problem (``"/base/gyr: shape
+(10, 2), expected (N, 3)"``, ``"attrs format: ..."``) or, for problems with the
+file itself, with the file system path. Messages about the contents end with
+``" (in FILE)"`` so that a user of a command reading several files knows which
+one is wrong.
+
+Writers are atomic (a temporary file in the target's directory, then
+:func:`os.replace`) and read the temporary file back through the same
+validation before replacing, so they never leave a file a reader would reject.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+import os
+import secrets
+from typing import Callable
+
+import h5py
+import numpy as np
+
+from fgtrack.errors import InputError
+from fgtrack.types import Estimate, Recording, Reference, Setup
+
+RECORDING_FORMAT = "fgtrack-recording"
+ESTIMATE_FORMAT = "fgtrack-estimate"
+FORMAT_VERSION = 1
+#: Values of the ``unit`` attribute of ``/mag``.
+MAG_UNITS = ("normalized", "uT")
+#: Largest accepted deviation of a quaternion's norm from 1.
+QUAT_NORM_TOL = 1e-6
+
+#: Documented 1-sigma defaults of ``/setup/sigma/*`` where the file has none:
+#: ``magnet_moment`` relative (fraction of the moment's norm), positions in m,
+#: ``mag_orientation`` in rad, ``mag_gain`` dimensionless (residual scale and
+#: cross-axis error of each magnetometer's calibration).
+DEFAULT_SIGMA = {
+    "magnet_moment": 0.03,
+    "magnet_position": 0.002,
+    "mag_position": 0.002,
+    "mag_orientation": 0.01,
+    "mag_gain": 0.004,
+}
+
+# (name, shape, kind, required in /setup). Shapes use N, L, M for the sizes
+# set by /time, /setup/mag_position and /reference/time.
+_SETUP_SPEC = (
+    ("mag_position", ("L", 3), "finite", True),
+    ("mag_orientation", ("L", 4), "quaternion", False),
+    ("magnet_position", (3,), "finite", True),
+    ("magnet_orientation", (4,), "quaternion", False),
+    ("magnet_moment", (3,), "finite", True),
+    ("earth_field_uT", (), "positive", True),
+    ("gravity", (), "positive", False),
+    ("mag_range", (), "positive", False),
+)
+_SENSOR_PATHS = ("/base/acc", "/base/gyr", "/target/acc", "/target/gyr")
+_REFERENCE_CORE = ("time", "p_tb", "q_bt", "q_gb")
+_ESTIMATE_CORE = ("time", "p_tb", "v_tb", "q_bt", "q_gb", "earth_field", "cov/p_tb")
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+def setup_sigma(setup: Setup, key: str):
+    """The 1-sigma uncertainty ``key`` of a setup, or its documented default.
+
+    Parameters
+    ----------
+    setup : Setup
+    key : str
+        One of the keys of :data:`DEFAULT_SIGMA`.
+
+    Returns
+    -------
+    float or (L,) array
+        In the unit of that key (see :data:`DEFAULT_SIGMA`); ``mag_*`` keys may
+        be per magnetometer.
+    """
+    if key not in DEFAULT_SIGMA:
+        raise KeyError(f"unknown sigma {key!r}, expected one of {', '.join(DEFAULT_SIGMA)}")
+    return setup.sigma.get(key, DEFAULT_SIGMA[key])
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def read_recording(path) -> Recording:
+    """Read and validate a recording file.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+
+    Returns
+    -------
+    Recording
+        ``setup.sigma`` holds every key of :data:`DEFAULT_SIGMA` (the file's
+        value or the default); ``reference`` is None if the file has none.
+
+    Raises
+    ------
+    InputError
+        If the file is missing, not HDF5, or anything in it breaks the format.
+    """
+    return _read_file(path, _recording_from_file)
+
+
+def write_recording(path, rec: Recording) -> None:
+    """Write a recording file atomically.
+
+    Optional entries (``/setup/mag_range``, ``/setup/sigma/*``, ``/reference``)
+    are written only when ``rec`` has them; ``rec.attrs`` become file attributes.
+
+    Raises
+    ------
+    InputError
+        If ``rec`` would make an invalid file (nothing is written then).
+    """
+    _write_atomically(path, lambda f: _fill_recording(f, rec), _recording_from_file)
+
+
+def read_estimate(path) -> Estimate:
+    """Read and validate an estimate file (finite everywhere, unit quaternions).
+
+    Raises
+    ------
+    InputError
+        If the file is missing, not HDF5, or anything in it breaks the format.
+    """
+    return _read_file(path, _estimate_from_file)
+
+
+def write_estimate(path, est: Estimate) -> None:
+    """Write an estimate file atomically; ``est.extra`` entries become datasets under their names.
+
+    Raises
+    ------
+    InputError
+        If ``est`` would make an invalid file (nothing is written then).
+    """
+    _write_atomically(path, lambda f: _fill_estimate(f, est), _estimate_from_file)
+
+
+# --------------------------------------------------------------------------- file handling
+
+
+def _read_file(path, parse: Callable[[h5py.File], object]):
+    path = os.fspath(path)
+    f = _open_for_reading(path)
+    try:
+        with f:
+            return parse(f)
+    except InputError as exc:
+        exc.args = (f"{exc} (in {path})",)
+        raise
+    except OSError as exc:  # the superblock was fine but data blocks are not
+        raise InputError(f"{path}: truncated or corrupt HDF5 file ({exc})") from exc
+
+
+def _open_for_reading(path: str) -> h5py.File:
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise InputError(f"{path}: is a directory, expected an HDF5 file")
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise InputError(f"{path}: {_open_problem(path, exc)}") from exc
+
+
+def _open_problem(path: str, exc: OSError) -> str:
+    """Why h5py could not open ``path``, in words a user can act on."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(len(_HDF5_SIGNATURE))
+    except OSError as err:
+        return os.strerror(err.errno) if err.errno else str(err)
+    if head == _HDF5_SIGNATURE:  # h5py's text says what is wrong (e.g. "truncated file: eof = ...")
+        return f"truncated or corrupt HDF5 file ({exc})"
+    return "not an HDF5 file"
+
+
+def _write_atomically(path, fill: Callable[[h5py.File], None], check: Callable[[h5py.File], object]) -> None:
+    """Create ``path`` through a temporary file: fill it, validate it, then rename.
+
+    The temporary file sits in the target's directory so that ``os.replace`` is
+    a rename on one file system; it is removed on any exception, including
+    KeyboardInterrupt, and an existing ``path`` stays untouched then.
+    """
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise InputError(f"{path}: is a directory")
+    directory, name = os.path.split(os.path.abspath(path))
+    tmp = os.path.join(directory, f".{name}.{secrets.token_hex(4)}.tmp")
+    try:
+        f = h5py.File(tmp, "x")  # "x": never clobber a file of the same (random) name
+    except OSError as exc:
+        reason = os.strerror(exc.errno) if exc.errno else "cannot create a file in its directory"
+        raise InputError(f"{path}: cannot write ({reason})") from exc
+    try:
+        with f:
+            fill(f)
+        with h5py.File(tmp, "r") as f:
+            check(f)
+        os.replace(tmp, path)
+    except InputError as exc:
+        _remove(tmp)
+        exc.args = (f"{exc} (refusing to write {path})",)
+        raise
+    except BaseException:
+        _remove(tmp)
+        raise
+
+
+def _remove(path: str) -> None:
+    try:
+        os.remove(path)
+    except FileNotFoundError:
+        pass
+
+
+# --------------------------------------------------------------------------- validation helpers
+
+
+class _Sizes:
+    """Array sizes (N, L, M) fixed by the first dataset that has them, and where from."""
+
+    def __init__(self):
+        self.value = {}
+        self.origin = {}
+
+    def bind(self, name, value, origin):
+        self.value[name] = value
+        self.origin[name] = origin
+
+
+def _shape_str(spec) -> str:
+    items = [str(s) for s in spec]
+    return "(" + ", ".join(items) + ("," if len(items) == 1 else "") + ")"
+
+
+def _check_shape(path: str, shape: tuple, specs: list, sizes: _Sizes) -> None:
+    """Check ``shape`` against alternatives ``specs`` (tuples of ints and size names).
+
+    A size name not yet known is bound by the first spec that fits.
+    """
+    mismatch = None
+    for spec in specs:
+        if len(shape) != len(spec) or any(isinstance(s, int) and s != d for s, d in zip(spec, shape)):
+            continue
+        wrong = [s for s, d in zip(spec, shape) if isinstance(s, str) and sizes.value.get(s, d) != d]
+        if not wrong:
+            for s, d in zip(spec, shape):
+                if isinstance(s, str) and s not in sizes.value:
+                    sizes.bind(s, d, path)
+            return
+        mismatch = wrong[0]
+    expected = " or ".join(_shape_str(s) for s in specs)
+    if mismatch is not None:
+        expected += f" with {mismatch} = {sizes.value[mismatch]} from {sizes.origin[mismatch]}"
+    raise InputError(f"{path}: shape {shape}, expected {expected}")
+
+
+def _dataset(f: h5py.File, path: str, required: bool = True) -> h5py.Dataset | None:
+    obj = f.get(path)
+    if obj is None:
+        if required:
+            raise InputError(f"{path}: missing")
+        return None
+    if not isinstance(obj, h5py.Dataset):
+        raise InputError(f"{path}: is a group, expected a dataset")
+    return obj
+
+
+def _read_numeric(f, path: str, specs, sizes: _Sizes, required: bool = True) -> np.ndarray | None:
+    """A numeric dataset as a float array, shape-checked; None if absent and not required."""
+    ds = _dataset(f, path, required)
+    if ds is None:
+        return None
+    if ds.dtype.kind not in "fiu":
+        raise InputError(f"{path}: dtype {ds.dtype}, expected numbers")
+    _check_shape(path, ds.shape, specs if isinstance(specs, list) else [specs], sizes)
+    return np.asarray(ds[()], dtype=float)
+
+
+def _index_str(index) -> str:
+    index = tuple(int(i) for i in index)
+    return str(index[0]) if len(index) == 1 else str(index)
+
+
+def _check_finite(path: str, a: np.ndarray) -> None:
+    bad = ~np.isfinite(a)
+    if bad.any():
+        index = np.argwhere(bad)[0]
+        raise InputError(f"{path}: {a[tuple(index)]} at index {_index_str(index)}, expected finite values")
+
+
+def _missing_rows(path: str, a: np.ndarray) -> np.ndarray:
+    """Mask of missing samples (rows of NaN along the last axis); anything else non-finite is an error.
+
+    Returns
+    -------
+    bool array, ``a.shape[:-1]``
+    """
+    if np.isinf(a).any():
+        index = np.argwhere(np.isinf(a))[0]
+        raise InputError(
+            f"{path}: {a[tuple(index)]} at index {_index_str(index)}, expected finite values or a row of NaN"
+        )
+    nan = np.isnan(a)
+    missing = nan.all(axis=-1)
+    partial = nan.any(axis=-1) & ~missing
+    if partial.any():
+        index = np.argwhere(partial)[0]
+        raise InputError(
+            f"{path}: partial NaN row at index {_index_str(index)} (a missing sample must be a whole row of NaN)"
+        )
+    return missing
+
+
+def _check_time(path: str, t: np.ndarray, min_samples: int) -> None:
+    if t.shape[0] < min_samples:
+        raise InputError(f"{path}: {t.shape[0]} samples, expected at least {min_samples}")
+    _check_finite(path, t)
+    step = np.diff(t)
+    bad = np.flatnonzero(step <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        what = (f"duplicated time {t[i]:.9g} s" if step[i - 1] == 0
+                else f"decreasing: {t[i]:.9g} s after {t[i - 1]:.9g} s")
+        raise InputError(f"{path}: not strictly increasing at index {i} ({what})")
+
+
+def _check_unit_quaternions(path: str, q: np.ndarray) -> None:
+    """``q`` (..., 4), finite, must have norm 1 within :data:`QUAT_NORM_TOL`."""
+    _check_finite(path, q)
+    norm = np.linalg.norm(q, axis=-1)
+    bad = np.abs(norm - 1.0) > QUAT_NORM_TOL
+    if bad.any():
+        index = np.argwhere(bad)[0] if q.ndim > 1 else ()
+        where = f" at index {_index_str(index)}" if q.ndim > 1 else ""
+        raise InputError(f"{path}: not a unit quaternion{where} (norm {norm[tuple(index)]:.9g})")
+
+
+def _check_value(path: str, a: np.ndarray, kind: str):
+    """Apply the check ``kind`` ("finite", "quaternion", "positive"); return the value to store."""
+    if kind == "quaternion":
+        _check_unit_quaternions(path, a)
+        return a
+    _check_finite(path, a)
+    if kind == "positive":
+        if not a > 0:
+            raise InputError(f"{path}: {float(a):.9g}, expected a positive number")
+        return float(a)
+    return a
+
+
+def _read_checked(f, path, specs, kind, sizes, required=True):
+    a = _read_numeric(f, path, specs, sizes, required)
+    return None if a is None else _check_value(path, a, kind)
+
+
+def _check_members(f, group: str, allowed) -> None:
+    """Warn about entries of ``group`` that the format does not define, and ignore them.
+
+    Other tools may add entries of their own; a warning still shows a typo.
+    """
+    for name in f[group]:
+        if name not in allowed:
+            warnings.warn(f"{group}/{name}: unknown entry ignored, expected one of {', '.join(allowed)}",
+                          stacklevel=2)
+
+
+def _group(f, path: str, required: bool) -> h5py.Group | None:
+    obj = f.get(path)
+    if obj is None:
+        if required:
+            raise InputError(f"{path}: missing")
+        return None
+    if not isinstance(obj, h5py.Group):
+        raise InputError(f"{path}: is a dataset, expected a group")
+    return obj
+
+
+def _plain(value):
+    """An HDF5 attribute or scalar dataset value as a plain Python value (str, int, float, bool) or array."""
+    if isinstance(value, (bytes, np.bytes_)):
+        return value.decode("utf-8", errors="replace")
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray) and value.dtype.kind in "OS":
+        return np.array([_plain(v) for v in value.ravel()], dtype=object).reshape(value.shape)
+    return value
+
+
+def _check_format(f: h5py.File, expected: str) -> None:
+    fmt = _plain(f.attrs.get("format"))
+    if fmt is None:
+        raise InputError(f"attrs format: missing, expected {expected!r}")
+    if not isinstance(fmt, str) or fmt != expected:
+        raise InputError(f"attrs format: {fmt!r}, expected {expected!r}")
+    version = _plain(f.attrs.get("format_version"))
+    if version is None:
+        raise InputError(f"attrs format_version: missing, expected {FORMAT_VERSION}")
+    if isinstance(version, (bool, str, np.ndarray)) or version != FORMAT_VERSION:
+        raise InputError(f"attrs format_version: {version!r}, expected {FORMAT_VERSION}")
+
+
+def _other_attrs(f: h5py.File, reserved) -> dict:
+    return {k: _plain(v) for k, v in f.attrs.items() if k not in reserved}
+
+
+def _read_extra(group: h5py.Group, skip) -> dict:
+    """Every dataset under ``group`` except ``skip`` (names and group prefixes), by relative name."""
+    extra = {}
+
+    def visit(name, obj):
+        if isinstance(obj, h5py.Dataset) and not any(name == s or name.startswith(s + "/") for s in skip):
+            extra[name] = _plain(obj.asstr()[()] if h5py.check_string_dtype(obj.dtype) else obj[()])
+
+    group.visititems(visit)
+    return extra
+
+
+# --------------------------------------------------------------------------- recording reader
+
+
+def _recording_from_file(f: h5py.File) -> Recording:
+    _check_format(f, RECORDING_FORMAT)
+    sizes = _Sizes()
+    time = _read_numeric(f, "/time", ("N",), sizes)
+    _check_time("/time", time, min_samples=2)
+    values = _read_setup_values(f, "/setup", sizes, required=True)
+    values["sigma"] = _read_sigma(f, sizes)
+    imu = _read_imus(f, sizes)
+    mag, unit = _read_mag(f, sizes)
+    setup = Setup(mag_unit=unit, **values)
+    return Recording(
+        time=time, mag=mag, setup=setup, **imu,
+        reference=_read_reference(f, sizes, setup),
+        attrs=_other_attrs(f, ("format", "format_version")),
+    )
+
+
+def _read_setup_values(f, group: str, sizes: _Sizes, required: bool) -> dict:
+    """Setup entries under ``group`` as Setup keyword arguments; absent optional entries are left out.
+
+    ``required=False`` (``/reference/setup``) makes every entry optional.
+    """
+    _group(f, group, required=True)
+    allowed = [name for name, *_ in _SETUP_SPEC] + (["sigma"] if group == "/setup" else [])
+    _check_members(f, group, allowed)
+    values = {}
+    for name, spec, kind, needed in _SETUP_SPEC:
+        value = _read_checked(f, f"{group}/{name}", spec, kind, sizes, required and needed)
+        if value is not None:
+            values[name] = value
+    if "L" in sizes.value and sizes.value["L"] < 1:
+        raise InputError(f"{group}/mag_position: shape (0, 3), expected at least one magnetometer")
+    return values
+
+
+def _read_sigma(f, sizes: _Sizes) -> dict:
+    """``/setup/sigma/*`` with :data:`DEFAULT_SIGMA` for missing keys."""
+    sigma = dict(DEFAULT_SIGMA)
+    if _group(f, "/setup/sigma", required=False) is None:
+        return sigma
+    _check_members(f, "/setup/sigma", list(DEFAULT_SIGMA))
+    for key in (k for k in f["/setup/sigma"] if k in DEFAULT_SIGMA):
+        path = f"/setup/sigma/{key}"
+        specs = [(), ("L",)] if key.startswith("mag_") else [()]
+        value = _read_numeric(f, path, specs, sizes)
+        _check_finite(path, value)
+        if (value < 0).any():
+            raise InputError(f"{path}: {value.min():.9g}, expected non-negative values")
+        sigma[key] = float(value) if value.ndim == 0 else value
+    return sigma
+
+
+def _read_imus(f, sizes: _Sizes) -> dict:
+    """The four IMU arrays as Recording keyword arguments, with each unit's missing rows consistent."""
+    arrays, missing = {}, {}
+    for path in _SENSOR_PATHS:
+        arrays[path] = _read_numeric(f, path, ("N", 3), sizes)
+        missing[path] = _missing_rows(path, arrays[path])
+    for acc, gyr in (("/base/acc", "/base/gyr"), ("/target/acc", "/target/gyr")):
+        differ = np.flatnonzero(missing[acc] != missing[gyr])
+        if differ.size:
+            i = int(differ[0])
+            nan, finite = (acc, gyr) if missing[acc][i] else (gyr, acc)
+            raise InputError(
+                f"{nan}: row {i} is NaN but {finite} row {i} is not "
+                "(a missing sample is a row of NaN in every array of its unit)"
+            )
+    return {path.strip("/").replace("/", "_"): a for path, a in arrays.items()}
+
+
+def _read_mag(f, sizes: _Sizes) -> tuple[np.ndarray, str]:
+    mag = _read_numeric(f, "/mag", ("N", "L", 3), sizes)
+    _missing_rows("/mag", mag)
+    unit = _plain(f["/mag"].attrs.get("unit"))
+    expected = " or ".join(repr(u) for u in MAG_UNITS)
+    if unit is None:
+        raise InputError(f"/mag: attribute unit missing, expected {expected}")
+    if not isinstance(unit, str) or unit not in MAG_UNITS:
+        raise InputError(f"/mag: attribute unit {unit!r} unknown, expected {expected}")
+    return mag, unit
+
+
+def _read_reference_quaternions(f, path: str, sizes: _Sizes) -> np.ndarray:
+    q = _read_numeric(f, path, ("M", 4), sizes)
+    present = ~_missing_rows(path, q)
+    rows = np.flatnonzero(present)
+    try:
+        _check_unit_quaternions(path, q[present])
+    except InputError as exc:  # name the row of the whole array, not of the subset
+        bad = rows[np.abs(np.linalg.norm(q[present], axis=-1) - 1.0) > QUAT_NORM_TOL][0]
+        raise InputError(f"{path}: not a unit quaternion at index {bad} "
+                         f"(norm {np.linalg.norm(q[bad]):.9g})") from exc
+    return q
+
+
+def _read_reference(f, sizes: _Sizes, setup: Setup) -> Reference | None:
+    if _group(f, "/reference", required=False) is None:
+        return None
+    time = _read_numeric(f, "/reference/time", ("M",), sizes)
+    _check_time("/reference/time", time, min_samples=1)
+    # An optical reference loses markers: a missing sample is a row of NaN, as for the sensors.
+    p_tb = _read_numeric(f, "/reference/p_tb", ("M", 3), sizes)
+    _missing_rows("/reference/p_tb", p_tb)
+    q_bt = _read_reference_quaternions(f, "/reference/q_bt", sizes)
+    q_gb = _read_reference_quaternions(f, "/reference/q_gb", sizes)
+    true_setup = None
+    if _group(f, "/reference/setup", required=False) is not None:
+        values = _read_setup_values(f, "/reference/setup", sizes, required=False)
+        true_setup = dataclasses.replace(setup, sigma=dict(setup.sigma), **values)
+    return Reference(
+        time=time, p_tb=p_tb, q_bt=q_bt, q_gb=q_gb, setup=true_setup,
+        extra=_read_extra(f["/reference"], skip=_REFERENCE_CORE + ("setup",)),
+    )
+
+
+# --------------------------------------------------------------------------- estimate reader
+
+
+def _estimate_from_file(f: h5py.File) -> Estimate:
+    _check_format(f, ESTIMATE_FORMAT)
+    method = _plain(f.attrs.get("method"))
+    if not isinstance(method, str) or not method:
+        found = "missing" if method is None else repr(method)
+        raise InputError(f"attrs method: {found}, expected a name such as 'ekf'")
+    sizes = _Sizes()
+    time = _read_numeric(f, "/time", ("N",), sizes)
+    _check_time("/time", time, min_samples=1)
+    return Estimate(
+        time=time,
+        p_tb=_read_checked(f, "/p_tb", ("N", 3), "finite", sizes),
+        v_tb=_read_checked(f, "/v_tb", ("N", 3), "finite", sizes),
+        q_bt=_read_checked(f, "/q_bt", ("N", 4), "quaternion", sizes),
+        q_gb=_read_checked(f, "/q_gb", ("N", 4), "quaternion", sizes),
+        method=method,
+        earth_field=_read_checked(f, "/earth_field", [("N", 3), (3,)], "finite", sizes),
+        cov_p_tb=_read_checked(f, "/cov/p_tb", ("N", 3, 3), "finite", sizes, required=False),
+        extra=_read_extra(f, skip=_ESTIMATE_CORE),
+        attrs=_other_attrs(f, ("format", "format_version", "method")),
+    )
+
+
+# --------------------------------------------------------------------------- writers
+
+
+def _put(f: h5py.File, name: str, value) -> None:
+    """A plain (uncompressed, for speed) float64 dataset."""
+    f.create_dataset(name, data=np.asarray(value, dtype=float))
+
+
+def _put_any(f: h5py.File, name: str, value) -> None:
+    """A dataset of whatever numpy makes of ``value`` (numbers, strings); name clashes are InputError."""
+    if isinstance(value, str):
+        data = value
+    else:
+        data = np.asarray(value)
+        if data.dtype.kind == "U":
+            data = data.astype(object)
+        elif data.dtype.kind not in "biufS" and data.dtype != object:
+            raise InputError(f"/{name}: {type(value).__name__} cannot be stored as a dataset")
+    try:
+        f.create_dataset(name, data=data)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"/{name}: cannot be written ({exc})") from exc
+
+
+def _put_attrs(f: h5py.File, attrs: dict, reserved) -> None:
+    for key, value in attrs.items():
+        if key in reserved:
+            raise InputError(f"attrs {key}: reserved by the format, not a free attribute")
+        if value is None or isinstance(value, (dict, set)):
+            raise InputError(
+                f"attrs {key}: {type(value).__name__} cannot be stored (use a string, number or numeric array)"
+            )
+        try:
+            f.attrs[key] = value
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"attrs {key}: cannot be stored ({exc})") from exc
+
+
+def _fill_recording(f: h5py.File, rec: Recording) -> None:
+    f.attrs["format"] = RECORDING_FORMAT
+    f.attrs["format_version"] = FORMAT_VERSION
+    _put_attrs(f, rec.attrs, reserved=("format", "format_version"))
+    _put(f, "time", rec.time)
+    _put(f, "base/acc", rec.base_acc)
+    _put(f, "base/gyr", rec.base_gyr)
+    _put(f, "target/acc", rec.target_acc)
+    _put(f, "target/gyr", rec.target_gyr)
+    _put(f, "mag", rec.mag)
+    f["mag"].attrs["unit"] = rec.setup.mag_unit
+    _fill_setup(f, "setup", rec.setup)
+    for key, value in rec.setup.sigma.items():
+        _put(f, f"setup/sigma/{key}", value)
+    if rec.reference is not None:
+        _fill_reference(f, rec.reference)
+
+
+def _fill_setup(f: h5py.File, group: str, setup: Setup) -> None:
+    f.require_group(group)
+    for name, *_ in _SETUP_SPEC:
+        value = getattr(setup, name)
+        if value is not None:
+            _put(f, f"{group}/{name}", value)
+
+
+def _fill_reference(f: h5py.File, ref: Reference) -> None:
+    f.require_group("reference")
+    for name in _REFERENCE_CORE:
+        _put(f, f"reference/{name}", getattr(ref, name))
+    if ref.setup is not None:
+        _fill_setup(f, "reference/setup", ref.setup)
+    for name, value in ref.extra.items():
+        if name in _REFERENCE_CORE or name == "setup" or name.startswith("setup/"):
+            raise InputError(f"/reference/{name}: Reference.extra entry clashes with a format entry")
+        _put_any(f, f"reference/{name}", value)
+
+
+def _fill_estimate(f: h5py.File, est: Estimate) -> None:
+    f.attrs["format"] = ESTIMATE_FORMAT
+    f.attrs["format_version"] = FORMAT_VERSION
+    f.attrs["method"] = est.method
+    _put_attrs(f, est.attrs, reserved=("format", "format_version", "method"))
+    for name in ("time", "p_tb", "v_tb", "q_bt", "q_gb", "earth_field"):
+        _put(f, name, getattr(est, name))
+    if est.cov_p_tb is not None:
+        _put(f, "cov/p_tb", est.cov_p_tb)
+    for name, value in est.extra.items():
+        if any(name == s or name.startswith(s + "/") for s in _ESTIMATE_CORE):
+            raise InputError(f"/{name}: Estimate.extra entry clashes with a format entry")
+        _put_any(f, name, value)
+
+
+__all__ = [
+    "DEFAULT_SIGMA", "ESTIMATE_FORMAT", "FORMAT_VERSION", "MAG_UNITS", "QUAT_NORM_TOL",
+    "RECORDING_FORMAT", "read_estimate", "read_recording", "setup_sigma", "write_estimate", "write_recording",
+]
