@@ -88,12 +88,15 @@ def setup_sigma(setup: Setup, key: str):
 # --------------------------------------------------------------------------- public API
 
 
-def read_recording(path) -> Recording:
+def read_recording(path, check_units: bool = True) -> Recording:
     """Read and validate a recording file.
 
     Parameters
     ----------
     path : str or os.PathLike
+    check_units : bool
+        Also refuse likely unit mistakes (gyroscope in deg/s, accelerometer in
+        g, mislabelled magnetometer unit; see :mod:`fgtrack.plausibility`).
 
     Returns
     -------
@@ -104,9 +107,18 @@ def read_recording(path) -> Recording:
     Raises
     ------
     InputError
-        If the file is missing, not HDF5, or anything in it breaks the format.
+        If the file is missing, not HDF5, anything in it breaks the format, or
+        (with ``check_units``) its values look recorded in the wrong units.
     """
-    return _read_file(path, _recording_from_file)
+    rec = _read_file(path, _recording_from_file)
+    if check_units:
+        from fgtrack.plausibility import check_units as _check
+
+        try:
+            _check(rec)
+        except InputError as exc:
+            raise InputError(f"{exc} (in {os.fspath(path)})") from None
+    return rec
 
 
 def write_recording(path, rec: Recording) -> None:
