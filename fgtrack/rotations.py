@@ -12,6 +12,8 @@ input checking; the I/O layer validates.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 _EPS = 1e-8
@@ -29,6 +31,11 @@ def skew(v: np.ndarray) -> np.ndarray:
     (..., 3, 3) array
     """
     v = np.asarray(v, dtype=float)
+    if v.ndim == 1:
+        # Single vector: the filter calls this per sample, where numpy's per-call
+        # overhead, not arithmetic, is the cost (about 1 us instead of 3 us).
+        x, y, z = v.tolist()
+        return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     out = np.zeros(v.shape[:-1] + (3, 3))
     out[..., 0, 1] = -v[..., 2]
     out[..., 0, 2] = v[..., 1]
@@ -124,6 +131,8 @@ def quat_conj(q: np.ndarray) -> np.ndarray:
 def exp_so3(phi: np.ndarray) -> np.ndarray:
     """Rodrigues' formula ``Exp(phi)``: (..., 3) rotation vector [rad] -> (..., 3, 3)."""
     phi = np.asarray(phi, dtype=float)
+    if phi.ndim == 1:
+        return _exp_so3_single(phi)
     th2 = np.sum(phi * phi, axis=-1)[..., None, None]
     th = np.sqrt(th2)
     small = th < 1e-4
@@ -132,6 +141,25 @@ def exp_so3(phi: np.ndarray) -> np.ndarray:
     b = np.where(small, 0.5 - th2 / 24 + th2 * th2 / 720, (1 - np.cos(ths)) / ths**2)
     K = skew(phi)
     return np.eye(3) + a * K + b * (K @ K)
+
+
+def _exp_so3_single(phi: np.ndarray) -> np.ndarray:
+    """:func:`exp_so3` of one (3,) vector in scalar arithmetic (4 us instead of 20 us per call)."""
+    x, y, z = phi.tolist()
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-8:
+        a = 1 - th2 / 6 + th2 * th2 / 120
+        b = 0.5 - th2 / 24 + th2 * th2 / 720
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1 - math.cos(th)) / th2
+    # I + a K + b K^2 with K^2 = phi phi^T - |phi|^2 I.
+    return np.array([
+        [1.0 + b * (x * x - th2), b * x * y - a * z, b * x * z + a * y],
+        [b * x * y + a * z, 1.0 + b * (y * y - th2), b * y * z - a * x],
+        [b * x * z - a * y, b * y * z + a * x, 1.0 + b * (z * z - th2)],
+    ])
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:

@@ -24,6 +24,25 @@ import numpy as np
 
 from fgtrack.rotations import exp_so3, skew
 
+# Index permutations for the cross product; np.cross costs about 15 us per call on
+# 3-vectors, which dominates a per-sample filter loop, this about 1 us.
+_I1 = np.array([1, 2, 0])
+_I2 = np.array([2, 0, 1])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross(a, b)`` for (..., 3) arrays (broadcasting), without its overhead."""
+    return a[..., _I1] * b[..., _I2] - a[..., _I2] * b[..., _I1]
+
+
+def _rotate(R: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``R @ x`` for (..., 3, 3) and (..., 3), broadcasting (einsum's overhead avoided)."""
+    return (R @ x[..., None])[..., 0]
+
+
+def _broadcast(x: np.ndarray, shape: tuple) -> np.ndarray:
+    return x if x.shape == shape else np.broadcast_to(x, shape)
+
 
 @dataclass
 class AccelerationJacobians:
@@ -73,11 +92,13 @@ def relative_acceleration(p, v, R_bt, f_t, f_b, w_b, wdot_b, full: bool = True, 
     p = np.asarray(p, dtype=float)
     v = np.asarray(v, dtype=float)
     R_bt = np.asarray(R_bt, dtype=float)
-    f_tb = np.einsum("...ij,...j->...i", R_bt, f_t)
+    f_t, f_b = np.asarray(f_t, dtype=float), np.asarray(f_b, dtype=float)
+    f_tb = _rotate(R_bt, f_t)
     a = f_tb - f_b
     if full:
-        wxp = np.cross(w_b, p)
-        a = a - 2.0 * np.cross(w_b, v) - np.cross(wdot_b, p) - np.cross(w_b, wxp)
+        w_b, wdot_b = np.asarray(w_b, dtype=float), np.asarray(wdot_b, dtype=float)
+        wxp = _cross(w_b, p)
+        a = a - 2.0 * _cross(w_b, v) - _cross(wdot_b, p) - _cross(w_b, wxp)
     if not jacobians:
         return a
     shape = a.shape + (3,)
@@ -93,9 +114,9 @@ def relative_acceleration(p, v, R_bt, f_t, f_b, w_b, wdot_b, full: bool = True, 
         d_bg = -d_w
     else:
         d_p = d_v = d_bg = zero
-    return a, AccelerationJacobians(p=np.broadcast_to(d_p, shape), v=np.broadcast_to(d_v, shape),
-                                    theta_bt=d_theta, target_acc_bias=np.broadcast_to(d_ba, shape),
-                                    base_gyr_bias=np.broadcast_to(d_bg, shape))
+    return a, AccelerationJacobians(p=_broadcast(d_p, shape), v=_broadcast(d_v, shape),
+                                    theta_bt=d_theta, target_acc_bias=_broadcast(d_ba, shape),
+                                    base_gyr_bias=_broadcast(d_bg, shape))
 
 
 def relative_angular_velocity(R_bt, w_t, w_b):
@@ -118,7 +139,8 @@ def relative_angular_velocity(R_bt, w_t, w_b):
     R_gb as ``d(dtheta_gb)/dt = -[w_b]x dtheta_gb - db_gb`` (eq. 22 without
     its small-angle simplification of the base-bias term).
     """
-    return np.asarray(w_t) - np.einsum("...ji,...j->...i", R_bt, w_b)
+    w_b = np.asarray(w_b, dtype=float)
+    return np.asarray(w_t) - (w_b[..., None, :] @ np.asarray(R_bt, dtype=float))[..., 0, :]
 
 
 @dataclass
@@ -137,7 +159,8 @@ class ImuPair:
     w_t: np.ndarray
 
 
-def strapdown_step(p, v, R_bt, R_gb, u0: ImuPair, u1: ImuPair, dt: float, full: bool = True):
+def strapdown_step(p, v, R_bt, R_gb, u0: ImuPair, u1: ImuPair, dt: float, full: bool = True,
+                   jacobians: bool = False):
     """Propagate the relative state over one sample interval.
 
     The inputs are taken as varying linearly between the samples at the start
@@ -154,10 +177,17 @@ def strapdown_step(p, v, R_bt, R_gb, u0: ImuPair, u1: ImuPair, dt: float, full: 
     dt : float, s
     full : bool
         Include the rotating-frame terms.
+    jacobians : bool
+        Also return the :class:`AccelerationJacobians` of the relative
+        acceleration at the start of the interval (state ``p, v, R_bt``, inputs
+        ``u0``), which a filter needs for its transition matrix; computing them
+        here saves a second evaluation of the acceleration.
 
     Returns
     -------
     p, v, R_bt, R_gb : the state at the end of the interval
+    jac : AccelerationJacobians
+        Only when ``jacobians``.
     """
     wdot = (u1.w_b - u0.w_b) / dt
     w_b_mid = 0.5 * (u0.w_b + u1.w_b)
@@ -166,12 +196,16 @@ def strapdown_step(p, v, R_bt, R_gb, u0: ImuPair, u1: ImuPair, dt: float, full: 
     # Relative rate at mid-interval, with R_bt predicted to the midpoint.
     R_mid = R_bt @ exp_so3(0.5 * dt * relative_angular_velocity(R_bt, u0.w_t, u0.w_b))
     R_bt1 = R_bt @ exp_so3(dt * relative_angular_velocity(R_mid, w_t_mid, w_b_mid))
-    a0 = relative_acceleration(p, v, R_bt, u0.f_t, u0.f_b, u0.w_b, wdot, full)
+    a0 = relative_acceleration(p, v, R_bt, u0.f_t, u0.f_b, u0.w_b, wdot, full, jacobians)
+    if jacobians:
+        a0, jac = a0
     p_pred = p + dt * v + 0.5 * dt * dt * a0
     v_pred = v + dt * a0
     a1 = relative_acceleration(p_pred, v_pred, R_bt1, u1.f_t, u1.f_b, u1.w_b, wdot, full)
     p1 = p + dt * v + dt * dt / 6.0 * (2.0 * a0 + a1)
     v1 = v + 0.5 * dt * (a0 + a1)
+    if jacobians:
+        return p1, v1, R_bt1, R_gb1, jac
     return p1, v1, R_bt1, R_gb1
 
 

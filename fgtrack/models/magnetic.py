@@ -25,6 +25,8 @@ import numpy as np
 
 from fgtrack.rotations import quat_to_rot, skew
 
+_EYE3 = np.eye(3)
+
 
 @dataclass
 class MagneticParams:
@@ -105,9 +107,9 @@ def dipole_matrix(r: np.ndarray) -> np.ndarray:
     (..., 3, 3) array, 1/m^3
     """
     r = np.asarray(r, dtype=float)
-    rho2 = np.sum(r * r, axis=-1)[..., None, None]
+    rho2 = (r * r).sum(axis=-1)[..., None, None]
     rr = r[..., :, None] * r[..., None, :]
-    return (3.0 * rr - rho2 * np.eye(3)) / rho2**2.5
+    return (3.0 * rr - rho2 * _EYE3) * rho2**-2.5
 
 
 def dipole_field(r: np.ndarray, m: np.ndarray, scale: float = 1.0) -> np.ndarray:
@@ -145,11 +147,14 @@ def dipole_field_gradient(r: np.ndarray, m: np.ndarray) -> np.ndarray:
     -------
     (..., 3, 3) array, A m^2 / m^4
     """
-    rho2 = np.sum(r * r, axis=-1)[..., None, None]
-    rm = np.sum(r * m, axis=-1)[..., None, None]
+    r = np.asarray(r, dtype=float)
+    m = np.asarray(m, dtype=float)
+    rho2 = (r * r).sum(axis=-1)[..., None, None]
+    rm = (r * m).sum(axis=-1)[..., None, None]
     rmT = r[..., :, None] * m[..., None, :]
-    return (3.0 * (rm * np.eye(3) + rmT + np.swapaxes(rmT, -1, -2)) / rho2**2.5
-            - 15.0 * rm * (r[..., :, None] * r[..., None, :]) / rho2**3.5)
+    inv5 = rho2**-2.5
+    return inv5 * (3.0 * (rm * _EYE3 + rmT + np.swapaxes(rmT, -1, -2))
+                   - (15.0 / rho2) * rm * (r[..., :, None] * r[..., None, :]))
 
 
 @dataclass
@@ -224,16 +229,18 @@ def magnetometer_model(p_tb, R_bt, R_gb, B_g, params: MagneticParams, jacobians:
     p_mb = p_tb + R_bt @ params.magnet_position                       # (..., 3) magnet in b
     r = p_mb[..., None, :] - params.mag_position                      # (..., L, 3)
     m_b = s * (R_bt @ m_t)                                            # (..., 3)
-    m_bL = np.broadcast_to(m_b[..., None, :], r.shape)
-    B_b = np.einsum("...ji,...j->...i", R_gb, B_g)                    # R_gb^T B_g
-    z = B_b[..., None, :] + dipole_field(r, m_bL, k)                  # (..., L, 3) in b
+    m_bL = m_b[..., None, :]                                          # broadcasts against r
+    B_b = (B_g[..., None, :] @ R_gb)[..., 0, :]                       # R_gb^T B_g
+    # The field as J(r) m (eq. 8), with J reused by the Jacobians below; matmul
+    # rather than einsum because the filter calls this per sample.
+    Jr = k * dipole_matrix(r)                                         # (..., L, 3, 3)
+    z = B_b[..., None, :] + (Jr @ m_bL[..., None])[..., 0]            # (..., L, 3) in b
     M = params.calibration @ np.swapaxes(params.mag_rotation, -1, -2)  # A_l R_bl^T, (L, 3, 3)
-    y = np.einsum("lij,...lj->...li", M, z)
+    y = (M @ z[..., None])[..., 0]
     if not jacobians:
         return y
 
     G = k * dipole_field_gradient(r, m_bL)                            # (..., L, 3, 3)
-    Jr = k * dipole_matrix(r)                                         # (..., L, 3, 3)
     R_btL = R_bt[..., None, :, :]
     MG = M @ G
     MJ = M @ Jr

@@ -1,0 +1,291 @@
+"""Realistic trial simulator: the paper's three seated tasks, measured by MTw-like IMUs and magnetometers.
+
+``simulate(SimulationOptions(condition=1, seed=0))`` returns a
+:class:`fgtrack.types.Recording` with its ``reference`` filled with the truth
+at the sample times (``reference.setup`` the true setup, ``reference.extra``
+the true relative velocity, the four IMU biases and the earth field at the
+base). The recording's ``/setup`` holds what a lab would have measured, with
+errors of the sizes in ``/setup/sigma``.
+
+Pipeline (each stage its own module):
+
+1. :mod:`.motion` -- trunk and hand kinematics with analytic derivatives;
+2. :mod:`.setup` -- true panel, magnet and earth field; the erroneous measured setup;
+3. :mod:`.sensors` -- IMU readings, magnetometer readings (cylinder field,
+   earth-field gradient, calibration residuals, noise, saturation) and packet loss.
+
+Determinism: one ``np.random.default_rng(seed)`` is split with ``spawn`` into
+one child generator per stage, so a seed fixes every array, and switching an
+error effect off (or ``ideal=True``) leaves the motion and all other draws as
+they were.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fgtrack.errors import InputError
+from fgtrack.rotations import quat_to_rot, rot_to_quat
+from fgtrack.simulation.motion import MotionOptions, MotionTruth, simulate_motion
+from fgtrack.simulation.sensors import (
+    FIELD_MODELS, ImuErrorOptions, MagnetometerErrorOptions, PacketLossOptions, calibration_residuals,
+    field_gradient, imu_readings, loss_mask, magnet_field_b, magnetometer_readings,
+)
+from fgtrack.simulation.setup import LabSetup, SetupErrorOptions, measured_setup, true_setup
+from fgtrack.types import Recording, Reference, Setup
+
+#: The ``simulator`` file attribute.
+SIMULATOR_NAME = "fgtrack.simulation"
+CONDITIONS = (1, 2, 3)
+MAG_UNITS = ("normalized", "uT")
+
+
+@dataclass
+class SimulationOptions:
+    """Everything that determines a simulated trial.
+
+    Attributes
+    ----------
+    condition : int
+        1 static trunk / reaching hand, 2 turning trunk / still hand, 3 pick and place.
+    seed : int
+    duration : float, s
+    rate : float, Hz
+    n_mag : int
+        L >= 1 magnetometers on the chest panel; magnetometer 0 is the base IMU.
+    mag_unit : str
+        ``"normalized"`` (earth field norm 1) or ``"uT"``.
+    ideal : bool
+        Turn every error effect off (see :meth:`ideal_copy`).
+    imu, packet_loss, magnetometer, setup_errors : option dataclasses
+        One field per error effect; each has ``off()``.
+    motion : MotionOptions
+    lab : LabSetup
+        True physical constants (panel, magnet, earth field).
+    """
+
+    condition: int = 1
+    seed: int = 0
+    duration: float = 70.0
+    rate: float = 60.0
+    n_mag: int = 4
+    mag_unit: str = "normalized"
+    ideal: bool = False
+    imu: ImuErrorOptions = field(default_factory=ImuErrorOptions)
+    packet_loss: PacketLossOptions = field(default_factory=PacketLossOptions)
+    magnetometer: MagnetometerErrorOptions = field(default_factory=MagnetometerErrorOptions)
+    setup_errors: SetupErrorOptions = field(default_factory=SetupErrorOptions)
+    motion: MotionOptions = field(default_factory=MotionOptions)
+    lab: LabSetup = field(default_factory=LabSetup)
+
+    def ideal_copy(self) -> "SimulationOptions":
+        """The same trial (motion, true setup) with every error effect off.
+
+        Perfect IMUs, no packet loss, noise-free unsaturated magnetometers with
+        exact calibration in a homogeneous earth field, the point-dipole field
+        (so the readings equal :func:`fgtrack.models.magnetic.magnetometer_model`
+        at the truth), and a /setup equal to the truth.
+        """
+        return dataclasses.replace(
+            self, ideal=True, imu=ImuErrorOptions.off(), packet_loss=PacketLossOptions.off(),
+            magnetometer=MagnetometerErrorOptions.off(), setup_errors=SetupErrorOptions.off(),
+        )
+
+    def validate(self) -> None:
+        """Raise :class:`InputError` naming the first bad option."""
+        if self.condition not in CONDITIONS:
+            raise InputError(f"condition {self.condition!r}: expected 1, 2 or 3")
+        if not isinstance(self.n_mag, (int, np.integer)) or self.n_mag < 1:
+            raise InputError(f"magnetometers {self.n_mag!r}: expected at least 1")
+        if not np.isfinite(self.duration) or self.duration <= 0:
+            raise InputError(f"duration {self.duration!r}: expected a positive number of seconds")
+        if not np.isfinite(self.rate) or self.rate <= 0:
+            raise InputError(f"rate {self.rate!r}: expected a positive sample rate in Hz")
+        if int(round(self.duration * self.rate)) < 2:
+            raise InputError(f"duration {self.duration!r} s at {self.rate:g} Hz: fewer than 2 samples")
+        if self.mag_unit not in MAG_UNITS:
+            raise InputError(f"unit {self.mag_unit!r}: expected 'normalized' or 'uT'")
+        if self.magnetometer.field_model not in FIELD_MODELS:
+            raise InputError(f"field model {self.magnetometer.field_model!r}: expected 'cylinder' or 'dipole'")
+        loss = self.packet_loss
+        if not 0.0 <= loss.rate < 0.5 or not 1 <= loss.burst_min <= loss.burst_max:
+            raise InputError(f"packet loss rate {loss.rate!r}, bursts {loss.burst_min}-{loss.burst_max}: "
+                             "expected 0 <= rate < 0.5 and 1 <= burst_min <= burst_max")
+        try:
+            seed_ok = int(self.seed) == self.seed and self.seed >= 0
+        except (TypeError, ValueError):
+            seed_ok = False
+        if not seed_ok:
+            raise InputError(f"seed {self.seed!r}: expected a non-negative integer")
+
+
+# --------------------------------------------------------------------------- stages
+
+
+@dataclass
+class _Streams:
+    """One child generator per independent source of randomness."""
+
+    motion: np.random.Generator
+    mag_build: np.random.Generator
+    setup_errors: np.random.Generator
+    imu: np.random.Generator
+    mag_calibration: np.random.Generator
+    mag_noise: np.random.Generator
+    gradient: np.random.Generator
+    loss: np.random.Generator
+
+    @classmethod
+    def from_seed(cls, seed: int) -> "_Streams":
+        children = np.random.default_rng(seed).spawn(len(dataclasses.fields(cls)))
+        return cls(*children)
+
+
+def _unit_factor(options: SimulationOptions) -> float:
+    """Multiplier from uT to the unit of /mag."""
+    return 1.0 if options.mag_unit == "uT" else 1.0 / options.lab.earth_field_uT
+
+
+def _imu_data(truth: MotionTruth, opts: ImuErrorOptions, rate: float, rng: np.random.Generator) -> dict:
+    """The four IMU arrays and their true biases."""
+    o = opts.effective()
+    sg, sa = o.noise_sigma(rate)
+    dt = 1.0 / rate
+    out = {}
+    # Fixed order of draws: base gyro, base acc, target gyro, target acc.
+    for unit, w, f in (("base", truth.w_b, truth.f_b), ("target", truth.w_t, truth.f_t)):
+        out[f"{unit}_gyr"], out[f"{unit}_gyr_bias"] = imu_readings(w, sg, o.gyr_bias_sigma, o.gyr_bias_walk, dt, rng)
+        out[f"{unit}_acc"], out[f"{unit}_acc_bias"] = imu_readings(f, sa, o.acc_bias_sigma, o.acc_bias_walk, dt, rng)
+    return out
+
+
+def _earth_field_at(truth: MotionTruth, setup: Setup, lab: LabSetup, gradient: np.ndarray) -> np.ndarray:
+    """Earth field in frame g at each magnetometer, (N, L, 3) uT.
+
+    ``B_g(p) = B_0 + G (p - p_0)`` with p_0 the base's starting position, so the
+    base sees exactly ``B_0`` at t = 0 and a slowly drifting field as the trunk moves.
+    """
+    p_l = truth.p_b[:, None, :] + np.einsum("nij,lj->nli", truth.R_gb, setup.mag_position)
+    return lab.earth_field_g() + np.einsum("ij,nlj->nli", gradient, p_l - truth.p_b[0])
+
+
+def _mag_data(truth: MotionTruth, setup: Setup, options: SimulationOptions, streams: _Streams):
+    """Magnetometer readings (N, L, 3) in the unit of /mag, and the earth field at the base (N, 3)."""
+    o = options.magnetometer.effective()
+    lab = options.lab
+    k = _unit_factor(options)
+    A = calibration_residuals(setup.n_mag, o, streams.mag_calibration)
+    G = field_gradient(o, streams.gradient)
+    B_g = _earth_field_at(truth, setup, lab, G)                                   # (N, L, 3) uT
+    earth_b = np.einsum("nji,nlj->nli", truth.R_gb, B_g)                          # R_gb^T B_g
+    R_tm = quat_to_rot(setup.magnet_orientation)
+    R_bm = truth.R_bt @ R_tm
+    p_mb = truth.p_tb + truth.R_bt @ setup.magnet_position
+    magnet_b = magnet_field_b(setup.mag_position, p_mb, R_bm, setup.magnet_moment, o.field_model,
+                              lab.magnet_diameter, lab.magnet_height, lab.magnet_polarization)
+    z = k * (earth_b + magnet_b)
+    mag_range = setup.mag_range
+    y = magnetometer_readings(z, quat_to_rot(setup.mag_orientation), A, k * o.noise_uT, mag_range, streams.mag_noise)
+    # The earth field "at the base" is the field at magnetometer 0 (the base IMU, origin of b).
+    return y, k * B_g[:, 0, :], A
+
+
+def _apply_packet_loss(arrays: dict, mag: np.ndarray, opts: PacketLossOptions, rng: np.random.Generator) -> dict:
+    """NaN rows where a unit lost a sample: base IMU with magnetometer 0, hand IMU, magnetometers 1..L-1."""
+    n, L = mag.shape[:2]
+    base = loss_mask(n, opts, rng)
+    target = loss_mask(n, opts, rng)
+    mags = [base] + [loss_mask(n, opts, rng) for _ in range(1, L)]
+    arrays = dict(arrays)
+    for name in ("base_acc", "base_gyr"):
+        arrays[name] = np.where(base[:, None], np.nan, arrays[name])
+    for name in ("target_acc", "target_gyr"):
+        arrays[name] = np.where(target[:, None], np.nan, arrays[name])
+    lost = np.stack(mags, axis=1)                                                 # (N, L)
+    arrays["mag"] = np.where(lost[:, :, None], np.nan, mag)
+    return arrays
+
+
+def _min_magnet_distance(truth: MotionTruth, setup: Setup) -> float:
+    p_mb = truth.p_tb + truth.R_bt @ setup.magnet_position
+    return float(np.min(np.linalg.norm(p_mb[:, None, :] - setup.mag_position[None], axis=-1)))
+
+
+#: The hand must not pass through the panel: closest allowed magnet-magnetometer distance [m].
+MIN_MAGNET_DISTANCE = 0.04
+
+
+def simulate(options: SimulationOptions) -> Recording:
+    """Simulate one trial.
+
+    Parameters
+    ----------
+    options : SimulationOptions
+
+    Returns
+    -------
+    Recording
+        ``time`` (N,) = k / rate; IMU arrays (N, 3); ``mag`` (N, L, 3) in
+        ``options.mag_unit``; ``setup`` the measured setup (with ``sigma``);
+        ``reference`` the truth at every sample: ``p_tb``, ``q_bt``, ``q_gb``,
+        ``setup`` (true), and ``extra`` with ``v_tb`` (N, 3) m/s, the biases
+        ``base_gyr_bias``, ``target_gyr_bias`` (rad/s), ``base_acc_bias``,
+        ``target_acc_bias`` (m/s^2), each (N, 3), ``earth_field`` (N, 3) B_g at
+        the base in the unit of /mag, and ``mag_calibration`` (L, 3, 3), the
+        true residual calibration maps A_l. ``attrs``: ``condition``, ``seed``,
+        ``simulator``, ``simulator_version``, ``ideal``, ``field_model``.
+
+    Raises
+    ------
+    InputError
+        For invalid options.
+    """
+    options.validate()
+    if options.ideal:
+        options = options.ideal_copy()
+    from fgtrack import __version__
+
+    streams = _Streams.from_seed(int(options.seed))
+    lab = options.lab
+    n = int(round(options.duration * options.rate))
+    time = np.arange(n) / options.rate
+    truth = simulate_motion(options.condition, time, options.motion, streams.motion, gravity=lab.gravity)
+
+    mag_opts = options.magnetometer.effective()
+    k = _unit_factor(options)
+    mag_range = None if mag_opts.range_uT is None else k * mag_opts.range_uT
+    setup_true = true_setup(options.n_mag, lab, options.mag_unit, streams.mag_build, mag_range)
+    if _min_magnet_distance(truth, setup_true) < MIN_MAGNET_DISTANCE:
+        raise InputError(f"motion options put the magnet closer than {MIN_MAGNET_DISTANCE} m to a magnetometer")
+    setup_file = measured_setup(setup_true, options.setup_errors, streams.setup_errors, mag_opts.gain_sigma)
+
+    imu = _imu_data(truth, options.imu, options.rate, streams.imu)
+    mag, earth_field, A = _mag_data(truth, setup_true, options, streams)
+    data = _apply_packet_loss({key: imu[key] for key in ("base_acc", "base_gyr", "target_acc", "target_gyr")},
+                              mag, options.packet_loss, streams.loss)
+
+    reference = Reference(
+        time=time, p_tb=truth.p_tb, q_bt=rot_to_quat(truth.R_bt), q_gb=rot_to_quat(truth.R_gb),
+        setup=setup_true,
+        extra={
+            "v_tb": truth.v_tb,
+            "base_gyr_bias": imu["base_gyr_bias"], "target_gyr_bias": imu["target_gyr_bias"],
+            "base_acc_bias": imu["base_acc_bias"], "target_acc_bias": imu["target_acc_bias"],
+            "earth_field": earth_field,
+            "mag_calibration": A,
+        },
+    )
+    attrs = {
+        "condition": int(options.condition), "seed": int(options.seed), "simulator": SIMULATOR_NAME,
+        "simulator_version": __version__, "ideal": bool(options.ideal), "field_model": mag_opts.field_model,
+    }
+    return Recording(time=time, setup=setup_file, reference=reference, attrs=attrs, **data)
+
+
+__all__ = [
+    "ImuErrorOptions", "LabSetup", "MagnetometerErrorOptions", "MotionOptions", "PacketLossOptions",
+    "SetupErrorOptions", "SimulationOptions", "simulate",
+]
