@@ -1,0 +1,683 @@
+"""Accuracy of an estimate against a reference: pure metrics and alignment, no I/O.
+
+Error definitions follow Kortier et al. (Experimental methods / Results):
+
+- **position error** ``|p_est - p_ref|`` of the hand position relative to the trunk
+  (frame b), 3-D, in mm;
+- **relative orientation error**: the smallest angle about which the estimated
+  ``q_bt`` has to be rotated to coincide with the reference ``q_bt``, in degrees;
+- **global orientation error**: the same for ``q_gb`` (trunk in the global frame);
+- **SNR** of magnetometer l (eq. 23): ``20 log10 ||y_l||`` of the normalized reading;
+  the magnet's signal counts as usable above :data:`SNR_THRESHOLD_DB` (0.5 dB).
+
+The estimate is interpolated onto the reference's times (linear for positions and
+covariances, slerp for quaternions); a reference sample outside the estimate's time
+range, or next to a non-finite estimate sample, is *not covered* and left out of the
+error statistics. The first ``skip`` seconds after the recording's first sample are
+left out of everything (the paper discards 10 s).
+
+Alignment for real optical data (both optional, both applied to the *reference*):
+
+- time: :func:`estimate_time_offset` finds the offset ``dt`` to add to the
+  reference's times that maximises the correlation between the hand gyroscope's
+  angular speed ``|omega_t|`` and the angular speed of the reference's
+  ``q_gt = q_gb q_bt``, with sub-sample (parabolic) precision;
+- rotation: :func:`estimate_rotation_alignment` finds constant rotations
+  ``X = q_{t t'}`` (hand sensor frame t to the reference's hand body frame t', on the
+  right of ``q_bt``) and ``Y = q_{g' g}`` (the reference's global frame g' from the
+  magnetic global frame g, on the left of ``q_gb``) such that
+  ``q_bt_ref ~ q_bt X`` and ``q_gb_ref ~ Y q_gb``; they are the quaternion averages
+  (Markley's eigenvector method) of ``q_bt_est^-1 q_bt_ref`` and
+  ``q_gb_ref q_gb_est^-1``. The reference's trunk body frame is assumed to be the
+  base IMU frame (positions are not rotated).
+
+Note that the rotation alignment is estimated from the estimate itself, so it also
+absorbs any constant orientation error of the estimator; use it only where the
+frames really differ (optical data), never on simulations.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Mapping
+
+import numpy as np
+
+from fgtrack.errors import InputError
+from fgtrack.models.magnetic import snr_db as _snr_db_normalized
+from fgtrack.rotations import quat_angle, quat_conj, quat_mul, quat_normalize, quat_to_rotvec, rotvec_to_quat
+from fgtrack.types import Estimate, Recording, Reference
+
+#: The paper's threshold [dB] above which the magnet's signal counts as usable
+#: (the same value as :data:`fgtrack.summary.SNR_THRESHOLD_DB`).
+SNR_THRESHOLD_DB = 0.5
+#: Seconds discarded at the start of every trial in the paper.
+DEFAULT_SKIP_S = 10.0
+#: Default half-width [s] of the time-offset search.
+DEFAULT_MAX_OFFSET_S = 1.0
+#: Format name and version of :meth:`EvaluationResult.to_dict`.
+RESULT_FORMAT = "fgtrack-evaluation"
+RESULT_FORMAT_VERSION = 1
+
+_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+# --------------------------------------------------------------------------- result objects
+
+
+@dataclass
+class ErrorSeries:
+    """Estimate and reference on the reference's times, and the errors between them.
+
+    Every array has one row per reference sample at or after ``t_min``; rows that
+    are not covered (``covered`` False) hold NaN in the estimate and error arrays.
+
+    Attributes
+    ----------
+    time : (M,) array, s
+    covered : (M,) bool array
+    p_est, p_ref : (M, 3) arrays, m
+    q_bt_est, q_bt_ref, q_gb_est, q_gb_ref : (M, 4) arrays
+    cov_p_tb : (M, 3, 3) array, m^2, or None
+    pos_err_mm : (M,) array, ``|p_est - p_ref|``
+    dist_err_mm : (M,) array, ``|p_est| - |p_ref|`` (the paper's distance difference)
+    rel_err_deg, glob_err_deg : (M,) arrays
+    """
+
+    time: np.ndarray
+    covered: np.ndarray
+    p_est: np.ndarray
+    p_ref: np.ndarray
+    q_bt_est: np.ndarray
+    q_bt_ref: np.ndarray
+    q_gb_est: np.ndarray
+    q_gb_ref: np.ndarray
+    cov_p_tb: np.ndarray | None
+    pos_err_mm: np.ndarray
+    dist_err_mm: np.ndarray
+    rel_err_deg: np.ndarray
+    glob_err_deg: np.ndarray
+
+
+@dataclass
+class EvaluationResult:
+    """Accuracy of one estimate; :meth:`to_dict` gives the stable JSON form.
+
+    Keys of :meth:`to_dict` (format ``"fgtrack-evaluation"`` version 1; a value is
+    None where it is undefined, e.g. no covered sample, no covariance, no alignment):
+
+    - ``format``, ``format_version``: ``"fgtrack-evaluation"``, ``1``
+    - ``method``: the estimate's method attribute (``"ekf"``, ``"smoother"``)
+    - ``n_mag``: magnetometers of the recording evaluated against (their SNR is reported)
+    - ``skip_s``: seconds left out after the recording's first sample
+    - ``n_reference``: reference samples after the skip
+    - ``n_covered``: of those, the samples with a finite (interpolated) estimate
+    - ``coverage``: ``n_covered / n_reference`` (fraction 0..1)
+    - ``pos_rms_mm``: RMS of the 3-D position error ``|p_est - p_ref|``
+    - ``pos_mean_mm``, ``pos_p95_mm``, ``pos_max_mm``: its mean, 95th percentile, maximum
+    - ``pos_rms_xyz_mm``: RMS per component of frame b (list of 3)
+    - ``dist_rms_mm``: RMS of the distance difference ``|p_est| - |p_ref|``
+    - ``rel_rms_deg``, ``rel_p95_deg``, ``rel_max_deg``: relative orientation (q_bt) error angle
+    - ``glob_rms_deg``, ``glob_p95_deg``, ``glob_max_deg``: global orientation (q_gb) error angle
+    - ``snr_threshold_db``: 0.5
+    - ``snr_below_fraction``: share of the recording's samples after the skip in which no
+      magnetometer's SNR exceeds the threshold (samples with every magnetometer missing left out)
+    - ``snr_below_fraction_per_mag``: the same per magnetometer (list of L)
+    - ``snr_median_db_per_mag``: median SNR per magnetometer (list of L)
+    - ``nees_mean``: mean NEES of p_tb over the covered samples (3 dof: ~3 if consistent)
+    - ``nees_interval_95``: [lo, hi], the 95 % interval of the mean NEES of a consistent
+      estimator, ``chi2(3K).ppf([.025, .975]) / K`` for K samples (it assumes independent
+      samples, so it is optimistic for errors correlated in time)
+    - ``nees_in_interval_fraction``: share of the samples whose NEES lies in the per-sample
+      95 % interval ``chi2(3).ppf([.025, .975])`` (~0.95 if consistent)
+    - ``time_offset_s``: offset added to the reference's times (``align_time``), else None
+    - ``rel_alignment_q``, ``rel_alignment_deg``: X = q_tt' and its angle (``align_rotation``),
+      with q_bt_ref ~ q_bt X; else None
+    - ``glob_alignment_q``, ``glob_alignment_deg``: Y = q_g'g and its angle, with
+      q_gb_ref ~ Y q_gb; else None
+
+    ``series`` (the error time series) is not part of the dictionary.
+    """
+
+    method: str | None
+    n_mag: int
+    skip_s: float
+    n_reference: int
+    n_covered: int
+    coverage: float | None
+    pos_rms_mm: float | None
+    pos_mean_mm: float | None
+    pos_p95_mm: float | None
+    pos_max_mm: float | None
+    pos_rms_xyz_mm: list | None
+    dist_rms_mm: float | None
+    rel_rms_deg: float | None
+    rel_p95_deg: float | None
+    rel_max_deg: float | None
+    glob_rms_deg: float | None
+    glob_p95_deg: float | None
+    glob_max_deg: float | None
+    snr_threshold_db: float
+    snr_below_fraction: float | None
+    snr_below_fraction_per_mag: list
+    snr_median_db_per_mag: list
+    nees_mean: float | None = None
+    nees_interval_95: list | None = None
+    nees_in_interval_fraction: float | None = None
+    time_offset_s: float | None = None
+    rel_alignment_q: list | None = None
+    rel_alignment_deg: float | None = None
+    glob_alignment_q: list | None = None
+    glob_alignment_deg: float | None = None
+    series: ErrorSeries | None = field(default=None, repr=False, compare=False)
+
+    def to_dict(self) -> dict:
+        """The stable JSON-serialisable form (keys in the class docstring); NaN becomes None."""
+        out = {"format": RESULT_FORMAT, "format_version": RESULT_FORMAT_VERSION}
+        for f in fields(self):
+            if f.name != "series":
+                out[f.name] = _jsonable(getattr(self, f.name))
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "EvaluationResult":
+        """Inverse of :meth:`to_dict` (without ``series``); unknown keys are ignored."""
+        if d.get("format", RESULT_FORMAT) != RESULT_FORMAT:
+            raise InputError(f"format: {d.get('format')!r}, expected {RESULT_FORMAT!r}")
+        names = {f.name for f in fields(cls)} - {"series"}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+def evaluate(
+    recording: Recording,
+    estimate: Estimate,
+    skip: float = DEFAULT_SKIP_S,
+    align_time: bool = False,
+    align_rotation: bool = False,
+    max_offset: float = DEFAULT_MAX_OFFSET_S,
+) -> EvaluationResult:
+    """Accuracy of ``estimate`` against ``recording.reference``.
+
+    Parameters
+    ----------
+    recording : Recording
+        Must have a reference. Its magnetometers give the SNR statistics, so pass
+        the magnetometer subset the estimate used (e.g. ``select_magnetometers([0])``).
+    estimate : Estimate
+    skip : float, s
+        Left out after ``recording.time[0]`` (on the recording's clock).
+    align_time : bool
+        Estimate and apply a time offset of the reference (:func:`estimate_time_offset`).
+    align_rotation : bool
+        Estimate and apply constant frame rotations of the reference
+        (:func:`estimate_rotation_alignment`), after the time alignment.
+    max_offset : float, s
+        Half-width of the time-offset search.
+
+    Returns
+    -------
+    EvaluationResult
+        With ``series`` set.
+
+    Raises
+    ------
+    InputError
+        ``"/reference: missing, cannot evaluate"`` without a reference; alignment
+        that finds nothing to align.
+    """
+    ref = recording.reference
+    if ref is None:
+        raise InputError("/reference: missing, cannot evaluate")
+    t_min = float(recording.time[0]) + float(skip)
+    offset = None
+    if align_time:
+        offset = estimate_time_offset(recording, max_offset=max_offset)
+        ref = shift_reference(ref, offset)
+    X = Y = None
+    if align_rotation:
+        X, Y = estimate_rotation_alignment(ref, estimate, t_min=t_min)
+        ref = apply_rotation_alignment(ref, X, Y)
+    s = error_series(ref, estimate, t_min=t_min)
+
+    c = s.covered
+    n_ref, n_cov = int(c.size), int(np.sum(c))
+    pe = s.pos_err_mm[c]
+    snr = recording_snr_db(recording)[recording.time >= t_min]
+    below_all, below_per, median_per = _snr_stats(snr, SNR_THRESHOLD_DB)
+    nees = _nees_stats(s) if s.cov_p_tb is not None else (None, None, None)
+    return EvaluationResult(
+        method=estimate.method,
+        n_mag=int(recording.setup.n_mag),
+        skip_s=float(skip),
+        n_reference=n_ref,
+        n_covered=n_cov,
+        coverage=n_cov / n_ref if n_ref else None,
+        pos_rms_mm=_rms(pe),
+        pos_mean_mm=_stat(np.mean, pe),
+        pos_p95_mm=_stat(lambda x: np.percentile(x, 95), pe),
+        pos_max_mm=_stat(np.max, pe),
+        pos_rms_xyz_mm=[_rms(1e3 * (s.p_est[c, i] - s.p_ref[c, i])) for i in range(3)] if n_cov else None,
+        dist_rms_mm=_rms(s.dist_err_mm[c]),
+        rel_rms_deg=_rms(s.rel_err_deg[c]),
+        rel_p95_deg=_stat(lambda x: np.percentile(x, 95), s.rel_err_deg[c]),
+        rel_max_deg=_stat(np.max, s.rel_err_deg[c]),
+        glob_rms_deg=_rms(s.glob_err_deg[c]),
+        glob_p95_deg=_stat(lambda x: np.percentile(x, 95), s.glob_err_deg[c]),
+        glob_max_deg=_stat(np.max, s.glob_err_deg[c]),
+        snr_threshold_db=SNR_THRESHOLD_DB,
+        snr_below_fraction=below_all,
+        snr_below_fraction_per_mag=below_per,
+        snr_median_db_per_mag=median_per,
+        nees_mean=nees[0],
+        nees_interval_95=nees[1],
+        nees_in_interval_fraction=nees[2],
+        time_offset_s=offset,
+        rel_alignment_q=None if X is None else X.tolist(),
+        rel_alignment_deg=None if X is None else float(np.degrees(quat_angle(_IDENTITY, X))),
+        glob_alignment_q=None if Y is None else Y.tolist(),
+        glob_alignment_deg=None if Y is None else float(np.degrees(quat_angle(_IDENTITY, Y))),
+        series=s,
+    )
+
+
+def error_series(ref: Reference, estimate: Estimate, t_min: float = -np.inf) -> ErrorSeries:
+    """The estimate interpolated onto the reference's times at or after ``t_min``, and the errors.
+
+    Parameters
+    ----------
+    ref : Reference
+    estimate : Estimate
+    t_min : float, s
+
+    Returns
+    -------
+    ErrorSeries
+    """
+    keep = ref.time >= t_min
+    t = ref.time[keep]
+    p_ref, q_bt_ref, q_gb_ref = ref.p_tb[keep], ref.q_bt[keep], ref.q_gb[keep]
+    p_est = interpolate_linear(estimate.time, estimate.p_tb, t)
+    q_bt_est = interpolate_slerp(estimate.time, estimate.q_bt, t)
+    q_gb_est = interpolate_slerp(estimate.time, estimate.q_gb, t)
+    cov = None
+    if estimate.cov_p_tb is not None:
+        cov = interpolate_linear(estimate.time, estimate.cov_p_tb.reshape(-1, 9), t).reshape(-1, 3, 3)
+    finite_ref = _finite_rows(p_ref) & _finite_rows(q_bt_ref) & _finite_rows(q_gb_ref)
+    covered = finite_ref & _finite_rows(p_est) & _finite_rows(q_bt_est) & _finite_rows(q_gb_est)
+    # Non-finite reference rows are not reference samples at all.
+    t, covered = t[finite_ref], covered[finite_ref]
+    p_ref, q_bt_ref, q_gb_ref = p_ref[finite_ref], q_bt_ref[finite_ref], q_gb_ref[finite_ref]
+    p_est, q_bt_est, q_gb_est = p_est[finite_ref], q_bt_est[finite_ref], q_gb_est[finite_ref]
+    if cov is not None:
+        cov = cov[finite_ref]
+    with np.errstate(invalid="ignore"):
+        pos_err = 1e3 * np.linalg.norm(p_est - p_ref, axis=-1)
+        dist_err = 1e3 * (np.linalg.norm(p_est, axis=-1) - np.linalg.norm(p_ref, axis=-1))
+        rel = np.degrees(quat_angle(q_bt_est, q_bt_ref))
+        glob = np.degrees(quat_angle(q_gb_est, q_gb_ref))
+    nan = ~covered
+    for a in (pos_err, dist_err, rel, glob):
+        a[nan] = np.nan
+    return ErrorSeries(
+        time=t, covered=covered, p_est=p_est, p_ref=p_ref, q_bt_est=q_bt_est, q_bt_ref=q_bt_ref,
+        q_gb_est=q_gb_est, q_gb_ref=q_gb_ref, cov_p_tb=cov, pos_err_mm=pos_err, dist_err_mm=dist_err,
+        rel_err_deg=rel, glob_err_deg=glob,
+    )
+
+
+def magnetometers_used(estimate: Estimate, n_mag: int) -> list[int] | None:
+    """The magnetometer subset an estimate says it used (attribute ``magnetometers``), or None for all.
+
+    The attribute is ``"all"``, a comma-separated list of indices (``"0"``, ``"0,2"``) or a
+    list of ints; absent means all.
+
+    Raises
+    ------
+    InputError
+        If it names indices the recording does not have.
+    """
+    v = estimate.attrs.get("magnetometers")
+    if v is None or (isinstance(v, str) and v.strip().lower() in ("", "all")):
+        return None
+    try:
+        idx = [int(x) for x in (v.split(",") if isinstance(v, str) else np.atleast_1d(v))]
+    except (TypeError, ValueError):
+        raise InputError(f"attrs magnetometers: {v!r}, expected 'all' or indices such as '0,2'") from None
+    if not idx or any(not 0 <= i < n_mag for i in idx):
+        raise InputError(f"attrs magnetometers: {v!r}, but the recording has magnetometers 0..{n_mag - 1}")
+    return None if sorted(idx) == list(range(n_mag)) else idx
+
+
+def recording_snr_db(recording: Recording) -> np.ndarray:
+    """SNR (eq. 23) of every magnetometer sample, (N, L) dB; NaN where a sample is missing."""
+    mag = recording.mag
+    if recording.setup.mag_unit == "uT":
+        mag = mag / recording.setup.earth_field_uT
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return _snr_db_normalized(mag)
+
+
+def snr_above(snr: np.ndarray, threshold_db: float = SNR_THRESHOLD_DB) -> np.ndarray:
+    """Samples in which some magnetometer's SNR exceeds the threshold: (N, L) -> (N,) bool."""
+    with np.errstate(invalid="ignore"):
+        return np.any(np.nan_to_num(snr, nan=-np.inf) > threshold_db, axis=-1)
+
+
+# --------------------------------------------------------------------------- interpolation
+
+
+def _bracket(t: np.ndarray, tq: np.ndarray):
+    """Left index and weight of each query time in ``t``; ``inside`` False outside [t0, tN]."""
+    tq = np.asarray(tq, dtype=float)
+    n = t.shape[0]
+    inside = (tq >= t[0]) & (tq <= t[-1])
+    if n == 1:
+        return np.zeros(tq.shape, int), np.zeros(tq.shape), inside
+    i0 = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, n - 2)
+    w = (tq - t[i0]) / (t[i0 + 1] - t[i0])
+    return i0, np.clip(w, 0.0, 1.0), inside
+
+
+def interpolate_linear(t: np.ndarray, x: np.ndarray, tq: np.ndarray) -> np.ndarray:
+    """Linear interpolation of rows ``x`` (N, ...) sampled at ``t`` onto ``tq`` (M,).
+
+    NaN outside ``[t[0], t[-1]]`` (no extrapolation) and wherever a neighbour that
+    carries weight is not finite; a query that hits a sample exactly takes that sample.
+    """
+    x = np.asarray(x, dtype=float)
+    i0, w, inside = _bracket(t, tq)
+    i1 = np.minimum(i0 + 1, x.shape[0] - 1)
+    wb = w.reshape(w.shape + (1,) * (x.ndim - 1))
+    with np.errstate(invalid="ignore"):
+        out = np.where(wb == 0.0, x[i0], np.where(wb == 1.0, x[i1], (1.0 - wb) * x[i0] + wb * x[i1]))
+    out[~inside] = np.nan
+    return out
+
+
+def interpolate_slerp(t: np.ndarray, q: np.ndarray, tq: np.ndarray) -> np.ndarray:
+    """Spherical linear interpolation of unit quaternions (N, 4) at ``t`` onto ``tq``.
+
+    Takes the shorter arc; NaN rules as :func:`interpolate_linear`.
+    """
+    q = np.asarray(q, dtype=float)
+    i0, w, inside = _bracket(t, tq)
+    i1 = np.minimum(i0 + 1, q.shape[0] - 1)
+    q0, q1 = q[i0], q[i1]
+    with np.errstate(invalid="ignore"):
+        phi = quat_to_rotvec(quat_mul(quat_conj(q0), q1))
+        mid = quat_mul(q0, rotvec_to_quat(w[:, None] * phi))
+    wb = w[:, None]
+    out = np.where(wb == 0.0, q0, np.where(wb == 1.0, q1, mid))
+    out[~inside] = np.nan
+    return out
+
+
+# --------------------------------------------------------------------------- alignment
+
+
+def reference_angular_speed(ref: Reference) -> tuple[np.ndarray, np.ndarray]:
+    """Angular speed of the hand from the reference, ``|omega|`` of ``q_gt = q_gb q_bt``.
+
+    Differentiates consecutive samples, ``|Log(q_gt[k]^-1 q_gt[k+1])| / dt``, and
+    assigns each value to the midpoint time (no half-sample bias).
+
+    Returns
+    -------
+    t_mid : (M-1,) array, s
+    speed : (M-1,) array, rad/s
+    """
+    q_gt = quat_mul(ref.q_gb, ref.q_bt)
+    dq = quat_mul(quat_conj(q_gt[:-1]), q_gt[1:])
+    with np.errstate(invalid="ignore"):
+        ang = np.linalg.norm(quat_to_rotvec(dq), axis=-1)
+    dt = np.diff(ref.time)
+    return 0.5 * (ref.time[:-1] + ref.time[1:]), ang / dt
+
+
+def estimate_time_offset(
+    recording: Recording,
+    reference: Reference | None = None,
+    max_offset: float = DEFAULT_MAX_OFFSET_S,
+) -> float:
+    """Offset [s] to add to the reference's times to put them on the recording's clock.
+
+    Maximises the Pearson correlation between the hand gyroscope's angular speed
+    ``|recording.target_gyr|`` at the recording's times and the reference's angular
+    speed (:func:`reference_angular_speed`) shifted by the candidate offset, over
+    offsets ``k * dt`` with ``|k dt| <= max_offset`` (dt the recording's median
+    period), then refines the peak by parabolic interpolation, twice (on the sample
+    grid, then on a quarter-sample grid around the first estimate).
+
+    Parameters
+    ----------
+    recording : Recording
+    reference : Reference, optional
+        Defaults to ``recording.reference``.
+    max_offset : float, s
+
+    Raises
+    ------
+    InputError
+        Without a reference, without motion, or if the peak lies at the edge of
+        the search range.
+    """
+    ref = recording.reference if reference is None else reference
+    if ref is None:
+        raise InputError("/reference: missing, cannot align")
+    gyro = np.linalg.norm(recording.target_gyr, axis=-1)
+    t_mid, speed = reference_angular_speed(ref)
+    dt = recording.dt
+    k_max = max(1, int(math.floor(max_offset / dt)))
+
+    def corr(delta: float) -> float:
+        r = interpolate_linear(t_mid, speed, recording.time - delta)
+        ok = np.isfinite(r) & np.isfinite(gyro)
+        if np.sum(ok) < 10:
+            return -np.inf
+        a, b = gyro[ok] - gyro[ok].mean(), r[ok] - r[ok].mean()
+        den = math.sqrt(float(np.dot(a, a) * np.dot(b, b)))
+        return float(np.dot(a, b) / den) if den > 0 else -np.inf
+
+    lags = np.arange(-k_max, k_max + 1) * dt
+    c = np.array([corr(d) for d in lags])
+    if not np.any(np.isfinite(c)):
+        raise InputError("time alignment: no overlap or no motion between the hand gyroscope and the reference")
+    j = int(np.argmax(c))
+    if j == 0 or j == lags.size - 1:
+        raise InputError(
+            f"time alignment: correlation peak at the edge of the search range (+-{max_offset:g} s); "
+            "widen the search range")
+    delta = lags[j] + dt * _parabola_peak(c[j - 1], c[j], c[j + 1])
+    h = 0.25 * dt
+    delta += h * _parabola_peak(corr(delta - h), corr(delta), corr(delta + h))
+    return float(delta)
+
+
+def _parabola_peak(cm: float, c0: float, cp: float) -> float:
+    """Vertex of the parabola through (-1, cm), (0, c0), (1, cp), clipped to [-1, 1]."""
+    den = cm - 2.0 * c0 + cp
+    if not np.isfinite(den) or den >= 0:
+        return 0.0
+    return float(np.clip(0.5 * (cm - cp) / den, -1.0, 1.0))
+
+
+def shift_reference(ref: Reference, offset: float) -> Reference:
+    """The reference with ``offset`` [s] added to its times."""
+    return Reference(time=ref.time + offset, p_tb=ref.p_tb, q_bt=ref.q_bt, q_gb=ref.q_gb,
+                     setup=ref.setup, extra=ref.extra)
+
+
+def average_quaternion(q: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Mean rotation of unit quaternions (K, 4), sign-invariant (Markley et al. 2007).
+
+    The eigenvector of the largest eigenvalue of ``sum w_k q_k q_k^T``; returned with w >= 0.
+    """
+    q = np.asarray(q, dtype=float)
+    w = np.ones(q.shape[0]) if weights is None else np.asarray(weights, dtype=float)
+    M = np.einsum("k,ki,kj->ij", w, q, q)
+    vals, vecs = np.linalg.eigh(M)
+    return quat_normalize(vecs[:, -1])
+
+
+def estimate_rotation_alignment(ref: Reference, estimate: Estimate, t_min: float = -np.inf):
+    """Constant frame rotations between the reference and the sensors.
+
+    Returns
+    -------
+    X : (4,) array
+        ``q_tt'``, with ``q_bt_ref ~ q_bt_est X``: average of ``q_bt_est^-1 q_bt_ref``.
+    Y : (4,) array
+        ``q_g'g``, with ``q_gb_ref ~ Y q_gb_est``: average of ``q_gb_ref q_gb_est^-1``.
+
+    Raises
+    ------
+    InputError
+        If no reference sample at or after ``t_min`` is covered by the estimate.
+    """
+    s = error_series(ref, estimate, t_min=t_min)
+    c = s.covered
+    if not np.any(c):
+        raise InputError("rotation alignment: no reference sample is covered by the estimate")
+    X = average_quaternion(quat_mul(quat_conj(s.q_bt_est[c]), s.q_bt_ref[c]))
+    Y = average_quaternion(quat_mul(s.q_gb_ref[c], quat_conj(s.q_gb_est[c])))
+    return X, Y
+
+
+def apply_rotation_alignment(ref: Reference, X: np.ndarray, Y: np.ndarray) -> Reference:
+    """The reference expressed in the sensor frames: ``q_bt_ref X^-1`` and ``Y^-1 q_gb_ref``."""
+    return Reference(time=ref.time, p_tb=ref.p_tb,
+                     q_bt=quat_mul(ref.q_bt, quat_conj(X)), q_gb=quat_mul(quat_conj(Y), ref.q_gb),
+                     setup=ref.setup, extra=ref.extra)
+
+
+# --------------------------------------------------------------------------- formatting
+
+
+#: Rows of :func:`format_results`: (label, key, format).
+TABLE_ROWS = (
+    ("position RMS [mm]", "pos_rms_mm", "{:.1f}"),
+    ("position p95 [mm]", "pos_p95_mm", "{:.1f}"),
+    ("distance RMS [mm]", "dist_rms_mm", "{:.1f}"),
+    ("relative orientation RMS [deg]", "rel_rms_deg", "{:.2f}"),
+    ("global orientation RMS [deg]", "glob_rms_deg", "{:.2f}"),
+    ("coverage [%]", "coverage", "pct"),
+    ("SNR < 0.5 dB [% of time]", "snr_below_fraction", "pct"),
+    ("NEES mean (3 dof)", "nees_mean", "{:.2f}"),
+    ("time offset [ms]", "time_offset_s", "ms"),
+    ("relative alignment [deg]", "rel_alignment_deg", "{:.2f}"),
+    ("global alignment [deg]", "glob_alignment_deg", "{:.2f}"),
+)
+
+
+def format_results(results: Mapping[str, EvaluationResult]) -> str:
+    """A plain-text table, one column per labelled result; rows that are None everywhere are left out."""
+    labels = list(results)
+    cells = []
+    for title, key, fmt in TABLE_ROWS:
+        values = [getattr(results[k], key) for k in labels]
+        if all(v is None for v in values):
+            continue
+        if key == "nees_mean":
+            parts = []
+            for r in (results[k] for k in labels):
+                if r.nees_mean is None:
+                    parts.append("n/a")
+                else:
+                    lo, hi = r.nees_interval_95
+                    parts.append(f"{r.nees_mean:.2f} [{lo:.2f}, {hi:.2f}]")
+            cells.append((title + " [95% interval]", parts))
+            continue
+        cells.append((title, [_fmt(v, fmt) for v in values]))
+    r0 = results[labels[0]]
+    header = f"after the first {r0.skip_s:g} s, {r0.n_reference} reference samples, {r0.n_mag} magnetometer(s)"
+    w0 = max(len(t) for t, _ in cells)
+    widths = [max(len(lab), *(len(c[1][i]) for c in cells)) for i, lab in enumerate(labels)]
+    lines = [header, " " * w0 + "".join(f"  {lab:>{w}}" for lab, w in zip(labels, widths))]
+    for title, parts in cells:
+        lines.append(f"{title:<{w0}}" + "".join(f"  {p:>{w}}" for p, w in zip(parts, widths)))
+    return "\n".join(lines)
+
+
+def _fmt(v, fmt: str) -> str:
+    if v is None:
+        return "n/a"
+    if fmt == "pct":
+        return f"{100 * v:.1f}"
+    if fmt == "ms":
+        return f"{1e3 * v:.1f}"
+    return fmt.format(v)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _finite_rows(a: np.ndarray) -> np.ndarray:
+    return np.all(np.isfinite(a.reshape(a.shape[0], -1)), axis=1)
+
+
+def _rms(x: np.ndarray) -> float | None:
+    return float(np.sqrt(np.mean(np.square(x)))) if np.size(x) else None
+
+
+def _stat(f, x: np.ndarray) -> float | None:
+    return float(f(x)) if np.size(x) else None
+
+
+def _snr_stats(snr: np.ndarray, threshold: float):
+    """Share below threshold of all magnetometers together and of each, and median per magnetometer."""
+    valid = np.isfinite(snr)
+    any_valid = valid.any(axis=1)
+    above = snr_above(snr, threshold)
+    below_all = float(np.mean(~above[any_valid])) if any_valid.any() else None
+    per, med = [], []
+    for l in range(snr.shape[1]):
+        v = valid[:, l]
+        per.append(float(np.mean(snr[v, l] <= threshold)) if v.any() else None)
+        med.append(float(np.median(snr[v, l])) if v.any() else None)
+    return below_all, per, med
+
+
+def _nees_stats(s: ErrorSeries):
+    """Mean NEES of p_tb, its 95 % interval for a consistent estimator, share of samples inside theirs."""
+    from scipy.stats import chi2
+
+    c = s.covered & _finite_rows(s.cov_p_tb)
+    e = s.p_est[c] - s.p_ref[c]
+    P = s.cov_p_tb[c]
+    if not e.shape[0]:
+        return None, None, None
+    try:
+        nees = np.einsum("ki,ki->k", e, np.linalg.solve(P, e[..., None])[..., 0])
+    except np.linalg.LinAlgError:  # a singular covariance somewhere: per sample
+        nees = np.array([_nees_one(ek, Pk) for ek, Pk in zip(e, P)])
+    nees = nees[np.isfinite(nees)]
+    K = nees.size
+    if not K:
+        return None, None, None
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * K) / K
+    plo, phi = chi2.ppf([0.025, 0.975], 3)
+    inside = float(np.mean((nees >= plo) & (nees <= phi)))
+    return float(np.mean(nees)), [float(lo), float(hi)], inside
+
+
+def _nees_one(e, P) -> float:
+    try:
+        return float(e @ np.linalg.solve(P, e))
+    except np.linalg.LinAlgError:
+        return np.nan
+
+
+def _jsonable(v):
+    if isinstance(v, np.ndarray):
+        return [_jsonable(x) for x in v.tolist()]
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v

@@ -1,0 +1,253 @@
+"""Figures like the paper's Figs. 4-8, with matplotlib.
+
+Every function builds a :class:`matplotlib.figure.Figure` attached to an Agg canvas
+(never through pyplot), so nothing here selects a backend, opens a window or
+depends on global state; :func:`save_figure` writes PNG, PDF or SVG by extension.
+Importing this module does not import matplotlib.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from fgtrack.evaluation import SNR_THRESHOLD_DB, error_series, recording_snr_db, snr_above
+from fgtrack.types import Estimate, Recording
+
+#: Colours of the estimates, in order (the paper draws its estimate in red).
+COLORS = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b")
+REFERENCE_STYLE = dict(color="0.45", linestyle="--", linewidth=1.3)
+SHADE_STYLE = dict(color="0.82", alpha=0.6, linewidth=0, zorder=0)
+_FONT = {"font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9, "legend.fontsize": 9}
+
+
+def new_figure(width: float, height: float):
+    """An empty figure (inches) on an Agg canvas, independent of pyplot."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_figure(fig, path) -> None:
+    """Write ``fig`` to ``path``; the format follows the extension (.png, .pdf, .svg)."""
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in (".png", ".pdf", ".svg"):
+        from fgtrack.errors import InputError
+
+        raise InputError(f"{path}: unknown figure format {ext or '(none)'!r}, expected .png, .pdf or .svg")
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fig.savefig(path, dpi=150)
+
+
+def intervals(time: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
+    """Start and end times of the runs of True in ``mask`` (each run extended by half a period)."""
+    mask = np.asarray(mask, dtype=bool)
+    if not mask.any():
+        return []
+    half = 0.5 * float(np.median(np.diff(time))) if time.size > 1 else 0.0
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return [(float(time[a]) - half, float(time[b - 1]) + half) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def shaded_samples(snr: np.ndarray, threshold_db: float = SNR_THRESHOLD_DB) -> np.ndarray:
+    """Samples to shade: some magnetometer's SNR above the threshold, (N, L) -> (N,) bool.
+
+    A sample in which every magnetometer is missing (packet loss) keeps the state
+    of the sample before it, so that dropouts do not cut the shaded periods.
+    """
+    above = snr_above(snr, threshold_db)
+    valid = np.isfinite(snr).any(axis=-1)
+    if valid.all() or not valid.any():
+        return above
+    idx = np.where(valid, np.arange(valid.size), 0)
+    np.maximum.accumulate(idx, out=idx)
+    return above[idx]
+
+
+def _angle_deg(q: np.ndarray) -> np.ndarray:
+    """Total rotation angle (axis-angle) of unit quaternions [deg]."""
+    return np.degrees(2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), np.abs(q[..., 0])))
+
+
+def plot_timeseries(
+    recording: Recording,
+    estimates: Sequence[Estimate],
+    labels: Sequence[str] | None = None,
+    skip: float = 0.0,
+    title: str | None = None,
+    snr_threshold_db: float = SNR_THRESHOLD_DB,
+):
+    """The time-series figure of one trial (paper Figs. 4-7), several estimates overlaid.
+
+    Left column: distance ``|p_tb|``, the 3-D position error, and the position
+    components x, y, z (frame b), all in mm. Right column: the total angle of the
+    relative orientation ``q_bt`` and its error, the total angle of the global
+    orientation ``q_gb`` and its error, in degrees, and the SNR (eq. 23) of each
+    magnetometer. Estimates in colour, the reference grey dashed; periods in which
+    some magnetometer's SNR exceeds the threshold are shaded grey in every panel.
+
+    Parameters
+    ----------
+    recording : Recording
+        Its reference is drawn (if any) and its magnetometers give the SNR shading.
+    estimates : sequence of Estimate
+    labels : sequence of str, optional
+        Legend entries; default each estimate's ``method``.
+    skip : float, s
+        Start the plot this long after the recording's first sample.
+    title : str, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    import matplotlib
+
+    labels = list(labels) if labels is not None else [e.method for e in estimates]
+    t_min = float(recording.time[0]) + skip
+    ref = recording.reference
+    snr = recording_snr_db(recording)
+    keep_rec = recording.time >= t_min
+    shade = intervals(recording.time[keep_rec], shaded_samples(snr[keep_rec], snr_threshold_db))
+
+    with matplotlib.rc_context(_FONT):
+        fig = new_figure(12.0, 10.5)
+        axes = fig.subplots(5, 2, sharex=True)
+        left = ["distance |p| [mm]", "position error [mm]", "x [mm]", "y [mm]", "z [mm]"]
+        right = ["relative angle [deg]", "relative error [deg]", "global angle [deg]",
+                 "global error [deg]", "SNR [dB]"]
+        for ax, lab in zip(axes[:, 0], left):
+            ax.set_ylabel(lab)
+        for ax, lab in zip(axes[:, 1], right):
+            ax.set_ylabel(lab)
+        for ax in axes.flat:
+            for a, b in shade:
+                ax.axvspan(a, b, **SHADE_STYLE)
+            ax.grid(True, linewidth=0.4, alpha=0.5)
+        axes[0, 0].set_title("hand position relative to the trunk (frame b)")
+        axes[0, 1].set_title("relative (hand-trunk) and global (trunk) orientation")
+
+        for k, (est, lab) in enumerate(zip(estimates, labels)):
+            color = COLORS[k % len(COLORS)]
+            style = dict(color=color, linewidth=1.0)
+            ke = est.time >= t_min
+            te = est.time[ke]
+            axes[0, 0].plot(te, 1e3 * np.linalg.norm(est.p_tb[ke], axis=-1), **style)
+            for i in range(3):
+                axes[2 + i, 0].plot(te, 1e3 * est.p_tb[ke, i], **style)
+            axes[0, 1].plot(te, _angle_deg(est.q_bt[ke]), **style)
+            axes[2, 1].plot(te, _angle_deg(est.q_gb[ke]), **style)
+            if ref is not None:
+                s = error_series(ref, est, t_min=t_min)
+                axes[1, 0].plot(s.time, s.pos_err_mm, **style)
+                axes[1, 1].plot(s.time, s.rel_err_deg, **style)
+                axes[3, 1].plot(s.time, s.glob_err_deg, **style)
+        if ref is not None:
+            kr = ref.time >= t_min
+            tr = ref.time[kr]
+            axes[0, 0].plot(tr, 1e3 * np.linalg.norm(ref.p_tb[kr], axis=-1), **REFERENCE_STYLE, zorder=3)
+            for i in range(3):
+                axes[2 + i, 0].plot(tr, 1e3 * ref.p_tb[kr, i], **REFERENCE_STYLE, zorder=3)
+            axes[0, 1].plot(tr, _angle_deg(ref.q_bt[kr]), **REFERENCE_STYLE, zorder=3)
+            axes[2, 1].plot(tr, _angle_deg(ref.q_gb[kr]), **REFERENCE_STYLE, zorder=3)
+
+        if ref is None or not estimates:
+            for ax in (axes[1, 0], axes[1, 1], axes[3, 1]):
+                ax.text(0.5, 0.5, "no reference" if ref is None else "no estimate", transform=ax.transAxes,
+                        ha="center", va="center", color="0.4")
+        for ax in (axes[1, 0], axes[1, 1], axes[3, 1]):
+            ax.set_ylim(bottom=0)
+
+        ax = axes[4, 1]
+        tk = recording.time[keep_rec]
+        mag_colors = ("0.15", "0.4", "0.6", "0.75")
+        for l in range(snr.shape[1]):
+            ax.plot(tk, snr[keep_rec, l], color=mag_colors[l % len(mag_colors)], linewidth=0.8,
+                    label=f"magnetometer {l}")
+        ax.axhline(snr_threshold_db, color="k", linestyle=":", linewidth=1.0, label=f"{snr_threshold_db:g} dB")
+        finite = snr[keep_rec][np.isfinite(snr[keep_rec])]
+        if finite.size:  # headroom for the legend
+            lo, hi = min(float(finite.min()), 0.0), max(float(finite.max()), snr_threshold_db)
+            ax.set_ylim(lo - 0.05 * (hi - lo + 1e-9), hi + 0.45 * (hi - lo + 1e-9))
+        if snr.shape[1] <= 6:
+            ax.legend(loc="upper right", ncols=min(4, snr.shape[1] + 1), fontsize=7, framealpha=0.9)
+        for ax in axes[-1]:
+            ax.set_xlabel("time [s]")
+        if tk.size:
+            axes[0, 0].set_xlim(tk[0], tk[-1])
+
+        from matplotlib.lines import Line2D
+        from matplotlib.patches import Patch
+
+        handles = [Line2D([], [], color=COLORS[k % len(COLORS)], linewidth=1.5) for k in range(len(estimates))]
+        names = list(labels)
+        if ref is not None:
+            handles.append(Line2D([], [], **REFERENCE_STYLE))
+            names.append("reference")
+        handles.append(Patch(facecolor=SHADE_STYLE["color"], alpha=SHADE_STYLE["alpha"]))
+        names.append(f"SNR > {snr_threshold_db:g} dB")
+        fig.legend(handles, names, loc="outside lower center", ncols=len(names), frameon=False)
+        if title:
+            fig.suptitle(title)
+    return fig
+
+
+def plot_error_boxes(groups: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]], title: str | None = None):
+    """Box plots of the error distributions (paper Fig. 8).
+
+    Parameters
+    ----------
+    groups : mapping column title -> (mapping box label -> errors)
+        One column per condition; in each, one box per label (e.g. ``"EKF 4"``,
+        ``"smoother 4"``, ``"EKF 1"``, ``"smoother 1"``); ``errors`` has the arrays
+        ``pos_err_mm``, ``rel_err_deg`` and ``glob_err_deg`` (samples pooled over
+        trials; NaN ignored).
+
+    Boxes at the quartiles with the median, whiskers to the most extreme sample
+    within 1.5 interquartile ranges (outliers are not drawn; they would be
+    thousands of points).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    import matplotlib
+
+    rows = [("pos_err_mm", "position error [mm]"), ("rel_err_deg", "relative orientation error [deg]"),
+            ("glob_err_deg", "global orientation error [deg]")]
+    cols = list(groups)
+    with matplotlib.rc_context(_FONT):
+        fig = new_figure(max(4.5, 3.4 * len(cols)), 8.0)
+        axes = np.atleast_2d(fig.subplots(len(rows), len(cols), squeeze=False))
+        for j, col in enumerate(cols):
+            boxes = groups[col]
+            names = list(boxes)
+            for i, (key, ylabel) in enumerate(rows):
+                ax = axes[i, j]
+                data = [np.asarray(boxes[n][key])[np.isfinite(boxes[n][key])] for n in names]
+                colors = [COLORS[k % len(COLORS)] for k in range(len(names))]
+                present = [k for k, d in enumerate(data) if d.size]
+                if present:
+                    bp = ax.boxplot([data[k] for k in present], positions=[k + 1 for k in present], widths=0.6,
+                                    showfliers=False, patch_artist=True, medianprops=dict(color="k"))
+                    for patch, k in zip(bp["boxes"], present):
+                        patch.set_facecolor(colors[k])
+                        patch.set_alpha(0.55)
+                ax.set_xticks(range(1, len(names) + 1), names, rotation=20)
+                ax.set_xlim(0.4, len(names) + 0.6)
+                ax.set_ylim(bottom=0)
+                ax.grid(True, axis="y", linewidth=0.4, alpha=0.5)
+                if j == 0:
+                    ax.set_ylabel(ylabel)
+                if i == 0:
+                    ax.set_title(col)
+        if title:
+            fig.suptitle(title)
+    return fig
