@@ -3,6 +3,12 @@
 Bad option values (condition 4, no magnetometers, a negative duration) raise
 InputError from :meth:`fgtrack.simulation.SimulationOptions.validate`, which the
 CLI framework prints as one line with exit status 2.
+
+Fault flags (:mod:`fgtrack.simulation.faults`; they apply with ``--ideal`` too):
+``--packet-loss RATE``, ``--gap START:DURATION``, ``--mag-range UT``,
+``--out-of-reach START:DURATION``, ``--disturbance MAG:START:DURATION``
+(times in s). Malformed values (``--gap 30``, ``--disturbance a:1:2``) are
+InputErrors too.
 """
 
 from __future__ import annotations
@@ -29,6 +35,16 @@ def register(subparsers) -> None:
     parser.add_argument("--ideal", action="store_true",
                         help="no sensor errors, dipole field, exact setup (for testing estimators)")
     parser.add_argument("--unit", default="normalized", help="unit of /mag: normalized (default) or uT")
+    faults = parser.add_argument_group("faults", "inject sensor faults and disturbances (times in s, inside the trial)")
+    faults.add_argument("--packet-loss", metavar="RATE", help="share of samples each unit loses, 0 <= RATE < 0.5 "
+                        "(replaces the default 0.01)")
+    faults.add_argument("--gap", metavar="START:DURATION", help="every unit (both IMUs, all magnetometers) "
+                        "missing for this period")
+    faults.add_argument("--mag-range", metavar="UT", help="magnetometer saturation limit in uT (default 130)")
+    faults.add_argument("--out-of-reach", metavar="START:DURATION", help="the hand moves out of the magnet's "
+                        "reach (>= 0.8 m from every magnetometer) and back within this period")
+    faults.add_argument("--disturbance", metavar="MAG:START:DURATION", help="a steel object near magnetometer "
+                        "MAG (0-based) for this period")
     parser.add_argument("-o", "--output", required=True, metavar="FILE", help="recording file to write (.h5)")
     parser.set_defaults(func=run)
 
@@ -39,11 +55,45 @@ def run(args) -> int:
     from fgtrack.simulation import SimulationOptions, simulate
 
     options = SimulationOptions(condition=args.condition, seed=args.seed, duration=args.duration,
-                                n_mag=args.magnetometers, mag_unit=args.unit, ideal=args.ideal)
+                                n_mag=args.magnetometers, mag_unit=args.unit, ideal=args.ideal,
+                                faults=fault_options(args))
     rec = simulate(options)
     write_recording(args.output, rec)
     print(summary_line(args.output, rec))
     return 0
+
+
+def _fields(flag: str, text: str, kinds: tuple) -> tuple:
+    """Split ``text`` at colons into len(kinds) values converted by ``kinds``; InputError if it does not fit."""
+    from fgtrack.errors import InputError
+
+    parts = text.split(":")
+    names = {2: "START:DURATION", 3: "MAG:START:DURATION"}
+    expected = names.get(len(kinds), "a number")
+    try:
+        if len(parts) != len(kinds):
+            raise ValueError
+        return tuple(kind(p) for kind, p in zip(kinds, parts))
+    except ValueError:
+        raise InputError(f"--{flag} {text!r}: expected {expected}") from None
+
+
+def fault_options(args):
+    """The :class:`~fgtrack.simulation.faults.FaultOptions` of the fault flags (checked later by validate)."""
+    from fgtrack.simulation.faults import FaultOptions
+
+    opts = FaultOptions()
+    if getattr(args, "packet_loss", None) is not None:
+        opts.packet_loss = _fields("packet-loss", args.packet_loss, (float,))[0]
+    if getattr(args, "gap", None) is not None:
+        opts.gap = _fields("gap", args.gap, (float, float))
+    if getattr(args, "mag_range", None) is not None:
+        opts.mag_range = _fields("mag-range", args.mag_range, (float,))[0]
+    if getattr(args, "out_of_reach", None) is not None:
+        opts.out_of_reach = _fields("out-of-reach", args.out_of_reach, (float, float))
+    if getattr(args, "disturbance", None) is not None:
+        opts.disturbance = _fields("disturbance", args.disturbance, (int, float, float))
+    return opts
 
 
 def summary_line(path: str, rec) -> str:
@@ -59,4 +109,9 @@ def summary_line(path: str, rec) -> str:
     return (f"{path}: condition {a['condition']}, seed {a['seed']}, {kind}, {rec.n} samples "
             f"({rec.time[-1] - rec.time[0] + rec.dt:.1f} s at {1.0 / rec.dt:.0f} Hz), L={rec.setup.n_mag} "
             f"magnetometers ({rec.setup.mag_unit}), best SNR above 0.5 dB {100 * np.mean(best > 0.5):.1f}% "
-            f"of samples, base IMU lost {100 * lost:.1f}%")
+            f"of samples, base IMU lost {100 * lost:.1f}%" + _fault_summary(a))
+
+
+def _fault_summary(attrs: dict) -> str:
+    faults = [f"{k[len('fault_'):]} {v}" for k, v in attrs.items() if k.startswith("fault_")]
+    return f", faults: {', '.join(faults)}" if faults else ""

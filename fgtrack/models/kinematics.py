@@ -32,6 +32,11 @@ _I2 = np.array([2, 0, 1])
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``np.cross(a, b)`` for (..., 3) arrays (broadcasting), without its overhead."""
+    if a.ndim == 1 and b.ndim == 1:
+        # One pair of vectors (the filter's per-sample case): scalar arithmetic is fastest.
+        a0, a1, a2 = a.tolist()
+        b0, b1, b2 = b.tolist()
+        return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
     return a[..., _I1] * b[..., _I2] - a[..., _I2] * b[..., _I1]
 
 

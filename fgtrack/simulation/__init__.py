@@ -12,12 +12,17 @@ Pipeline (each stage its own module):
 1. :mod:`.motion` -- trunk and hand kinematics with analytic derivatives;
 2. :mod:`.setup` -- true panel, magnet and earth field; the erroneous measured setup;
 3. :mod:`.sensors` -- IMU readings, magnetometer readings (cylinder field,
-   earth-field gradient, calibration residuals, noise, saturation) and packet loss.
+   earth-field gradient, calibration residuals, noise, saturation) and packet loss;
+4. :mod:`.faults` -- optional faults (``SimulationOptions.faults``): more packet
+   loss, a gap on every unit, a low saturation limit, the hand out of the
+   magnet's reach, a ferromagnetic object near one magnetometer.
 
 Determinism: one ``np.random.default_rng(seed)`` is split with ``spawn`` into
 one child generator per stage, so a seed fixes every array, and switching an
 error effect off (or ``ideal=True``) leaves the motion and all other draws as
-they were.
+they were. Faults draw from their own child generator, so switching one on
+changes nothing else a seed produces (the out-of-reach fault changes the
+hand's motion inside its window only).
 """
 
 from __future__ import annotations
@@ -29,12 +34,13 @@ import numpy as np
 
 from fgtrack.errors import InputError
 from fgtrack.rotations import quat_to_rot, rot_to_quat
+from fgtrack.simulation.faults import FaultOptions, FaultStreams, disturbance_field_uT, excursion, gap_mask
 from fgtrack.simulation.motion import MotionOptions, MotionTruth, simulate_motion
 from fgtrack.simulation.sensors import (
     FIELD_MODELS, ImuErrorOptions, MagnetometerErrorOptions, PacketLossOptions, calibration_residuals,
     field_gradient, imu_readings, loss_mask, magnet_field_b, magnetometer_readings,
 )
-from fgtrack.simulation.setup import LabSetup, SetupErrorOptions, measured_setup, true_setup
+from fgtrack.simulation.setup import LabSetup, SetupErrorOptions, measured_setup, panel_layout, true_setup
 from fgtrack.types import Recording, Reference, Setup
 
 #: The ``simulator`` file attribute.
@@ -59,12 +65,14 @@ class SimulationOptions:
     mag_unit : str
         ``"normalized"`` (earth field norm 1) or ``"uT"``.
     ideal : bool
-        Turn every error effect off (see :meth:`ideal_copy`).
+        Turn every error effect off (see :meth:`ideal_copy`); faults stay as set.
     imu, packet_loss, magnetometer, setup_errors : option dataclasses
         One field per error effect; each has ``off()``.
     motion : MotionOptions
     lab : LabSetup
         True physical constants (panel, magnet, earth field).
+    faults : FaultOptions
+        Injected faults (:mod:`fgtrack.simulation.faults`), all off by default.
     """
 
     condition: int = 1
@@ -80,6 +88,7 @@ class SimulationOptions:
     setup_errors: SetupErrorOptions = field(default_factory=SetupErrorOptions)
     motion: MotionOptions = field(default_factory=MotionOptions)
     lab: LabSetup = field(default_factory=LabSetup)
+    faults: FaultOptions = field(default_factory=FaultOptions)
 
     def ideal_copy(self) -> "SimulationOptions":
         """The same trial (motion, true setup) with every error effect off.
@@ -88,6 +97,9 @@ class SimulationOptions:
         exact calibration in a homogeneous earth field, the point-dipole field
         (so the readings equal :func:`fgtrack.models.magnetic.magnetometer_model`
         at the truth), and a /setup equal to the truth.
+
+        ``faults`` are kept: they are explicit requests, not error effects, so
+        an ideal trial can still have (say) a gap or a disturbance in it.
         """
         return dataclasses.replace(
             self, ideal=True, imu=ImuErrorOptions.off(), packet_loss=PacketLossOptions.off(),
@@ -120,6 +132,7 @@ class SimulationOptions:
             seed_ok = False
         if not seed_ok:
             raise InputError(f"seed {self.seed!r}: expected a non-negative integer")
+        self.faults.validate(float(self.duration), int(self.n_mag))
 
 
 # --------------------------------------------------------------------------- stages
@@ -137,6 +150,8 @@ class _Streams:
     mag_noise: np.random.Generator
     gradient: np.random.Generator
     loss: np.random.Generator
+    # Spawned last: adding it left the children above (and so every earlier seed's data) unchanged.
+    faults: np.random.Generator
 
     @classmethod
     def from_seed(cls, seed: int) -> "_Streams":
@@ -172,8 +187,10 @@ def _earth_field_at(truth: MotionTruth, setup: Setup, lab: LabSetup, gradient: n
     return lab.earth_field_g() + np.einsum("ij,nlj->nli", gradient, p_l - truth.p_b[0])
 
 
-def _mag_data(truth: MotionTruth, setup: Setup, options: SimulationOptions, streams: _Streams):
-    """Magnetometer readings (N, L, 3) in the unit of /mag, and the earth field at the base (N, 3)."""
+def _mag_data(truth: MotionTruth, setup: Setup, options: SimulationOptions, streams: _Streams,
+              fault_rng: FaultStreams):
+    """Magnetometer readings (N, L, 3) in the unit of /mag, the earth field at the base (N, 3),
+    the calibration maps (L, 3, 3) and the disturbance field (N, L, 3, frame b, unit of /mag) or None."""
     o = options.magnetometer.effective()
     lab = options.lab
     k = _unit_factor(options)
@@ -186,19 +203,34 @@ def _mag_data(truth: MotionTruth, setup: Setup, options: SimulationOptions, stre
     p_mb = truth.p_tb + truth.R_bt @ setup.magnet_position
     magnet_b = magnet_field_b(setup.mag_position, p_mb, R_bm, setup.magnet_moment, o.field_model,
                               lab.magnet_diameter, lab.magnet_height, lab.magnet_polarization)
-    z = k * (earth_b + magnet_b)
+    total = earth_b + magnet_b
+    disturbance = None
+    faults = options.faults
+    if faults.disturbance is not None:
+        index = int(faults.disturbance[0])
+        disturbance = np.zeros_like(total)
+        disturbance[:, index] = disturbance_field_uT(truth.time, earth_b[:, index], lab.earth_field_uT, faults,
+                                                     fault_rng.disturbance)
+        total = total + disturbance
+        disturbance = k * disturbance
+    z = k * total
     mag_range = setup.mag_range
     y = magnetometer_readings(z, quat_to_rot(setup.mag_orientation), A, k * o.noise_uT, mag_range, streams.mag_noise)
     # The earth field "at the base" is the field at magnetometer 0 (the base IMU, origin of b).
-    return y, k * B_g[:, 0, :], A
+    return y, k * B_g[:, 0, :], A, disturbance
 
 
-def _apply_packet_loss(arrays: dict, mag: np.ndarray, opts: PacketLossOptions, rng: np.random.Generator) -> dict:
-    """NaN rows where a unit lost a sample: base IMU with magnetometer 0, hand IMU, magnetometers 1..L-1."""
+def _apply_packet_loss(arrays: dict, mag: np.ndarray, opts: PacketLossOptions, rng: np.random.Generator,
+                       gap: np.ndarray | None = None) -> dict:
+    """NaN rows where a unit lost a sample: base IMU with magnetometer 0, hand IMU, magnetometers 1..L-1.
+
+    ``gap`` (N,) bool: samples every unit lost (the gap fault), on top of the packet loss.
+    """
     n, L = mag.shape[:2]
-    base = loss_mask(n, opts, rng)
-    target = loss_mask(n, opts, rng)
-    mags = [base] + [loss_mask(n, opts, rng) for _ in range(1, L)]
+    gap = np.zeros(n, dtype=bool) if gap is None else gap
+    base = loss_mask(n, opts, rng) | gap
+    target = loss_mask(n, opts, rng) | gap
+    mags = [base] + [loss_mask(n, opts, rng) | gap for _ in range(1, L)]
     arrays = dict(arrays)
     for name in ("base_acc", "base_gyr"):
         arrays[name] = np.where(base[:, None], np.nan, arrays[name])
@@ -235,8 +267,12 @@ def simulate(options: SimulationOptions) -> Recording:
         ``base_gyr_bias``, ``target_gyr_bias`` (rad/s), ``base_acc_bias``,
         ``target_acc_bias`` (m/s^2), each (N, 3), ``earth_field`` (N, 3) B_g at
         the base in the unit of /mag, and ``mag_calibration`` (L, 3, 3), the
-        true residual calibration maps A_l. ``attrs``: ``condition``, ``seed``,
-        ``simulator``, ``simulator_version``, ``ideal``, ``field_model``.
+        true residual calibration maps A_l; with the disturbance fault also
+        ``mag_disturbance`` (N, L, 3), the object's field at each magnetometer
+        in frame b, unit of /mag (zero except at the disturbed one).
+        ``attrs``: ``condition``, ``seed``, ``simulator``, ``simulator_version``,
+        ``ideal``, ``field_model``, and one ``fault_*`` entry per applied fault
+        (:meth:`FaultOptions.attrs`).
 
     Raises
     ------
@@ -249,23 +285,35 @@ def simulate(options: SimulationOptions) -> Recording:
     from fgtrack import __version__
 
     streams = _Streams.from_seed(int(options.seed))
+    fault_rng = FaultStreams.from_generator(streams.faults)
+    faults = options.faults
     lab = options.lab
     n = int(round(options.duration * options.rate))
     time = np.arange(n) / options.rate
-    truth = simulate_motion(options.condition, time, options.motion, streams.motion, gravity=lab.gravity)
+    away = None
+    if faults.out_of_reach is not None:
+        # The panel's positions are fixed by the layout (only its small rotations are drawn).
+        away = excursion(time, panel_layout(options.n_mag, lab.panel_width, lab.panel_height),
+                         float(np.linalg.norm(lab.magnet_position)), faults, fault_rng.out_of_reach)
+    truth = simulate_motion(options.condition, time, options.motion, streams.motion, gravity=lab.gravity,
+                            excursion=away)
 
     mag_opts = options.magnetometer.effective()
     k = _unit_factor(options)
-    mag_range = None if mag_opts.range_uT is None else k * mag_opts.range_uT
+    range_uT = mag_opts.range_uT if faults.mag_range is None else float(faults.mag_range)
+    mag_range = None if range_uT is None else k * range_uT
     setup_true = true_setup(options.n_mag, lab, options.mag_unit, streams.mag_build, mag_range)
     if _min_magnet_distance(truth, setup_true) < MIN_MAGNET_DISTANCE:
         raise InputError(f"motion options put the magnet closer than {MIN_MAGNET_DISTANCE} m to a magnetometer")
     setup_file = measured_setup(setup_true, options.setup_errors, streams.setup_errors, mag_opts.gain_sigma)
 
     imu = _imu_data(truth, options.imu, options.rate, streams.imu)
-    mag, earth_field, A = _mag_data(truth, setup_true, options, streams)
+    mag, earth_field, A, disturbance = _mag_data(truth, setup_true, options, streams, fault_rng)
+    loss = options.packet_loss
+    if faults.packet_loss is not None:
+        loss = dataclasses.replace(loss, enabled=True, rate=float(faults.packet_loss))
     data = _apply_packet_loss({key: imu[key] for key in ("base_acc", "base_gyr", "target_acc", "target_gyr")},
-                              mag, options.packet_loss, streams.loss)
+                              mag, loss, streams.loss, gap_mask(time, faults.gap))
 
     reference = Reference(
         time=time, p_tb=truth.p_tb, q_bt=rot_to_quat(truth.R_bt), q_gb=rot_to_quat(truth.R_gb),
@@ -278,14 +326,17 @@ def simulate(options: SimulationOptions) -> Recording:
             "mag_calibration": A,
         },
     )
+    if disturbance is not None:
+        reference.extra["mag_disturbance"] = disturbance
     attrs = {
         "condition": int(options.condition), "seed": int(options.seed), "simulator": SIMULATOR_NAME,
         "simulator_version": __version__, "ideal": bool(options.ideal), "field_model": mag_opts.field_model,
+        **faults.attrs(),
     }
     return Recording(time=time, setup=setup_file, reference=reference, attrs=attrs, **data)
 
 
 __all__ = [
-    "ImuErrorOptions", "LabSetup", "MagnetometerErrorOptions", "MotionOptions", "PacketLossOptions",
+    "FaultOptions", "ImuErrorOptions", "LabSetup", "MagnetometerErrorOptions", "MotionOptions", "PacketLossOptions",
     "SetupErrorOptions", "SimulationOptions", "simulate",
 ]

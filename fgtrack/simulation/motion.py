@@ -30,6 +30,7 @@ All randomness comes from the ``np.random.Generator`` passed in.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -121,6 +122,85 @@ def min_jerk_path(t: np.ndarray, knot_times, knot_values) -> Curve:
     if not vector:
         x, d1, d2 = x[:, 0], d1[:, 0], d2[:, 0]
     return Curve(x, d1, d2)
+
+
+def blend(a: Curve, b: Curve, w: Curve) -> Curve:
+    """``a + w (b - a)`` with its derivatives by the product rule.
+
+    Parameters
+    ----------
+    a, b : Curve
+        Scalar (N,) or vector (N, D) curves of the same shape.
+    w : Curve
+        Scalar weight curve (N,): 0 gives ``a``, 1 gives ``b``.
+    """
+    dx, d1, d2 = b.x - a.x, b.d1 - a.d1, b.d2 - a.d2
+    if a.x.ndim == 2:
+        wx, w1, w2 = w.x[:, None], w.d1[:, None], w.d2[:, None]
+    else:
+        wx, w1, w2 = w.x, w.d1, w.d2
+    return Curve(a.x + wx * dx, a.d1 + w1 * dx + wx * d1, a.d2 + w2 * dx + 2.0 * w1 * d1 + wx * d2)
+
+
+@dataclass(frozen=True)
+class MinJerkWindow:
+    """A window ``[start, start + duration]`` entered and left along minimum-jerk ramps.
+
+    The weight rises from 0 at ``start`` to 1 at ``start + ramp``, holds, and
+    falls back to 0 at ``start + duration`` (requires ``duration >= 2 ramp``).
+    """
+
+    start: float
+    duration: float
+    ramp: float
+
+    @property
+    def end(self) -> float:
+        return self.start + self.duration
+
+    def weight(self, t: np.ndarray) -> Curve:
+        """The weight curve (N,) at times ``t`` and its derivatives."""
+        s, e, r = self.start, self.end, self.ramp
+        if self.duration - 2.0 * r < 1e-9:
+            return min_jerk_path(t, [s, s + r, e], [0.0, 1.0, 0.0])
+        return min_jerk_path(t, [s, s + r, e - r, e], [0.0, 1.0, 1.0, 0.0])
+
+
+@dataclass(frozen=True)
+class Excursion:
+    """The hand leaving its planned path for a held pose and coming back (the out-of-reach fault).
+
+    Hand position and angles are blended from the plan towards the held pose
+    with ``window``'s weight, so every derivative stays analytic and the IMU
+    readings stay exact; outside the window the motion is the plan's.
+
+    Attributes
+    ----------
+    window : MinJerkWindow
+    position : (3,) array, m
+        Held hand position in frame b.
+    angles : (3,) array, rad
+        Held hand yaw, pitch, roll about the reference pose.
+    wobble : Curve or None
+        (N, 3) slow position wobble added to the held position [m].
+    """
+
+    window: MinJerkWindow
+    position: np.ndarray
+    angles: np.ndarray
+    wobble: Curve | None = None
+
+    def apply(self, plan: "_Plan") -> "_Plan":
+        """The plan with the hand's curves blended towards the held pose."""
+        t = plan.time
+        w = self.window.weight(t)
+        held = constant(t, self.position)
+        if self.wobble is not None:
+            held = held + self.wobble
+        p_tb = blend(plan.p_tb, held, w)
+        ang = [blend(c, constant(t, a), w) for c, a in zip((plan.hand_yaw, plan.hand_pitch, plan.hand_roll),
+                                                             self.angles)]
+        return dataclasses.replace(plan, p_tb=p_tb, hand_yaw=ang[0], hand_pitch=ang[1], hand_roll=ang[2])
 
 
 def sinusoids(t: np.ndarray, amplitudes, freqs, phases) -> Curve:
@@ -645,7 +725,7 @@ _SCENARIOS = {1: _condition_reaching, 2: _condition_turning, 3: _condition_pick_
 
 
 def simulate_motion(condition: int, time: np.ndarray, opts: MotionOptions, rng: np.random.Generator,
-                    gravity: float = GRAVITY) -> MotionTruth:
+                    gravity: float = GRAVITY, excursion: Excursion | None = None) -> MotionTruth:
     """True trunk and hand kinematics of one trial.
 
     Parameters
@@ -657,10 +737,15 @@ def simulate_motion(condition: int, time: np.ndarray, opts: MotionOptions, rng: 
     opts : MotionOptions
     rng : np.random.Generator
     gravity : float, m/s^2
+    excursion : Excursion or None
+        Hand excursion out of the magnet's reach (a simulator fault); it
+        uses no draws of ``rng``, so the rest of the motion is unchanged.
 
     Returns
     -------
     MotionTruth
     """
     plan = _SCENARIOS[condition](np.asarray(time, dtype=float), rng, opts)
+    if excursion is not None:
+        plan = excursion.apply(plan)
     return combine(plan, opts, gravity)
