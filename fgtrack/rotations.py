@@ -35,7 +35,7 @@ def skew(v: np.ndarray) -> np.ndarray:
         # Single vector: the filter calls this per sample, where numpy's per-call
         # overhead, not arithmetic, is the cost (about 1 us instead of 3 us).
         x, y, z = v.tolist()
-        return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+        return np.array([0.0, -z, y, z, 0.0, -x, -y, x, 0.0]).reshape(3, 3)
     out = np.zeros(v.shape[:-1] + (3, 3))
     out[..., 0, 1] = -v[..., 2]
     out[..., 0, 2] = v[..., 1]
@@ -155,11 +155,12 @@ def _exp_so3_single(phi: np.ndarray) -> np.ndarray:
         a = math.sin(th) / th
         b = (1 - math.cos(th)) / th2
     # I + a K + b K^2 with K^2 = phi phi^T - |phi|^2 I.
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
     return np.array([
-        [1.0 + b * (x * x - th2), b * x * y - a * z, b * x * z + a * y],
-        [b * x * y + a * z, 1.0 + b * (y * y - th2), b * y * z - a * x],
-        [b * x * z - a * y, b * y * z + a * x, 1.0 + b * (z * z - th2)],
-    ])
+        1.0 + b * (x * x - th2), bxy - a * z, bxz + a * y,
+        bxy + a * z, 1.0 + b * (y * y - th2), byz - a * x,
+        bxz - a * y, byz + a * x, 1.0 + b * (z * z - th2),
+    ]).reshape(3, 3)
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:

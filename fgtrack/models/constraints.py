@@ -9,6 +9,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: Identity Jacobian, shared and read-only (np.eye per call costs more than the model).
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
+
 
 def zero_velocity_model(v_tb, jacobians: bool = False):
     """Zero-velocity pseudo-measurement ``h = v_tb`` (measured value 0).
@@ -25,7 +29,7 @@ def zero_velocity_model(v_tb, jacobians: bool = False):
         Identity, w.r.t. v_tb.
     """
     h = np.asarray(v_tb, dtype=float)
-    return (h, np.eye(3)) if jacobians else h
+    return (h, _EYE3) if jacobians else h
 
 
 @dataclass

@@ -15,6 +15,10 @@ import numpy as np
 
 from fgtrack.rotations import skew
 
+#: Identity Jacobian w.r.t. a bias, shared and read-only (np.eye per call costs more than the model).
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
+
 
 def gravity_up(gravity: float) -> np.ndarray:
     """Specific force of a unit at rest, in frame g: ``(0, 0, g)`` [m/s^2]."""
@@ -53,15 +57,15 @@ def inclination_model(R_gb, gravity: float, R_bt=None, bias=None, jacobians: boo
     R = np.asarray(R_gb, dtype=float)
     if R_bt is not None:
         R = R @ np.asarray(R_bt, dtype=float)
-    g_x = np.einsum("...ji,j->...i", R, u)
+    g_x = (u @ R)                                   # R^T u, (..., 3)
     h = g_x if bias is None else g_x + bias
     if not jacobians:
         return h
     S = skew(g_x)
     if R_bt is None:
-        return h, S, None, np.eye(3)
+        return h, S, None, _EYE3
     # R_gb Exp(d) R_bt = R_gb R_bt Exp(R_bt^T d): the base perturbation enters rotated.
-    return h, S @ np.swapaxes(R_bt, -1, -2), S, np.eye(3)
+    return h, S @ np.swapaxes(R_bt, -1, -2), S, _EYE3
 
 
 def relative_accelerometer_model(R_bt, base_acc, target_bias=None, jacobians: bool = False):
@@ -86,8 +90,8 @@ def relative_accelerometer_model(R_bt, base_acc, target_bias=None, jacobians: bo
     H_bias : (3, 3) array
         Identity.
     """
-    f = np.einsum("...ji,...j->...i", np.asarray(R_bt, dtype=float), np.asarray(base_acc, dtype=float))
+    f = (np.asarray(base_acc, dtype=float)[..., None, :] @ np.asarray(R_bt, dtype=float))[..., 0, :]   # R_bt^T y_b
     h = f if target_bias is None else f + target_bias
     if not jacobians:
         return h
-    return h, skew(f), np.eye(3)
+    return h, skew(f), _EYE3

@@ -107,7 +107,6 @@ def relative_acceleration(p, v, R_bt, f_t, f_b, w_b, wdot_b, full: bool = True, 
     if not jacobians:
         return a
     shape = a.shape + (3,)
-    zero = np.zeros(shape)
     d_theta = -R_bt @ skew(f_t)
     d_ba = -R_bt
     if full:
@@ -115,10 +114,10 @@ def relative_acceleration(p, v, R_bt, f_t, f_b, w_b, wdot_b, full: bool = True, 
         d_p = -(skew(wdot_b) + W @ W)
         d_v = -2.0 * W
         # a depends on w through -2 w x v - w x (w x p); w = gyro - bias.
-        d_w = 2.0 * skew(v) + skew(wxp) + W @ skew(p)
+        d_w = skew(2.0 * v + wxp) + W @ skew(p)      # [.]x is linear: one skew for two terms
         d_bg = -d_w
     else:
-        d_p = d_v = d_bg = zero
+        d_p = d_v = d_bg = np.zeros(shape)
     return a, AccelerationJacobians(p=_broadcast(d_p, shape), v=_broadcast(d_v, shape),
                                     theta_bt=d_theta, target_acc_bias=_broadcast(d_ba, shape),
                                     base_gyr_bias=_broadcast(d_bg, shape))

@@ -106,10 +106,7 @@ def dipole_matrix(r: np.ndarray) -> np.ndarray:
     -------
     (..., 3, 3) array, 1/m^3
     """
-    r = np.asarray(r, dtype=float)
-    rho2 = (r * r).sum(axis=-1)[..., None, None]
-    rr = r[..., :, None] * r[..., None, :]
-    return (3.0 * rr - rho2 * _EYE3) * rho2**-2.5
+    return _dipole_terms(np.asarray(r, dtype=float))
 
 
 def dipole_field(r: np.ndarray, m: np.ndarray, scale: float = 1.0) -> np.ndarray:
@@ -147,14 +144,26 @@ def dipole_field_gradient(r: np.ndarray, m: np.ndarray) -> np.ndarray:
     -------
     (..., 3, 3) array, A m^2 / m^4
     """
-    r = np.asarray(r, dtype=float)
-    m = np.asarray(m, dtype=float)
+    return _dipole_terms(np.asarray(r, dtype=float), np.asarray(m, dtype=float))[1]
+
+
+def _dipole_terms(r: np.ndarray, m: np.ndarray | None = None, scale: float = 1.0):
+    """``scale J(r)`` and, given ``m``, ``scale d/dr [J(r) m]``, sharing their common factors.
+
+    The one implementation behind :func:`dipole_matrix`,
+    :func:`dipole_field_gradient` and :func:`magnetometer_model` (which needs
+    both per sample, so computing the shared terms once matters).
+    """
     rho2 = (r * r).sum(axis=-1)[..., None, None]
+    inv5 = scale * rho2**-2.5
+    rr = r[..., :, None] * r[..., None, :]
+    J = (3.0 * rr - rho2 * _EYE3) * inv5
+    if m is None:
+        return J
     rm = (r * m).sum(axis=-1)[..., None, None]
     rmT = r[..., :, None] * m[..., None, :]
-    inv5 = rho2**-2.5
-    return inv5 * (3.0 * (rm * _EYE3 + rmT + np.swapaxes(rmT, -1, -2))
-                   - (15.0 / rho2) * rm * (r[..., :, None] * r[..., None, :]))
+    G = inv5 * (3.0 * (rm * _EYE3 + rmT + np.swapaxes(rmT, -1, -2)) - (15.0 / rho2) * rm * rr)
+    return J, G
 
 
 @dataclass
@@ -233,26 +242,30 @@ def magnetometer_model(p_tb, R_bt, R_gb, B_g, params: MagneticParams, jacobians:
     B_b = (B_g[..., None, :] @ R_gb)[..., 0, :]                       # R_gb^T B_g
     # The field as J(r) m (eq. 8), with J reused by the Jacobians below; matmul
     # rather than einsum because the filter calls this per sample.
-    Jr = k * dipole_matrix(r)                                         # (..., L, 3, 3)
+    if jacobians:
+        Jr, G = _dipole_terms(r, m_bL, k)                             # (..., L, 3, 3) each
+    else:
+        Jr = _dipole_terms(r, None, k)
     z = B_b[..., None, :] + (Jr @ m_bL[..., None])[..., 0]            # (..., L, 3) in b
     M = params.calibration @ np.swapaxes(params.mag_rotation, -1, -2)  # A_l R_bl^T, (L, 3, 3)
     y = (M @ z[..., None])[..., 0]
     if not jacobians:
         return y
 
-    G = k * dipole_field_gradient(r, m_bL)                            # (..., L, 3, 3)
     R_btL = R_bt[..., None, :, :]
     MG = M @ G
     MJ = M @ Jr
     d_p = MG
-    d_bt = -(MG @ R_btL @ skew(params.magnet_position)) - MJ @ R_btL @ skew(s * m_t)
+    d_pm = MG @ R_btL
+    # R_bt Exp(d) p_tm = R_bt p_tm - R_bt [p_tm]x d = R_bt p_tm - [R_bt p_tm]x R_bt d,
+    # and likewise for the moment (R_bt s m_t = m_b).
+    d_bt = -((MG @ skew(p_mb - p_tb)[..., None, :, :] + MJ @ skew(m_b)[..., None, :, :]) @ R_btL)
     d_gb = M @ skew(B_b)[..., None, :, :]
     d_B = M @ np.swapaxes(R_gb, -1, -2)[..., None, :, :]
     d_s = (MJ @ (R_bt @ m_t)[..., None, :, None])
     d_m = s * (MJ @ R_btL @ params.magnet_rotation)
-    d_pm = MG @ R_btL
     d_pl = -MG
-    zl = np.einsum("lji,...lj->...li", params.mag_rotation, z)         # R_bl^T z
+    zl = (z[..., None, :] @ params.mag_rotation)[..., 0, :]           # R_bl^T z
     d_A = np.zeros(y.shape + (9,))
     for i in range(3):
         d_A[..., i, 3 * i:3 * i + 3] = zl
@@ -309,6 +322,6 @@ def earth_field_reading(R_gb, B_g, params: MagneticParams) -> np.ndarray:
     -------
     (..., L, 3) array, unit of /mag
     """
-    B_b = np.einsum("...ji,...j->...i", np.asarray(R_gb, dtype=float), np.asarray(B_g, dtype=float))
+    B_b = (np.asarray(B_g, dtype=float)[..., None, :] @ np.asarray(R_gb, dtype=float))[..., 0, :]   # R_gb^T B_g
     M = params.calibration @ np.swapaxes(params.mag_rotation, -1, -2)
-    return np.einsum("lij,...j->...li", M, B_b)
+    return (M @ B_b[..., None, :, None])[..., 0]

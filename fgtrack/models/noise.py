@@ -82,7 +82,7 @@ def magnetometer_sigma(earth_part, magnet_part, noise: NoiseParameters, unit_per
     -------
     (...) array, unit of /mag
     """
-    e = np.linalg.norm(earth_part, axis=-1)
-    m = np.linalg.norm(magnet_part, axis=-1)
+    e2 = (earth_part * earth_part).sum(axis=-1)      # squared norms (np.linalg.norm's overhead avoided)
+    m2 = (magnet_part * magnet_part).sum(axis=-1)
     floor = noise.mag_noise_uT * unit_per_uT
-    return np.sqrt(floor**2 + (noise.mag_earth_relative * e) ** 2 + (noise.mag_magnet_relative * m) ** 2)
+    return np.sqrt(floor**2 + noise.mag_earth_relative**2 * e2 + noise.mag_magnet_relative**2 * m2)

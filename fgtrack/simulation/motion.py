@@ -25,6 +25,11 @@ Conditions (paper section II-D):
 3. pick and place: trunk turning and leaning towards spots on the desk while
    the hand moves between them, mostly within 0.3 m of the panel.
 
+The out-of-reach fault (:mod:`.faults`) adds an :class:`Excursion`: the
+hand's planned curves are blended towards a held pose far from the panel and
+back with a minimum-jerk weight (:func:`blend`), so its derivatives, and with
+them the IMU readings, stay exact.
+
 All randomness comes from the ``np.random.Generator`` passed in.
 """
 

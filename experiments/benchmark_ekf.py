@@ -1,0 +1,146 @@
+"""Benchmark of the causal EKF on realistic simulated trials (the paper's protocol).
+
+Conditions 1-3 (static trunk / reaching hand, turning trunk / still hand, pick
+and place), five seeds each, 70 s trials, 4 magnetometers, the first 10 s
+skipped. Per condition: mean +- std over the trials of the position RMS [mm],
+relative orientation RMS [deg] and global orientation RMS [deg], beside the
+same figures with magnetometer 0 alone (the paper's single-magnetometer case),
+and the mean NEES of p_tb (3 for a consistent filter). Speed as a ratio to
+real time on a 70 s trial and on a 10-minute recording (best of a few runs,
+one process: the timings of a 2-core machine running one job).
+
+The filter runs with its documented defaults on the recording's own /setup
+(with its measurement errors) -- nothing from the simulator's truth but the
+reference it is scored against.
+
+Targets (issue #3): mean position RMS <= 20 mm in every condition, relative
+orientation <= 3 deg, global <= 5 deg; >= 100 x real time.
+
+Usage: ``python experiments/benchmark_ekf.py [--trials 5] [--duration 70]
+[--conditions 1 2 3] [--long-minutes 10] [--no-single]``; ``--trials 1
+--duration 15 --long-minutes 0`` is a quick smoke run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+SKIP_S = 10.0
+TARGETS = {"pos_mm": 20.0, "rel_deg": 3.0, "glob_deg": 5.0}
+
+
+def _rms(x) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+def scores(est, rec, skip: float) -> dict:
+    """Position RMS [mm], relative / global orientation RMS [deg] and mean NEES of p_tb after ``skip`` s."""
+    from fgtrack.rotations import quat_angle
+
+    ref = rec.reference
+    m = rec.time >= skip
+    d = (est.p_tb - ref.p_tb)[m]
+    nees = np.einsum("ni,nij,nj->n", d, np.linalg.inv(est.cov_p_tb[m]), d)
+    return dict(
+        pos_mm=1e3 * _rms(np.linalg.norm(d, axis=1)),
+        rel_deg=float(np.rad2deg(_rms(quat_angle(est.q_bt, ref.q_bt)[m]))),
+        glob_deg=float(np.rad2deg(_rms(quat_angle(est.q_gb, ref.q_gb)[m]))),
+        nees=float(np.mean(nees)),
+    )
+
+
+def run_trials(conditions, trials: int, duration: float, single: bool) -> dict:
+    """Score every (condition, seed) with 4 magnetometers and, if asked, with magnetometer 0 alone."""
+    from fgtrack.ekf import EkfOptions, run_ekf
+    from fgtrack.simulation import SimulationOptions, simulate
+
+    skip = min(SKIP_S, 0.5 * duration)
+    out = {}
+    for c in conditions:
+        for seed in range(trials):
+            rec = simulate(SimulationOptions(condition=c, seed=seed, duration=duration, n_mag=4))
+            t0 = time.perf_counter()
+            four = scores(run_ekf(rec), rec, skip)
+            four["seconds"] = time.perf_counter() - t0
+            out.setdefault((c, "four"), []).append(four)
+            line = f"  condition {c} seed {seed}: {four['pos_mm']:6.1f} mm {four['rel_deg']:5.2f} deg " \
+                   f"{four['glob_deg']:5.2f} deg NEES {four['nees']:6.1f} ({four['seconds']:.2f} s)"
+            if single:
+                one = scores(run_ekf(rec, EkfOptions(magnetometers=(0,))), rec, skip)
+                out.setdefault((c, "one"), []).append(one)
+                line += f" | one magnetometer {one['pos_mm']:6.1f} mm {one['rel_deg']:6.2f} deg {one['glob_deg']:6.2f} deg"
+            print(line, flush=True)
+    return out
+
+
+def _pm(values) -> str:
+    return f"{np.mean(values):6.1f} +- {np.std(values):5.1f}"
+
+
+def print_table(results: dict, conditions, single: bool) -> bool:
+    """The per-condition summary; returns whether every 4-magnetometer target is met."""
+    print()
+    head = f"{'condition':>9} | {'position [mm]':>15} {'relative [deg]':>15} {'global [deg]':>15} {'NEES':>7}"
+    if single:
+        head += f" || one magnetometer: {'position':>15} {'relative':>15} {'global':>15}"
+    print(head)
+    ok = True
+    for c in conditions:
+        four = results[(c, "four")]
+        vals = {k: [t[k] for t in four] for k in ("pos_mm", "rel_deg", "glob_deg", "nees")}
+        met = all(np.mean(vals[k]) <= TARGETS[k] for k in TARGETS)
+        ok &= met
+        row = (f"{c:>9} | {_pm(vals['pos_mm']):>15} {_pm(vals['rel_deg']):>15} {_pm(vals['glob_deg']):>15} "
+               f"{np.mean(vals['nees']):7.1f}")
+        if single:
+            one = results[(c, "one")]
+            row += " || " + " " * 19 + " ".join(f"{_pm([t[k] for t in one]):>15}" for k in ("pos_mm", "rel_deg", "glob_deg"))
+        print(row + ("" if met else "   <- misses a target"))
+    print(f"targets: position <= {TARGETS['pos_mm']:g} mm, relative <= {TARGETS['rel_deg']:g} deg, "
+          f"global <= {TARGETS['glob_deg']:g} deg (means over trials): {'met' if ok else 'NOT met'}")
+    return ok
+
+
+def speed(duration: float, repeats: int = 3) -> tuple[float, float]:
+    """Best wall time [s] of the EKF on one realistic recording of ``duration`` s, and its ratio to real time."""
+    from fgtrack.ekf import run_ekf
+    from fgtrack.simulation import SimulationOptions, simulate
+
+    rec = simulate(SimulationOptions(condition=3, seed=100, duration=duration, n_mag=4))
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run_ekf(rec)
+        best = min(best, time.perf_counter() - t0)
+    return best, duration / best
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--trials", type=int, default=5, help="seeds per condition (default 5)")
+    parser.add_argument("--duration", type=float, default=70.0, help="trial length in s (default 70)")
+    parser.add_argument("--conditions", type=int, nargs="+", default=[1, 2, 3], choices=[1, 2, 3])
+    parser.add_argument("--long-minutes", type=float, default=10.0,
+                        help="length of the long recording timed for speed (0: skip; default 10)")
+    parser.add_argument("--no-single", action="store_true", help="skip the single-magnetometer runs")
+    args = parser.parse_args(argv)
+
+    print(f"EKF benchmark: {args.trials} trials x conditions {args.conditions}, {args.duration:g} s, "
+          f"4 magnetometers, first {min(SKIP_S, 0.5 * args.duration):g} s skipped")
+    results = run_trials(args.conditions, args.trials, args.duration, not args.no_single)
+    print_table(results, args.conditions, not args.no_single)
+
+    print()
+    t, ratio = speed(args.duration)
+    print(f"speed: {args.duration:g} s trial in {t:.2f} s = {ratio:.0f} x real time (target >= 100 x)")
+    if args.long_minutes > 0:
+        t, ratio = speed(60.0 * args.long_minutes, repeats=1)
+        print(f"speed: {args.long_minutes:g}-minute recording in {t:.1f} s = {ratio:.0f} x real time")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

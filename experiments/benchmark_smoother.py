@@ -1,0 +1,170 @@
+"""Benchmark of the factor-graph smoother against the EKF on realistic simulated trials.
+
+The EKF's trials (paper protocol): conditions 1-3 x seeds, 70 s, 4 magnetometers,
+the first 10 s skipped. Per trial and calibration mode: position RMS [mm],
+relative and global orientation RMS [deg], the calibration estimates against
+the simulator's truth (moment scale, magnet offset), wall time and peak RSS.
+Each trial runs in its own process (GTSAM graphs with Python factors cannot be
+pickled, and ``ru_maxrss`` is then the trial's own peak), one at a time so the
+timings are those of a 2-core machine running one job. ``--long-minutes``
+adds one long recording smoothed in windows.
+
+Targets (issue #4): position <= 5 mm in every condition and <= 0.5 x the
+EKF's; relative and global orientation <= 1.5 deg; moment scale within 1 %,
+magnet offset within 1 mm where observable (hand rotating relative to the
+trunk: conditions 1 and 3); 70 s in <= 45 s with <= 2 GB; 10 min in <= 10 x that.
+
+Usage: ``python experiments/benchmark_smoother.py [--seeds 0 1 2 3 4]
+[--conditions 1 2 3] [--calibrate none geometry full] [--long-minutes 10]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+SKIP_S = 10.0
+
+
+def _rms(x) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+def scores(est, rec) -> dict:
+    """Position RMS [mm], relative / global orientation RMS [deg] after the first 10 s."""
+    from fgtrack.rotations import quat_angle
+
+    ref = rec.reference
+    m = rec.time >= SKIP_S
+    return dict(
+        pos_mm=1e3 * _rms(np.linalg.norm(est.p_tb - ref.p_tb, axis=1)[m]),
+        rel_deg=float(np.rad2deg(_rms(quat_angle(est.q_bt, ref.q_bt)[m]))),
+        glob_deg=float(np.rad2deg(_rms(quat_angle(est.q_gb, ref.q_gb)[m]))),
+    )
+
+
+def one_trial(condition: int, seed: int, calibrate: str, duration: float) -> dict:
+    """Simulate, run the EKF and the smoother; everything measured in this process."""
+    import resource
+
+    from fgtrack.ekf import run_ekf
+    from fgtrack.simulation import SimulationOptions, simulate
+    from fgtrack.smoother import SmootherOptions, run_smoother
+
+    rec = simulate(SimulationOptions(condition=condition, seed=seed, duration=duration, n_mag=4))
+    t0 = time.perf_counter()
+    ekf = run_ekf(rec)
+    t_ekf = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    est = run_smoother(rec, SmootherOptions(calibrate=calibrate), initial=ekf)
+    t_smooth = time.perf_counter() - t0
+    truth, setup = rec.reference.setup, rec.setup
+    true_scale = np.linalg.norm(truth.magnet_moment) / np.linalg.norm(setup.magnet_moment)
+    out = dict(condition=condition, seed=seed, calibrate=calibrate, duration=duration,
+               ekf=scores(ekf, rec), smoother=scores(est, rec),
+               ekf_s=t_ekf, smoother_s=t_smooth, total_s=t_ekf + t_smooth,
+               peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+               cpu_s=resource.getrusage(resource.RUSAGE_SELF).ru_utime + resource.getrusage(resource.RUSAGE_SELF).ru_stime,
+               qr_steps=est.attrs["qr_steps"],
+               iterations=est.attrs["iterations"], windows=est.attrs["windows"],
+               final_cost=est.attrs["final_cost"])
+    if calibrate != "none":
+        out.update(
+            scale_err_pct=100 * (float(est.extra["calibration/moment_scale"]) - true_scale),
+            scale_setup_err_pct=100 * (1.0 - true_scale),
+            magnet_err_mm=1e3 * float(np.linalg.norm(est.extra["calibration/magnet_position"]
+                                                     - truth.magnet_position)),
+            magnet_setup_err_mm=1e3 * float(np.linalg.norm(setup.magnet_position - truth.magnet_position)),
+            magpos_err_mm=1e3 * float(np.mean(np.linalg.norm(est.extra["calibration/mag_position"]
+                                                             - truth.mag_position, axis=1))),
+        )
+    return out
+
+
+def run_child(condition, seed, calibrate, duration) -> dict:
+    cmd = [sys.executable, __file__, "--child", str(condition), str(seed), calibrate, str(duration)]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode:
+        raise RuntimeError(f"trial {condition}/{seed}/{calibrate} failed:\n{res.stderr[-3000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _fmt_row(r: dict) -> str:
+    s, e = r["smoother"], r["ekf"]
+    cal = ""
+    if "scale_err_pct" in r:
+        cal = (f" {r['scale_err_pct']:+6.2f} ({r['scale_setup_err_pct']:+6.2f}) "
+               f"{r['magnet_err_mm']:5.2f} ({r['magnet_setup_err_mm']:5.2f}) {r['magpos_err_mm']:5.2f}")
+    return (f"{r['condition']:>4} {r['seed']:>4} {r['calibrate']:>8} | {e['pos_mm']:7.2f} {e['rel_deg']:6.2f} "
+            f"{e['glob_deg']:6.2f} | {s['pos_mm']:7.2f} {s['rel_deg']:6.2f} {s['glob_deg']:6.2f} | "
+            f"{r['iterations']:3d} {r['total_s']:6.1f} {r['cpu_s']:6.1f} {r['qr_steps']:2d} {r['peak_rss_mb']:6.0f}{cal}")
+
+
+HEADER = ("cond seed  calib.  |  EKF mm    rel   glob |  FG mm     rel   glob | it wall s  cpu s qr   MB"
+          "  scale% (setup)  magnet mm (setup) magpos mm")
+
+
+def summary(rows: list[dict]) -> list[str]:
+    lines = ["", "summary (RMS over trials of each condition; targets: FG <= 5 mm and <= 0.5 x EKF, "
+             "<= 1.5 deg)", "cond  calib.   EKF mm   FG mm  ratio  rel deg  glob deg  worst FG mm  mean s  max MB"]
+    for cal in sorted({r["calibrate"] for r in rows}, key=["none", "geometry", "full"].index):
+        for c in sorted({r["condition"] for r in rows}):
+            sel = [r for r in rows if r["condition"] == c and r["calibrate"] == cal and r["windows"] == 1]
+            if not sel:
+                continue
+            e = _rms([r["ekf"]["pos_mm"] for r in sel])
+            s = _rms([r["smoother"]["pos_mm"] for r in sel])
+            lines.append(f"{c:>4} {cal:>8} {e:8.2f} {s:7.2f} {s / e:6.2f} "
+                         f"{_rms([r['smoother']['rel_deg'] for r in sel]):8.2f} "
+                         f"{_rms([r['smoother']['glob_deg'] for r in sel]):9.2f} "
+                         f"{max(r['smoother']['pos_mm'] for r in sel):12.2f} "
+                         f"{np.mean([r['total_s'] for r in sel]):7.1f} {max(r['peak_rss_mb'] for r in sel):7.0f}")
+    return lines
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--conditions", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--calibrate", nargs="+", default=["full", "geometry", "none"])
+    parser.add_argument("--duration", type=float, default=70.0)
+    parser.add_argument("--long-minutes", type=float, default=10.0,
+                        help="also smooth one recording this long in windows (0: skip)")
+    parser.add_argument("--json", metavar="FILE", help="write all rows as JSON")
+    parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        c, s, cal, d = args.child
+        print(json.dumps(one_trial(int(c), int(s), cal, float(d))))
+        return 0
+    rows = []
+    print(HEADER, flush=True)
+    for cal in args.calibrate:
+        for c in args.conditions:
+            for s in args.seeds:
+                rows.append(run_child(c, s, cal, args.duration))
+                print(_fmt_row(rows[-1]), flush=True)
+    print("\n".join(summary(rows)), flush=True)
+    if args.long_minutes > 0:
+        r = run_child(3, 100, "full", 60.0 * args.long_minutes)
+        rows.append(r)
+        short = [x["total_s"] for x in rows if x["windows"] == 1 and x["calibrate"] == "full"]
+        ref = max(short) if short else float("nan")
+        print(f"\nlong recording: {args.long_minutes:g} min, condition 3, {r['windows']} windows, "
+              f"{r['total_s']:.1f} s ({r['total_s'] / ref:.1f} x the slowest 70 s trial), "
+              f"peak RSS {r['peak_rss_mb']:.0f} MB; EKF {r['ekf']['pos_mm']:.2f} mm, "
+              f"smoother {r['smoother']['pos_mm']:.2f} mm, {r['smoother']['rel_deg']:.2f} deg, "
+              f"{r['smoother']['glob_deg']:.2f} deg", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

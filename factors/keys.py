@@ -1,0 +1,53 @@
+"""Variable keys of the smoother's factor graph, defined in one place.
+
+Every factor and the smoother build keys only through these functions, so a
+symbol letter is never reused for two meanings.
+
+==========  ======  ===========================================  ==========
+function    symbol  variable                                      type
+==========  ======  ===========================================  ==========
+trunk_pose  x(k)    trunk (base IMU) pose in g at keyframe k       Pose3
+trunk_vel   v(k)    trunk velocity in g [m/s]                      (3,)
+trunk_bias  b(j)    trunk IMU bias [acc; gyr], bias block j        ConstantBias
+hand_pose   h(k)    hand (target IMU) pose in g                    Pose3
+hand_vel    u(k)    hand velocity in g [m/s]                       (3,)
+hand_bias   c(j)    hand IMU bias [acc; gyr], bias block j         ConstantBias
+earth_field e(j)    earth field (B_x, B_z) of B_g, knot j (/mag)   (2,) B_y = 0
+moment      s(0)    magnet moment scale (1 nominal)                (1,)
+magnet_off  m(0)    magnet offset p^t_m [m]                        (3,)
+mag_pos     p(l)    magnetometer l position p^b_l [m]              (3,)
+mag_cal     a(l)    magnetometer l residual map D_l, A_l = I + D_l (9,) row-major
+==========  ======  ===========================================  ==========
+"""
+
+from __future__ import annotations
+
+import gtsam
+
+
+def _symbol(letter: str):
+    def key(index: int) -> int:
+        return gtsam.Symbol(letter, int(index)).key()
+    key.__doc__ = f"Key ``{letter}(index)``."
+    return key
+
+
+trunk_pose = _symbol("x")
+trunk_vel = _symbol("v")
+trunk_bias = _symbol("b")
+hand_pose = _symbol("h")
+hand_vel = _symbol("u")
+hand_bias = _symbol("c")
+earth_field = _symbol("e")
+mag_position = _symbol("p")
+mag_calibration = _symbol("a")
+
+#: The single moment-scale and magnet-offset variables.
+MOMENT_SCALE = gtsam.Symbol("s", 0).key()
+MAGNET_OFFSET = gtsam.Symbol("m", 0).key()
+
+
+def describe(key: int) -> str:
+    """Readable name of a key, e.g. ``'x12'`` (for messages and debugging)."""
+    s = gtsam.Symbol(key)
+    return f"{chr(s.chr())}{s.index()}"

@@ -1,0 +1,65 @@
+"""``fgtrack filter RECORDING -o ESTIMATE [--magnetometers 0,1,...] [--kinematics full|paper]``.
+
+Runs the causal EKF (:func:`fgtrack.ekf.run_ekf`) with its documented
+defaults and writes the estimate file (with ``/cov/p_tb``). ``--magnetometers 0``
+is the paper's single-magnetometer case. Bad input raises InputError, which the
+CLI framework turns into one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import time
+
+from fgtrack.ekf import EkfOptions, run_ekf
+from fgtrack.errors import InputError
+from fgtrack.recording import read_recording, write_estimate
+
+
+def register(subparsers) -> None:
+    """Add the ``filter`` subcommand."""
+    parser = subparsers.add_parser(
+        "filter",
+        help="estimate hand pose causally with the EKF",
+        description="Run the causal error-state EKF over a recording and write an estimate file.",
+    )
+    parser.add_argument("recording", metavar="RECORDING", help="recording file (.h5)")
+    parser.add_argument("-o", "--output", metavar="ESTIMATE", required=True, help="estimate file to write (.h5)")
+    parser.add_argument("--magnetometers", metavar="L0,L1,...",
+                        help="comma-separated magnetometer indices to use (default: all; 0 alone is the "
+                             "paper's single-magnetometer case)")
+    parser.add_argument("--kinematics", choices=("full", "paper"), default="full",
+                        help="relative acceleration with the rotating-frame terms (full, default) or as "
+                             "the paper's eq. 19 (paper)")
+    parser.set_defaults(func=run)
+
+
+def parse_indices(text: str | None) -> tuple | None:
+    """``"0,2"`` -> ``(0, 2)``; None stays None.
+
+    Raises
+    ------
+    InputError
+        For anything but comma-separated non-negative integers.
+    """
+    if text is None:
+        return None
+    parts = [p.strip() for p in text.split(",")]
+    if not parts or not all(p.isdigit() for p in parts):
+        raise InputError(f"--magnetometers {text!r}: expected comma-separated indices such as 0,1,3")
+    return tuple(int(p) for p in parts)
+
+
+def run(args) -> int:
+    """Read ``args.recording``, filter it, write ``args.output``; 0 on success."""
+    mags = parse_indices(args.magnetometers)
+    rec = read_recording(args.recording)
+    if mags is not None and any(m >= rec.setup.n_mag for m in mags):
+        raise InputError(f"--magnetometers {args.magnetometers}: the recording has magnetometers "
+                         f"0..{rec.setup.n_mag - 1}")
+    start = time.perf_counter()
+    est = run_ekf(rec, EkfOptions(magnetometers=mags, kinematics=args.kinematics))
+    elapsed = time.perf_counter() - start
+    write_estimate(args.output, est)
+    duration = float(rec.time[-1] - rec.time[0]) if rec.n > 1 else 0.0
+    print(f"{args.output}: EKF estimate of {rec.n} samples ({duration:.1f} s) in {elapsed:.2f} s")
+    return 0

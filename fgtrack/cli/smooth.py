@@ -1,0 +1,59 @@
+"""``fgtrack smooth RECORDING -o ESTIMATE``: the offline factor-graph smoother.
+
+Options map one to one onto :class:`fgtrack.smoother.SmootherOptions`:
+``--magnetometers 0,2`` (subset), ``--lag S`` (fixed-lag mode),
+``--covariance`` (marginal covariance of p_tb), ``--calibrate none|geometry|full``.
+The initial guess is the EKF's (:func:`fgtrack.ekf.run_ekf`), run on the same
+magnetometers. Bad values raise InputError: one line on stderr, exit status 2.
+"""
+
+from __future__ import annotations
+
+
+def register(subparsers) -> None:
+    """Add the ``smooth`` subcommand."""
+    parser = subparsers.add_parser(
+        "smooth",
+        help="estimate the trajectory with the factor-graph smoother",
+        description="Smooth a recording offline (GTSAM factor graph, Levenberg-Marquardt, self-calibration "
+        "of the magnetic model) and write an estimate file (method 'smoother').",
+    )
+    parser.add_argument("recording", metavar="RECORDING", help="recording file (.h5)")
+    parser.add_argument("-o", "--output", required=True, metavar="ESTIMATE", help="estimate file to write (.h5)")
+    parser.add_argument("--magnetometers", metavar="LIST",
+                        help="comma-separated magnetometer indices to use, e.g. 0,2 (default: all)")
+    parser.add_argument("--lag", type=float, metavar="S", help="fixed-lag mode with this lag in s (default: batch)")
+    parser.add_argument("--covariance", action="store_true", help="also write the marginal covariance of p_tb")
+    parser.add_argument("--calibrate", default="full", metavar="MODE",
+                        help="self-calibration: none, geometry (moment scale, magnet offset, magnetometer "
+                        "positions) or full (also a 3x3 map per magnetometer; default)")
+    parser.add_argument("--verbose", action="store_true", help="print one line per iteration")
+    parser.set_defaults(func=run)
+
+
+def parse_magnetometers(text: str | None):
+    """``"0,2"`` -> [0, 2]; None -> None; InputError if malformed."""
+    from fgtrack.errors import InputError
+
+    if text is None:
+        return None
+    try:
+        return [int(p) for p in text.split(",")]
+    except ValueError:
+        raise InputError(f"--magnetometers {text!r}: expected comma-separated indices such as 0,2") from None
+
+
+def run(args) -> int:
+    """Read, smooth, write; print a one-line summary. 0 on success."""
+    from fgtrack.recording import read_recording, write_estimate
+    from fgtrack.smoother import SmootherOptions, run_smoother
+
+    options = SmootherOptions(magnetometers=parse_magnetometers(args.magnetometers), lag=args.lag,
+                              covariance=args.covariance, calibrate=args.calibrate, verbose=args.verbose)
+    rec = read_recording(args.recording)
+    est = run_smoother(rec, options)
+    write_estimate(args.output, est)
+    a = est.attrs
+    print(f"{args.output}: smoother ({a['mode']}, calibrate {a['calibrate']}), {est.time.size} samples, "
+          f"{a['iterations']} iterations, cost {a['final_cost']:.6g}, {a['smoother_seconds']:.1f} s")
+    return 0

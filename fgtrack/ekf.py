@@ -1,0 +1,1033 @@
+"""Causal error-state extended Kalman filter (Kortier et al., section II, Fig. 3).
+
+State (paper eq. 2), nominal values plus an error state, in this order:
+
+=======  =========  ==========================================================
+rows     symbol     meaning
+=======  =========  ==========================================================
+0:3      p_tb       target position in frame b [m]
+3:6      v_tb       target velocity relative to the base, frame b [m/s]
+6:9      dθ_bt      right error angle of R_bt: ``R_bt = R̄_bt Exp(dθ_bt)`` [rad]
+9:12     B_g        earth field in frame g [unit of /mag], random walk
+12:15    b_gt       target gyroscope bias [rad/s]
+15:18    b_at       target accelerometer bias [m/s^2]
+18:21    dθ_gb      right error angle of R_gb [rad]
+21:24    b_gb       base gyroscope bias [rad/s]
+24:24+9L A_l        (``calibrate``) residual calibration map of each magnetometer, row-major
+24+9L    s          (``calibrate``) the magnet's moment scale
+=======  =========  ==========================================================
+
+The first 24 are the paper's eight 3-vectors; the base accelerometer bias is
+not estimated (not observable, paper II-D). The calibration block (default on)
+is an extension the paper suggests: residual calibration errors of a few tenths
+of a percent of the earth field differ between magnetometers, and a filter that
+does not estimate them reads them as the magnet's field (centimetres of error
+with the hand far away). Gyroscope biases are estimated as additive errors on
+nominal values (eq. 4), like every vector state.
+
+**Heading gauge.** Frame g has x along the horizontal earth field, so ``B_g``'s
+y component is zero by definition; it is kept exactly zero by giving it zero
+initial variance and zero process noise (its rows of P stay zero, so no update
+can move it). The trunk heading is then what the magnetometers' common field
+says it is.
+
+Each sample k runs, as in Fig. 3: time update from k-1 to k
+(:func:`fgtrack.models.kinematics.strapdown_step`, both samples, covariance with
+F from the models' Jacobians), then one joint measurement update of everything
+available at k -- MAG (every valid magnetometer axis, noise from
+:func:`fgtrack.models.noise.magnetometer_sigma`, each magnetometer gated by
+chi-square, inflated after repeated rejections), ACC (inclination of each unit,
+noise set by the causal GLRT, or the relative accelerometer model for the
+target when both units feel the same acceleration) and ZUPT (both units still,
+or the hand outside the measurement volume) -- and finally the orientation
+update: nominal rotations corrected by the error angles, which are reset.
+
+Without a fix on the magnet (it was out of reach at the start) the filter runs
+on the earth field alone and tries the multi-start pose fit of
+:mod:`fgtrack.initialization` whenever the magnet shows; the same fit rescues
+it when a big error has the gates rejecting most magnetometers.
+
+Everything that depends only on the measurements (held IMU inputs and gap
+ages, NaN and saturation masks, GLRT flags, gates, visibility of the magnet) is
+computed for the whole recording before the loop, so the per-sample work is a
+fixed set of small numpy operations.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.stats import chi2
+
+from fgtrack.errors import InputError
+from fgtrack.initialization import InitOptions, PoseFit, initial_state, pose_covariance, solve_pose_fit
+from fgtrack.models.constraints import MeasurementVolume, zero_velocity_model
+from fgtrack.models.inertial import inclination_model, relative_accelerometer_model
+from fgtrack.models.kinematics import ImuPair, strapdown_step
+from fgtrack.models.magnetic import MagneticParams, magnetometer_model
+from fgtrack.models.noise import NoiseParameters, magnetometer_sigma
+from fgtrack.recording import setup_sigma
+from fgtrack.models.stillness import GlrtOptions, glrt_statistic
+from fgtrack.rotations import exp_so3, rot_to_quat, skew
+from fgtrack.types import Estimate, Recording
+
+#: Slices of the error state (the kinematic part; see :class:`StateLayout` for the rest).
+P_TB, V_TB, TH_BT, B_G = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
+BG_T, BA_T, TH_GB, BG_B = slice(12, 15), slice(15, 18), slice(18, 21), slice(21, 24)
+N_STATE = 24
+
+#: Codes of the per-magnetometer update status in ``extra["mag_status"]``.
+MAG_UNUSED, MAG_ACCEPTED, MAG_REJECTED, MAG_INFLATED = 0, 1, 2, 3
+#: Codes of ``extra["acc_mode"]``: which accelerometer model updated the target.
+ACC_NONE, ACC_INCLINATION, ACC_RELATIVE = 0, 1, 2
+
+_I3 = np.eye(3)
+
+
+@dataclass
+class EkfOptions:
+    """Options of :func:`run_ekf`, with documented defaults.
+
+    Attributes
+    ----------
+    noise : NoiseParameters
+        Sensor noise densities, bias walks, initial bias sigmas and the
+        magnetometer model-error coefficients (:mod:`fgtrack.models.noise`).
+    kinematics : str
+        ``"full"`` (default): relative acceleration with the rotating-frame
+        terms (Coriolis, angular and centripetal acceleration of the trunk);
+        ``"paper"``: eq. 19 as printed, without them.
+    glrt : GlrtOptions
+        Stillness detector (causal window forced), applied to each IMU; both
+        still gives a ZUPT. Its noise levels (0.1 m/s^2, 0.05 rad/s) are twice
+        :class:`GlrtOptions`' defaults because a hand held still trembles
+        (physiological tremor, 8-12 Hz, of the order of 0.1 m/s^2 and a few
+        deg/s): with the stricter defaults a resting hand is seldom "still".
+    magnetometers : sequence of int or None
+        Indices of the magnetometers to use (``[0]`` is the paper's
+        single-magnetometer case); None uses all.
+    volume : MeasurementVolume or None
+        The box the hand cannot leave (ZUPT outside it); None gives
+        ``MeasurementVolume.around(mag_position, 0.8)``.
+    init : InitOptions
+        Start and re-acquisition fit (:mod:`fgtrack.initialization`).
+    mag_gate : float
+        Chi-square probability of the per-magnetometer innovation gate (on its
+        valid axes): 0.9999 rejects a consistent reading once in 10^4.
+    mag_recover : int
+        After this many consecutive rejections a magnetometer is used again with
+        its noise inflated so that its innovation sits on the gate (so a big
+        state error cannot lock the filter out for good).
+    glrt_level : GlrtOptions
+        The stricter detector (GlrtOptions' defaults, causal) that, with the two
+        gates below, decides when a unit's accelerometer reads gravity only.
+    still_rate_factor : float
+        A unit's inclination gets the small noise when ``glrt_level``'s trailing window
+        says still and the sample's own rate is below ``still_rate_factor * glrt_level.sigma_gyr``
+        (the window alone lags the onset of motion) ...
+    still_angular_acc : float, rad/s^2
+        ... and its angular acceleration (rates differenced over 3 samples)
+        below this: a trunk turning at 0.15 rad/s^2 gives a sternum IMU 0.2 m
+        from the axis 0.03 m/s^2 of tangential acceleration, a 0.2 deg tilt if
+        read as gravity; the differenced gyroscope noise at 60 Hz is about
+        0.04 rad/s^2 per axis.
+    acc_sigma_still : float, m/s^2
+        Inclination noise while still: the accelerations the GLRT still admits
+        (about ``sqrt(threshold) * glrt.sigma_acc``), tremor and the unestimated
+        base accelerometer bias.
+    acc_sigma_moving : float, m/s^2
+        Inflated inclination noise while moving (accelerations of a few m/s^2
+        are then read as tilt, so they must weigh little against the gyroscopes).
+    moving_acc_every : int
+        While moving, a unit's inclination update is applied on every this many
+        samples only, its noise divided by the square root of it: the same
+        information, a quarter of the work (these updates weigh little each).
+    relative_sigma : float, m/s^2
+        Noise of the relative accelerometer model (both accelerometers' noise,
+        biases and the rotation-induced difference allowed by its gates).
+    relative_norm_gate : float, m/s^2
+        The relative model is used when the accelerometer norms differ by less ...
+    relative_rate_gate : float, rad/s
+        ... both gyroscopes read less than this, both angular accelerations
+        are below ``still_angular_acc`` (a turning trunk gives the hand
+        ``dw/dt x p + w x (w x p)`` more), and its innovation passes the
+        ``mag_gate`` chi-square gate. It replaces the target's inclination.
+    zupt_sigma : float, m/s
+        Noise of the zero-velocity pseudo-measurement.
+    gap_angular_acc : float, rad/s^2
+        While an IMU's samples are missing its last input is held; the held
+        rate is taken to be wrong by ``gap_angular_acc`` times the time since
+        the last real sample (process noise), so that the covariance grows
+        over a gap and the magnetometers can pull the state back after it.
+    gap_jerk : float, m/s^3
+        The same for the held specific force.
+    relinearize_every : int
+        The transition matrix (the relative acceleration's Jacobians) is
+        re-evaluated every this many samples and reused in between: it changes
+        little in 17 ms, and evaluating it is a tenth of the filter's time.
+    calibrate : bool
+        Also estimate each magnetometer's residual calibration map ``A_l``
+        (9 entries, prior from ``setup.sigma`` mag_gain and mag_orientation)
+        and the magnet's moment scale (prior ``magnet_moment``): errors of a
+        few tenths of a percent of the earth field differ between
+        magnetometers and would otherwise read as the magnet's field.
+    estimate_moment_scale : bool
+        With ``calibrate``: also the moment scale (else it stays 1).
+    reacquire_interval : int
+        Samples between attempts to (re)locate the magnet by the multi-start
+        fit of :mod:`fgtrack.initialization` while the filter has no valid fix
+        (start out of reach) or while most magnetometers keep being rejected.
+    """
+
+    noise: NoiseParameters = field(default_factory=NoiseParameters)
+    kinematics: str = "full"
+    glrt: GlrtOptions = field(default_factory=lambda: GlrtOptions(sigma_acc=0.1, sigma_gyr=0.05, causal=True))
+    glrt_level: GlrtOptions = field(default_factory=lambda: GlrtOptions(causal=True))
+    magnetometers: tuple | None = None
+    volume: MeasurementVolume | None = None
+    init: InitOptions = field(default_factory=InitOptions)
+    mag_gate: float = 0.9999
+    mag_recover: int = 10
+    still_rate_factor: float = 2.0
+    still_angular_acc: float = 0.15
+    acc_sigma_still: float = 0.2
+    acc_sigma_moving: float = 3.0
+    moving_acc_every: int = 4
+    relative_sigma: float = 0.15
+    relative_norm_gate: float = 0.1
+    relative_rate_gate: float = 0.3
+    zupt_sigma: float = 0.02
+    gap_angular_acc: float = 5.0
+    gap_jerk: float = 50.0
+    reacquire_interval: int = 15
+    relinearize_every: int = 2
+    calibrate: bool = True
+    estimate_moment_scale: bool = True
+
+    def validate(self, n_mag: int) -> None:
+        """Raise :class:`InputError` for an unusable option."""
+        if self.kinematics not in ("full", "paper"):
+            raise InputError(f"kinematics {self.kinematics!r}: expected 'full' or 'paper'")
+        if self.magnetometers is not None:
+            mags = list(self.magnetometers)
+            bad = [m for m in mags if not isinstance(m, (int, np.integer)) or not 0 <= m < n_mag]
+            if bad or not mags or len(set(mags)) != len(mags):
+                raise InputError(f"magnetometers {mags}: expected distinct indices in 0..{n_mag - 1}")
+        if not 0.0 < self.mag_gate < 1.0:
+            raise InputError(f"mag_gate {self.mag_gate!r}: expected a probability in (0, 1)")
+
+
+# --------------------------------------------------------------------------- preprocessing
+
+
+def samples_since_valid(ok: np.ndarray) -> np.ndarray:
+    """For each sample, how many samples ago the last valid one was (0 where valid), (N,) int.
+
+    Before the first valid sample the count is taken from the start.
+    """
+    idx = np.arange(len(ok))
+    last = np.where(ok, idx, -1)
+    np.maximum.accumulate(last, out=last)
+    return np.where(last >= 0, idx - last, idx + 1)
+
+
+def hold_missing(x: np.ndarray) -> np.ndarray:
+    """Replace NaN rows by the last finite row (the first finite one before it).
+
+    A causal filter cannot interpolate towards a sample it has not seen, so a
+    lost IMU sample is bridged by holding the previous input.
+
+    Parameters
+    ----------
+    x : (N, 3) array
+
+    Returns
+    -------
+    (N, 3) array, finite wherever any row is finite (zeros if none is)
+    """
+    ok = np.all(np.isfinite(x), axis=1)
+    if not ok.any():
+        return np.zeros_like(x)
+    idx = np.where(ok, np.arange(len(x)), 0)
+    np.maximum.accumulate(idx, out=idx)
+    idx[: np.argmax(ok)] = np.argmax(ok)
+    return x[idx]
+
+
+@dataclass
+class _Inputs:
+    """Everything the loop needs that depends on the measurements only, (N, ...) arrays."""
+
+    time: np.ndarray
+    f_b: np.ndarray
+    w_b: np.ndarray
+    f_t: np.ndarray
+    w_t: np.ndarray
+    acc_b_ok: np.ndarray
+    acc_t_ok: np.ndarray
+    still_b: np.ndarray
+    still_t: np.ndarray
+    sigma_inc_b: np.ndarray
+    sigma_inc_t: np.ndarray
+    relative: np.ndarray
+    zupt: np.ndarray
+    mag: np.ndarray           # (N, L, 3), zeros where invalid
+    mag_valid: np.ndarray     # (N, L, 3) bool
+    mag_any: np.ndarray       # (N,) bool
+    mag_all: np.ndarray       # (N,) bool: every axis of every magnetometer valid
+    imu: np.ndarray           # (N, 4, 3): f_b, w_b, f_t, w_t stacked (held), for one bias subtraction
+    age_b: np.ndarray         # (N,) int: samples since the base IMU's last valid sample
+    age_t: np.ndarray         # (N,) int: the same for the target IMU
+    visible: np.ndarray       # (N,) bool: the magnet's field shows in the readings
+
+    def __post_init__(self):
+        # Python lists of the per-sample flags: indexing them in the loop is
+        # several times cheaper than indexing numpy arrays.
+        for name in ("acc_b_ok", "acc_t_ok", "relative", "zupt", "mag_any", "mag_all", "visible", "age_b", "age_t"):
+            setattr(self, name + "_list", getattr(self, name).tolist())
+        self.inc_b_list = np.isfinite(self.sigma_inc_b).tolist()
+        self.inc_t_list = np.isfinite(self.sigma_inc_t).tolist()
+
+
+def _slow(gyr: np.ndarray, time: np.ndarray, max_rate: float, max_angular_acc: float, lag: int = 3) -> np.ndarray:
+    """Samples whose rate [rad/s] and angular acceleration [rad/s^2] are small, (N,) bool.
+
+    A turning unit away from the centre of rotation feels ``dw/dt x r`` even
+    while its rate passes through zero; the angular acceleration shows it. It
+    is differenced over ``lag`` samples (causal), which divides the gyroscope
+    noise in it by about ``lag``.
+    """
+    with np.errstate(invalid="ignore"):
+        wdot = np.full(len(time), np.inf)
+        wdot[lag:] = np.linalg.norm(gyr[lag:] - gyr[:-lag], axis=1) / (time[lag:] - time[:-lag])
+        return (np.linalg.norm(gyr, axis=1) < max_rate) & (wdot < max_angular_acc)
+
+
+def _inclination_sigma(level: np.ndarray, ok: np.ndarray, options: EkfOptions) -> np.ndarray:
+    """Per-sample inclination noise [m/s^2]: small when level, inflated when moving; inf = no update.
+
+    Moving samples are used on every ``moving_acc_every``-th sample with the
+    noise scaled to carry the information of all of them.
+    """
+    n = max(int(options.moving_acc_every), 1)
+    moving = np.where(np.arange(len(level)) % n == 0, options.acc_sigma_moving / np.sqrt(n), np.inf)
+    return np.where(ok, np.where(level, options.acc_sigma_still, moving), np.inf)
+
+
+def prepare_inputs(rec: Recording, options: EkfOptions) -> _Inputs:
+    """Vectorised preprocessing of a recording for the filter loop."""
+    g = rec.setup.gravity
+    glrt = GlrtOptions(**{**asdict(options.glrt), "causal": True})
+    thr = glrt.resolved_threshold()
+    acc_b_ok = np.all(np.isfinite(rec.base_acc), axis=1)
+    acc_t_ok = np.all(np.isfinite(rec.target_acc), axis=1)
+    # NaN windows give T = inf: "moving", so a unit that lost samples gets neither ZUPT nor tight inclination.
+    still_b = glrt_statistic(rec.base_acc, rec.base_gyr, g, glrt) < thr
+    still_t = glrt_statistic(rec.target_acc, rec.target_gyr, g, glrt) < thr
+    # For the inclination the sample itself must also be slow: the trailing
+    # window reacts to the onset of motion a few samples late (one sample
+    # weighs 1/W in T), and a turning trunk's IMU feels dw/dt x r.
+    # The GLRT's tremor-tolerant noise levels would read tilts of a few tenths of a
+    # degree into the inclination: the level test uses the stricter ones of glrt_level.
+    lv = GlrtOptions(**{**asdict(options.glrt_level), "causal": True})
+    lthr = lv.resolved_threshold()
+    level_b = ((glrt_statistic(rec.base_acc, rec.base_gyr, g, lv) < lthr)
+               & _slow(rec.base_gyr, rec.time, options.still_rate_factor * lv.sigma_gyr, options.still_angular_acc))
+    level_t = ((glrt_statistic(rec.target_acc, rec.target_gyr, g, lv) < lthr)
+               & _slow(rec.target_gyr, rec.time, options.still_rate_factor * lv.sigma_gyr, options.still_angular_acc))
+    f_b, w_b = hold_missing(rec.base_acc), hold_missing(rec.base_gyr)
+    f_t, w_t = hold_missing(rec.target_acc), hold_missing(rec.target_gyr)
+    with np.errstate(invalid="ignore"):
+        norm_diff = np.abs(np.linalg.norm(rec.target_acc, axis=1) - np.linalg.norm(rec.base_acc, axis=1))
+    # Both units feel the same acceleration only if neither turns nor spins up:
+    # the hand at p from the trunk's IMU feels dw/dt x p + w x (w x p) more.
+    slow = (_slow(rec.base_gyr, rec.time, options.relative_rate_gate, options.still_angular_acc)
+            & _slow(rec.target_gyr, rec.time, options.relative_rate_gate, options.still_angular_acc))
+    with np.errstate(invalid="ignore"):
+        relative = acc_b_ok & acc_t_ok & (norm_diff < options.relative_norm_gate) & slow & ~(still_b & still_t)
+    mag_valid = np.isfinite(rec.mag)
+    if rec.setup.mag_range is not None:
+        with np.errstate(invalid="ignore"):
+            mag_valid &= np.abs(rec.mag) < 0.999 * rec.setup.mag_range
+    unit_per_uT = 1.0 if rec.setup.mag_unit == "uT" else 1.0 / rec.setup.earth_field_uT
+    earth_norm = rec.setup.earth_field_uT * unit_per_uT
+    sigma = float(magnetometer_sigma(np.array([earth_norm, 0.0, 0.0]), np.zeros(3), options.noise, unit_per_uT))
+    visible = magnet_visible(rec.mag, mag_valid, MagneticParams.from_setup(rec.setup), earth_norm, sigma,
+                             options.init.visible_snr)
+    return _Inputs(
+        time=np.asarray(rec.time, dtype=float), f_b=f_b, w_b=w_b, f_t=f_t, w_t=w_t, visible=visible,
+        acc_b_ok=acc_b_ok, acc_t_ok=acc_t_ok, still_b=still_b, still_t=still_t,
+        imu=np.stack([f_b, w_b, f_t, w_t], axis=1),
+        age_b=samples_since_valid(acc_b_ok & np.all(np.isfinite(rec.base_gyr), axis=1)),
+        age_t=samples_since_valid(acc_t_ok & np.all(np.isfinite(rec.target_gyr), axis=1)),
+        sigma_inc_b=_inclination_sigma(level_b, acc_b_ok, options),
+        sigma_inc_t=_inclination_sigma(level_t, acc_t_ok, options),
+        relative=relative, zupt=still_b & still_t,
+        mag=np.where(mag_valid, rec.mag, 0.0), mag_valid=mag_valid,
+        mag_any=mag_valid.any(axis=(1, 2)), mag_all=mag_valid.all(axis=(1, 2)),
+    )
+
+
+def magnet_visible(mag: np.ndarray, valid: np.ndarray, params: MagneticParams, earth_norm: float,
+                   sigma: float, snr: float) -> np.ndarray:
+    """Whether the magnet's field shows in each sample, without using the state.
+
+    The readings mapped into frame b share the earth field; with two or more
+    magnetometers the magnet shows as their spread about the median, with one
+    as a norm different from the earth field's.
+
+    Parameters
+    ----------
+    mag : (N, L, 3) array, unit of /mag
+    valid : (N, L, 3) bool array
+    params : MagneticParams
+    earth_norm : float
+        Norm of the earth field, unit of /mag.
+    sigma : float
+        Per-axis sigma of a reading of the earth field alone, unit of /mag.
+    snr : float
+        Spread (or norm difference) in units of ``sigma`` that counts as visible.
+
+    Returns
+    -------
+    (N,) bool array
+    """
+    M_inv = np.linalg.inv(params.calibration @ np.swapaxes(params.mag_rotation, -1, -2))    # (L, 3, 3)
+    ok = valid.all(axis=2)                                                                 # (N, L)
+    z = np.einsum("lij,nlj->nli", M_inv, np.where(valid, mag, 0.0))
+    if mag.shape[1] == 1:
+        dev = np.where(ok[:, 0], np.abs(np.linalg.norm(z[:, 0], axis=-1) - earth_norm), 0.0)
+    else:
+        z = np.where(ok[..., None], z, np.nan)
+        enough = ok.sum(axis=1) >= 2
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)     # all-NaN samples
+            dev = np.nanmax(np.linalg.norm(z - np.nanmedian(z, axis=1, keepdims=True), axis=-1), axis=1)
+        dev = np.where(enough, np.nan_to_num(dev, nan=0.0), 0.0)
+    return dev >= snr * sigma
+
+
+# --------------------------------------------------------------------------- the filter
+
+
+class ErrorStateEkf:
+    """The filter's state and its per-sample steps (see the module docstring).
+
+    Built by :func:`run_ekf`; exposed for tests and for the smoother's use.
+    The nominal vector states (and the calibration entries) live in one flat
+    array ``x`` laid out like the error state, the rotations in ``R_bt`` and
+    ``R_gb``; ``x``'s angle slots stay zero. The properties ``p``, ``v``, ...
+    are views into ``x``.
+
+    Parameters
+    ----------
+    rec : Recording
+        With the magnetometers already selected.
+    options : EkfOptions
+    """
+
+    def __init__(self, rec: Recording, options: EkfOptions):
+        self.options = options
+        self.setup = rec.setup
+        self.L = rec.setup.n_mag
+        self.full = options.kinematics == "full"
+        self.gravity = rec.setup.gravity
+        self.unit_per_uT = 1.0 if rec.setup.mag_unit == "uT" else 1.0 / rec.setup.earth_field_uT
+        self.volume = options.volume or MeasurementVolume.around(rec.setup.mag_position, 0.8)
+        self.inputs = prepare_inputs(rec, options)
+        self.layout = StateLayout(self.L, options.calibrate)
+        self.x = np.zeros(self.layout.n)
+        self.params = MagneticParams.from_setup(rec.setup)
+        if self.layout.calibrate:
+            # The calibration maps are the state's entries (a view): updates reach the model.
+            self.x[self.layout.cal] = self.params.calibration.ravel()
+            self.params.calibration = self.x[self.layout.cal].reshape(self.L, 3, 3)
+            self.x[self.layout.moment_scale] = self.params.moment_scale
+        # Without a position fix only the earth field is modelled (moment scale 0).
+        self.params_earth = MagneticParams.from_setup(rec.setup)
+        self.params_earth.calibration = self.params.calibration
+        self.params_earth.moment_scale = 0.0
+        self._allocate()
+        self._init_state(rec)
+
+    # views of the nominal state
+    p = property(lambda self: self.x[P_TB])
+    v = property(lambda self: self.x[V_TB])
+    B_g = property(lambda self: self.x[B_G])
+    b_gt = property(lambda self: self.x[BG_T])
+    b_at = property(lambda self: self.x[BA_T])
+    b_gb = property(lambda self: self.x[BG_B])
+
+    # ---------------------------------------------------------------- set-up
+
+    def _allocate(self) -> None:
+        L, lay = self.L, self.layout
+        n = lay.n
+        self.m_mag = 3 * L
+        self.m = 3 * L + 9                     # rows: mags, base acc, target acc, zupt
+        self.H = np.zeros((self.m, n))
+        self.r = np.zeros(self.m)
+        self.Rv = np.ones(self.m)
+        self.use = np.zeros(self.m, dtype=bool)
+        self.Hm = self.H[: self.m_mag].reshape(L, 3, n)     # views: fill the mag rows
+        self.r_mag = self.r[: self.m_mag].reshape(L, 3)
+        self.Rv_mag = self.Rv[: self.m_mag].reshape(L, 3)
+        if lay.calibrate:
+            # Magnetometer l's reading depends on its own 9 calibration entries only.
+            li, ai, ci = np.meshgrid(np.arange(L), np.arange(3), np.arange(9), indexing="ij")
+            self.cal_rows = (3 * li + ai).ravel()
+            self.cal_cols = (lay.cal.start + 9 * li + ci).ravel()
+        # Flat indices of the mags' 3x3 diagonal blocks in an (m_s x m_s) S whose first
+        # 3L rows are the mags (one table per possible m_s).
+        li, a, b = np.meshgrid(np.arange(L), np.arange(3), np.arange(3), indexing="ij")
+        self.block_idx_of = {ms: (3 * li + a) * ms + 3 * li + b for ms in range(3 * L, self.m + 1)}
+        self.diag_idx = np.arange(self.m) * (self.m + 1)
+        self.A = np.zeros((N_STATE, N_STATE))
+        self.A[P_TB, V_TB] = _I3
+        self.A[TH_BT, BG_T] = -_I3
+        self.A[TH_GB, BG_B] = -_I3
+        self.Gn = np.zeros((N_STATE, 12))          # noise inputs: acc_t, acc_b, gyr_t, gyr_b
+        self.Gn[V_TB, 3:6] = -_I3
+        self.Gn[TH_BT, 6:9] = -_I3
+        self.Gn[TH_GB, 9:12] = -_I3
+        nz = self.options.noise
+        self.qn = np.repeat([nz.acc_noise_density**2] * 2 + [nz.gyr_noise_density**2] * 2, 3)
+        q = np.zeros(N_STATE)
+        q[BG_T] = q[BG_B] = nz.gyr_bias_walk**2
+        q[BA_T] = nz.acc_bias_walk**2
+        walk = nz.earth_field_walk_uT * self.unit_per_uT
+        q[9], q[11] = walk**2, walk**2             # B_g y: no process noise (gauge)
+        self.q_walk = np.diag(q)
+        self.eye = np.eye(N_STATE)
+        self.dof_threshold = np.array([np.inf] + [chi2.ppf(self.options.mag_gate, d) for d in (1, 2, 3)])
+        self.rel_threshold = chi2.ppf(self.options.mag_gate, 3)
+        self.rejections = np.zeros(L, dtype=int)
+        self.n_updates = 0
+        self.Phi, self.Q, self.dt_lin, self.qn_lin = None, None, None, None
+        self.n_rejecting = 0
+        self.all_accepted = np.full(L, MAG_ACCEPTED, dtype=np.int8)
+        self.no_status = np.zeros(L, dtype=np.int8)
+        self.no_nis = np.full(L, np.nan)
+        self.mag_status, self.mag_nis = self.no_status, self.no_nis
+        self.u0 = ImuPair(None, None, None, None)
+        self.bias_rows = np.zeros((4, 3))           # rows of inputs.imu: f_b, w_b, f_t, w_t
+        self.u1 = ImuPair(None, None, None, None)
+
+    def _init_state(self, rec: Recording) -> None:
+        o, inp = self.options, self.inputs
+        n0 = min(o.init.n_samples, len(inp.time))
+        st = initial_state(rec.base_acc[:n0], rec.target_acc[:n0], rec.mag[:n0], self.params, o.noise,
+                           self.unit_per_uT, inp.mag_valid[:n0],
+                           still=bool(inp.zupt[n0 - 1]), options=o.init)
+        self.init = st
+        # With one magnetometer a single sample cannot locate the magnet: track
+        # from the paper's zero start instead of waiting for a fix.
+        self.lost = not st.magnet_found and self.L >= 2
+        self.last_attempt = -(10**9)
+        x = self.x
+        x[P_TB], x[V_TB], x[B_G] = st.p_tb, st.v_tb, st.B_g
+        self.R_bt, self.R_gb = st.R_bt.copy(), st.R_gb.copy()
+        P = np.zeros((self.layout.n, self.layout.n))
+        P[0:3, 0:3] = st.cov_pose[:3, :3]
+        P[0:3, 6:9] = st.cov_pose[:3, 3:]
+        P[6:9, 0:3] = st.cov_pose[3:, :3]
+        P[6:9, 6:9] = st.cov_pose[3:, 3:]
+        P[V_TB, V_TB] = st.sigma_velocity**2 * _I3
+        sB = o.init.sigma_earth_field * np.linalg.norm(st.B_g)
+        P[9, 9] = P[11, 11] = sB**2
+        P[BG_T, BG_T] = P[BG_B, BG_B] = o.noise.gyr_bias_initial**2 * _I3
+        P[BA_T, BA_T] = o.noise.acc_bias_initial**2 * _I3
+        P[TH_GB, TH_GB] = o.init.sigma_angle**2 * _I3
+        if self.layout.calibrate:
+            i = np.arange(self.layout.cal.start, self.layout.n)
+            P[i, i] = calibration_prior(self.setup) ** 2
+            if not o.estimate_moment_scale:
+                P[self.layout.moment_scale, self.layout.moment_scale] = 0.0
+        self.P = P
+
+    # ---------------------------------------------------------------- time update
+
+    def propagate(self, k: int) -> None:
+        """Time update from sample k-1 to k (state and covariance)."""
+        inp, x = self.inputs, self.x
+        dt = inp.time[k] - inp.time[k - 1]
+        u0, u1 = self.u0, self.u1
+        # Both samples' four inputs, bias-corrected in one operation: (2, 4, 3).
+        bias = self.bias_rows
+        bias[1], bias[2], bias[3] = x[BG_B], x[BA_T], x[BG_T]
+        a, b = inp.imu[k - 1:k + 1] - bias
+        u0.f_b, u0.w_b, u0.f_t, u0.w_t = a
+        u1.f_b, u1.w_b, u1.f_t, u1.w_t = b
+        R_bt0 = self.R_bt
+        # F is re-linearised every `relinearize_every` samples: it changes little in 17 ms.
+        relin = self.Phi is None or k % self.options.relinearize_every == 0
+        out = strapdown_step(x[P_TB], x[V_TB], R_bt0, self.R_gb, u0, u1, dt, self.full, jacobians=relin)
+        x[P_TB], x[V_TB], self.R_bt, self.R_gb = out[:4]
+        if relin:
+            self._linearize(out[4], R_bt0, 0.5 * (u0.w_t + u1.w_t), 0.5 * (u0.w_b + u1.w_b))
+        qn = self.qn
+        age_b, age_t = max(inp.age_b_list[k - 1], inp.age_b_list[k]), max(inp.age_t_list[k - 1], inp.age_t_list[k])
+        if age_b or age_t:
+            qn = self._gap_noise(age_b * dt, age_t * dt, dt)
+        self._propagate_covariance(dt, qn, fresh=relin)
+
+    def _gap_noise(self, age_b: float, age_t: float, dt: float) -> np.ndarray:
+        """Input noise densities (12,) over an interval where IMU inputs are held for ``age`` seconds.
+
+        A held input wrong by sigma over the interval dt adds ``sigma^2 dt^2`` of
+        variance: a density of ``sigma^2 dt``.
+        """
+        o = self.options
+        q = self.qn.copy()
+        q[3:6] += (o.gap_jerk * age_b) ** 2 * dt
+        q[9:12] += (o.gap_angular_acc * age_b) ** 2 * dt
+        q[0:3] += (o.gap_jerk * age_t) ** 2 * dt
+        q[6:9] += (o.gap_angular_acc * age_t) ** 2 * dt
+        return q
+
+    def _linearize(self, jac, R_bt, w_t, w_b) -> None:
+        """Fill the error dynamics A (24 x 24) and the noise input map G (24 x 12).
+
+        A holds the relative acceleration's Jacobians and the error-angle
+        dynamics of :func:`fgtrack.models.kinematics.relative_angular_velocity`:
+        ``dθ_bt' = -[w_t]x dθ_bt - db_gt + R_bt^T db_gb``, ``dθ_gb' = -[w_b]x dθ_gb - db_gb``.
+        Gyroscope noise enters like the bias errors, accelerometer noise through
+        R_bt (target) and -I (base). (The noise of the differenced base rates in
+        the angular-acceleration term is left out: it is anti-correlated from
+        sample to sample and does not accumulate.)
+        """
+        A, Gn = self.A, self.Gn
+        A[V_TB, P_TB] = jac.p
+        A[V_TB, V_TB] = jac.v
+        A[V_TB, TH_BT] = jac.theta_bt
+        A[V_TB, BA_T] = jac.target_acc_bias
+        A[V_TB, BG_B] = jac.base_gyr_bias
+        R_tb = R_bt.T
+        A[TH_BT, TH_BT] = -skew(w_t)
+        A[TH_BT, BG_B] = R_tb
+        A[TH_GB, TH_GB] = -skew(w_b)
+        Gn[V_TB, 0:3] = R_bt
+        Gn[V_TB, 9:12] = jac.base_gyr_bias
+        Gn[TH_BT, 9:12] = R_tb
+
+    def _propagate_covariance(self, dt: float, qn: np.ndarray, fresh: bool) -> None:
+        """P <- Phi P Phi^T + Q with Phi = I + A dt + (A dt)^2 / 2 on the 24 kinematic states.
+
+        ``Q = G diag(qn) G^T dt`` (first order). Phi and Q are reused while
+        neither A, dt nor the noise changed. The calibration states are
+        constant, so only their cross-covariances move.
+        """
+        if fresh or dt != self.dt_lin or qn is not self.qn_lin:
+            Ad = self.A * dt
+            self.Phi = self.eye + Ad + 0.5 * (Ad @ Ad)
+            self.Q = ((self.Gn * qn) @ self.Gn.T + self.q_walk) * dt
+            self.dt_lin, self.qn_lin = dt, qn
+        Phi, P = self.Phi, self.P
+        if self.layout.calibrate:
+            c = N_STATE
+            P[:c, :c] = Phi @ P[:c, :c] @ Phi.T + self.Q
+            P[:c, c:] = Phi @ P[:c, c:]
+            P[c:, :c] = P[:c, c:].T
+        else:
+            self.P = Phi @ P @ Phi.T + self.Q
+
+    # ---------------------------------------------------------------- measurement update
+
+    def update(self, k: int) -> None:
+        """Joint MAG + ACC + ZUPT update at sample k, then the orientation update."""
+        inp = self.inputs
+        use = self.use
+        use[:] = False
+        visible = inp.visible_list[k]
+        if visible and (self.lost or 2 * self.n_rejecting > self.L):
+            self._try_reacquire(k)
+        # While lost, a visible magnet would be modelled wrongly: no MAG then.
+        use_mag = inp.mag_any_list[k] and not (self.lost and visible)
+        if use_mag:
+            self._fill_mag(k)
+        else:
+            self.mag_status, self.mag_nis = self.no_status, self.no_nis
+        self._fill_acc(k)
+        self.zupt_flag = inp.zupt_list[k] or not self.volume.contains(self.x[P_TB])
+        if self.zupt_flag:
+            self._fill_zupt()
+        if use_mag:
+            use[: self.m_mag] = True if inp.mag_all_list[k] else inp.mag_valid[k].ravel()
+        idx = np.flatnonzero(use)                  # the rows filled at this sample
+        if idx.size == 0:
+            return
+        P = self.P
+        Hs = self.H.take(idx, axis=0)
+        HPs = Hs @ P
+        S = HPs @ Hs.T
+        S.flat[:: idx.size + 1] += self.Rv.take(idx)
+        r = self.r.take(idx)
+        # Gates drop rows (rarely): mags first in idx, then acc and zupt rows.
+        keep = None
+        if use_mag:
+            keep = self._gate_mags(k, S, idx)
+        if self.acc_mode == ACC_RELATIVE:
+            keep = self._gate_relative(S, idx, keep)
+        if keep is not None:
+            HPs, r = HPs[keep], r[keep]
+            S = S[keep][:, keep]
+            if not keep.any():
+                return
+        X = _solve_spd(S, HPs)                     # S^-1 H P, (m, n)
+        dx = X.T @ r
+        P = P - HPs.T @ X
+        self.n_updates += 1
+        if self.n_updates % 8 == 0:
+            P = 0.5 * (P + P.T)                   # rounding makes it drift from symmetric, slowly
+        self.P = P
+        self._inject(dx)
+
+    def _fill_mag(self, k: int) -> None:
+        """MAG rows of H, r and R (model noise from :func:`magnetometer_sigma`)."""
+        params = self.params_earth if self.lost else self.params
+        x = self.x
+        p, B_g = x[P_TB], x[B_G]
+        y, jac = magnetometer_model(p, self.R_bt, self.R_gb, B_g, params, jacobians=True)
+        # The reading is linear in B_g, so its earth-field part (earth_field_reading) is d y/d B_g B_g.
+        earth = jac.earth_field @ B_g
+        sig = magnetometer_sigma(earth, y - earth, self.options.noise, self.unit_per_uT)
+        Hm, lay = self.Hm, self.layout
+        if self.lost:
+            # No fix: the magnet's terms are unknown, the earth field's are kept.
+            Hm[:, :, P_TB] = 0.0
+            Hm[:, :, TH_BT] = 0.0
+        else:
+            Hm[:, :, P_TB] = jac.p_tb
+            Hm[:, :, TH_BT] = jac.theta_bt
+        Hm[:, :, B_G] = jac.earth_field
+        Hm[:, :, TH_GB] = jac.theta_gb
+        if lay.calibrate:
+            self.H[self.cal_rows, self.cal_cols] = jac.calibration.ravel()
+            Hm[:, :, lay.moment_scale] = 0.0 if self.lost else jac.moment_scale
+        self.r_mag[:] = self.inputs.mag[k] - y
+        self.Rv_mag[:] = (sig * sig)[:, None]
+
+    def _gate_mags(self, k: int, S: np.ndarray, idx: np.ndarray):
+        """Chi-square gate per magnetometer on its valid axes.
+
+        ``S`` is the innovation covariance of the rows ``idx`` (the mags' valid
+        axes first). A magnetometer rejected ``mag_recover`` times in a row is
+        used with its noise inflated by ``d^2 / threshold`` (S updated in
+        place). Returns None when every row stays, else a boolean mask of the
+        rows of ``idx`` to keep.
+        """
+        inp, L, m0 = self.inputs, self.L, self.m_mag
+        complete = inp.mag_all_list[k]
+        if complete:
+            blocks = S.take(self.block_idx_of[idx.size])                  # (L, 3, 3)
+            r = self.r_mag
+            thr = self.dof_threshold[3]
+        else:
+            # Scatter the valid axes back to (L, 3); missing axes: zero residual, identity in S.
+            valid = inp.mag_valid[k]
+            nv = int(valid.sum())
+            full = np.zeros((m0, m0))
+            full[np.ix_(valid.ravel(), valid.ravel())] = S[:nv, :nv]
+            full[np.diag_indices(m0)] += ~valid.ravel()
+            blocks = full.reshape(L, 3, L, 3)[np.arange(L), :, np.arange(L), :]
+            r = np.where(valid, self.r_mag, 0.0)
+            dof = valid.sum(axis=1)
+            thr = self.dof_threshold[dof]
+        d2 = (r[:, None, :] @ np.linalg.inv(blocks) @ r[..., None])[:, 0, 0]
+        ok = d2 <= thr
+        if complete and self.n_rejecting == 0 and ok.all():
+            # The common case: every magnetometer present and consistent.
+            self.mag_status, self.mag_nis = self.all_accepted, d2
+            return None
+        present = np.full(L, True) if complete else dof > 0
+        self.rejections = np.where(ok | ~present, 0, self.rejections + 1)
+        self.n_rejecting = int(np.count_nonzero(self.rejections >= self.options.mag_recover))
+        inflate = present & ~ok & (self.rejections >= self.options.mag_recover)
+        self.mag_status = np.where(ok & present, MAG_ACCEPTED, np.where(inflate, MAG_INFLATED,
+                                   np.where(present, MAG_REJECTED, MAG_UNUSED))).astype(np.int8)
+        self.mag_nis = np.where(present, d2, np.nan)
+        # Rows of idx that belong to each magnetometer (idx holds its valid axes in order).
+        owner = np.full(idx.size, -1)
+        is_mag = idx < m0
+        owner[is_mag] = idx[is_mag] // 3
+        thr = np.broadcast_to(thr, (L,))
+        for l in np.flatnonzero(inflate):
+            rows = np.flatnonzero(owner == l)
+            extra = (d2[l] / thr[l] - 1.0) * self.Rv.take(idx[rows])
+            S[rows, rows] += extra
+        keep_mag = ok | inflate
+        return np.where(is_mag, keep_mag[np.maximum(owner, 0)], True)
+
+    def _gate_relative(self, S: np.ndarray, idx: np.ndarray, keep):
+        """Drop the relative accelerometer rows when their innovation fails the gate.
+
+        Its gates on norms and rates admit samples where the hand still
+        accelerates relative to the trunk; those show as outliers here.
+        """
+        t0 = self.m_mag + 3
+        rows = np.flatnonzero((idx >= t0) & (idx < t0 + 3))
+        r = self.r[t0:t0 + 3]
+        if r @ np.linalg.solve(S[np.ix_(rows, rows)], r) <= self.rel_threshold:
+            return keep
+        self.acc_mode = ACC_NONE
+        keep = np.ones(idx.size, dtype=bool) if keep is None else keep
+        keep[rows] = False
+        return keep
+
+    def _try_reacquire(self, k: int) -> None:
+        """Locate the magnet by the multi-start fit at sample k and restart the pose from it.
+
+        The orientations and earth field are the filter's; the fit frees the
+        position and the hand's heading about the vertical (only the position
+        with one magnetometer). Used when the filter has no fix yet, or when a
+        big error has the gates rejecting most magnetometers: the fit then
+        replaces the state only if it explains the readings better.
+        """
+        if k - self.last_attempt < self.options.reacquire_interval:
+            return
+        self.last_attempt = k
+        inp, o = self.inputs, self.options
+        valid = inp.mag_valid[k]
+        B_b = self.R_gb.T @ self.x[B_G]
+        R_gt = self.R_gb @ self.R_bt
+        fit = PoseFit(inp.mag[k], valid, self.R_gb, R_gt, self.params, o.noise, self.unit_per_uT,
+                      fit_heading=np.count_nonzero(valid) >= 6, B_b=B_b,
+                      orientation_sigma=self._tilt_sigma(R_gt.T @ np.array([0.0, 0.0, 1.0])))
+        res = solve_pose_fit(fit, o.init)
+        if res is None or not res.found(o.init):
+            return
+        if not self.lost:
+            y_now, _, sig = fit.predict(self.x[P_TB], 0.0, B_b)
+            cost_now = np.sum(((inp.mag[k] - y_now) / sig[:, None])[valid] ** 2)
+            if cost_now <= 2.0 * res.cost + 10.0:
+                return
+        self._reset_pose(res.p_tb, res.R_bt, pose_covariance(res.cov_pose, o.init))
+        self.lost = False
+
+    def _tilt_sigma(self, axis: np.ndarray) -> float:
+        """1-sigma [rad] of R_bt's error angle perpendicular to ``axis`` (frame t), per axis."""
+        C = self.P[TH_BT, TH_BT]
+        return float(np.sqrt(max(np.trace(C) - axis @ C @ axis, 0.0) / 2.0))
+
+    def _reset_pose(self, p: np.ndarray, R_bt: np.ndarray, cov_pose: np.ndarray) -> None:
+        """Restart position, velocity and relative orientation with a new covariance (uncorrelated)."""
+        self.x[P_TB], self.x[V_TB], self.R_bt = p, 0.0, R_bt.copy()
+        P = self.P
+        for sl in (P_TB, V_TB, TH_BT):
+            P[sl, :] = 0.0
+            P[:, sl] = 0.0
+        P[P_TB, P_TB] = cov_pose[:3, :3]
+        P[P_TB, TH_BT] = cov_pose[:3, 3:]
+        P[TH_BT, P_TB] = cov_pose[3:, :3]
+        P[TH_BT, TH_BT] = cov_pose[3:, 3:]
+        P[V_TB, V_TB] = self.options.init.sigma_velocity_moving**2 * _I3
+        self.rejections[:] = 0
+        self.n_rejecting = 0
+
+    def _fill_acc(self, k: int) -> None:
+        """ACC rows: base inclination; target inclination or the relative model."""
+        inp, x = self.inputs, self.x
+        b = slice(self.m_mag, self.m_mag + 3)
+        t = slice(self.m_mag + 3, self.m_mag + 6)
+        H, r, Rv, use = self.H, self.r, self.Rv, self.use
+        self.acc_mode = ACC_NONE
+        if inp.inc_b_list[k]:
+            h, H_gb, _, _ = inclination_model(self.R_gb, self.gravity, jacobians=True)
+            H[b, TH_GB] = H_gb                     # the only non-zero block of these rows
+            r[b] = inp.f_b[k] - h
+            Rv[b] = inp.sigma_inc_b[k] ** 2
+            use[b] = True
+        if inp.relative_list[k]:
+            h, H_bt, H_b = relative_accelerometer_model(self.R_bt, inp.f_b[k], x[BA_T], jacobians=True)
+            H[t, TH_GB] = 0.0
+            H[t, TH_BT] = H_bt
+            H[t, BA_T] = H_b
+            r[t] = inp.f_t[k] - h
+            Rv[t] = self.options.relative_sigma**2
+            self.acc_mode = ACC_RELATIVE
+            use[t] = True
+        elif inp.inc_t_list[k]:
+            h, H_gb, H_bt, H_b = inclination_model(self.R_gb, self.gravity, self.R_bt, x[BA_T], jacobians=True)
+            H[t, TH_GB] = H_gb
+            H[t, TH_BT] = H_bt
+            H[t, BA_T] = H_b
+            r[t] = inp.f_t[k] - h
+            Rv[t] = inp.sigma_inc_t[k] ** 2
+            self.acc_mode = ACC_INCLINATION
+            use[t] = True
+
+    def _fill_zupt(self) -> None:
+        """ZUPT rows: v_tb = 0."""
+        i = slice(self.m_mag + 6, self.m_mag + 9)
+        h, H_v = zero_velocity_model(self.x[V_TB], jacobians=True)
+        self.H[i, V_TB] = H_v                      # the only non-zero block of these rows
+        self.r[i] = -h
+        self.Rv[i] = self.options.zupt_sigma**2
+        self.use[i] = True
+
+    def _inject(self, dx: np.ndarray) -> None:
+        """Orientation update (eq. 3-4): correct the nominal state, reset the error state.
+
+        The reset ``dθ <- dθ - dθ̂`` seen from the corrected rotation has the
+        Jacobian ``I - [dθ̂]x / 2`` (first order), applied to P's angle rows
+        and columns when the correction exceeds 1 mrad (below, it changes P by
+        less than its rounding over a few samples).
+        """
+        x = self.x
+        x += dx                                   # vectors, biases and calibration in one go
+        d_bt, d_gb = dx[TH_BT], dx[TH_GB]
+        self.R_bt = self.R_bt @ exp_so3(d_bt)
+        self.R_gb = self.R_gb @ exp_so3(d_gb)
+        x[TH_BT] = 0.0
+        x[TH_GB] = 0.0
+        if self.layout.calibrate:
+            self.params.moment_scale = float(x[self.layout.moment_scale.start])
+        P = self.P
+        for sl, d in ((TH_BT, d_bt), (TH_GB, d_gb)):
+            if d @ d > 1e-6:
+                G = _I3 - 0.5 * skew(d)
+                P[sl] = G @ P[sl]
+                P[:, sl] = P[:, sl] @ G.T
+
+
+def _solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``S^-1 B`` for the (symmetric positive definite, well scaled) innovation covariance.
+
+    Through the explicit inverse: for these sizes (m <= 21) LAPACK's solve
+    costs twice the inverse and a product, its fixed overheads dominating.
+    """
+    return np.linalg.inv(S) @ B
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    """Where each part of the error state sits.
+
+    The 24 kinematic states (module docstring) come first; with calibration
+    follow ``9 L`` entries of the residual calibration maps ``A_l`` (row-major,
+    magnetometer by magnetometer) and the magnet's moment scale.
+    """
+
+    n_mag: int
+    calibrate: bool
+
+    @property
+    def cal(self) -> slice:
+        return slice(N_STATE, N_STATE + 9 * self.n_mag)
+
+    @property
+    def moment_scale(self) -> slice:
+        i = N_STATE + 9 * self.n_mag
+        return slice(i, i + 1)
+
+    @property
+    def n(self) -> int:
+        return N_STATE + (9 * self.n_mag + 1 if self.calibrate else 0)
+
+
+def calibration_prior(setup) -> np.ndarray:
+    """1-sigma of the calibration states from ``setup.sigma`` (documented defaults where absent).
+
+    ``A_l``'s diagonal has the residual gain error ``mag_gain``; its
+    off-diagonal entries also the orientation error ``mag_orientation`` of
+    ``R_bl`` (a small rotation error right of ``R_bl^T`` is an antisymmetric
+    part of ``A_l``). The moment scale has ``magnet_moment``.
+
+    Returns
+    -------
+    (9 L + 1,) array
+    """
+    L = setup.n_mag
+    gain = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_gain"), dtype=float), (L,))
+    orient = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_orientation"), dtype=float), (L,))
+    off = np.sqrt(gain**2 + orient**2)
+    blocks = np.where(np.eye(3, dtype=bool)[None], gain[:, None, None], off[:, None, None])   # (L, 3, 3)
+    return np.concatenate([blocks.ravel(), [float(setup_sigma(setup, "magnet_moment"))]])
+
+
+# --------------------------------------------------------------------------- API
+
+
+def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate:
+    """Run the causal EKF over a recording.
+
+    Parameters
+    ----------
+    recording : Recording
+    options : EkfOptions, optional
+
+    Returns
+    -------
+    Estimate
+        ``method="ekf"``; one finite row per sample: ``p_tb``, ``v_tb`` (N, 3),
+        ``q_bt``, ``q_gb`` (N, 4), ``earth_field`` (N, 3), ``cov_p_tb``
+        (N, 3, 3). ``extra``: ``target_gyr_bias``, ``target_acc_bias``,
+        ``base_gyr_bias`` (N, 3); ``cov_diag`` (N, 24) the error-state
+        variances; ``mag_status`` (N, L) int8 (0 unused, 1 accepted,
+        2 rejected, 3 inflated), ``mag_nis`` (N, L) the normalised innovation
+        squared of each magnetometer (-1 where unused);
+        ``acc_mode`` (N,) int8 (0 none, 1 inclination, 2 relative model);
+        ``zupt``, ``still_base``, ``still_target`` (N,) int8; ``lost`` (N,) int8
+        (no position fix: start out of reach, before the magnet was located);
+        ``visible`` (N,) int8 (the magnet's field showed in the readings).
+
+    Raises
+    ------
+    InputError
+        For bad options (e.g. a magnetometer index out of range).
+    """
+    options = options or EkfOptions()
+    options.validate(recording.setup.n_mag)
+    rec = recording
+    if options.magnetometers is not None:
+        rec = recording.select_magnetometers([int(m) for m in options.magnetometers])
+    ekf = ErrorStateEkf(rec, options)
+    return _run(ekf, rec)
+
+
+def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
+    n, L, nx = rec.n, ekf.L, ekf.layout.n
+    out_x = np.empty((n, nx))
+    out_R = np.empty((n, 2, 3, 3))
+    out_cov = np.empty((n, nx))
+    cov_p = np.empty((n, 3, 3))
+    status = np.zeros((n, L), dtype=np.int8)
+    nis = np.empty((n, L))
+    acc_mode, zupt, lost = [], [], []
+    for k in range(n):
+        if k:
+            ekf.propagate(k)
+        ekf.update(k)
+        P = ekf.P
+        out_x[k] = ekf.x
+        out_R[k, 0] = ekf.R_bt
+        out_R[k, 1] = ekf.R_gb
+        cov_p[k] = P[:3, :3]
+        out_cov[k] = P.diagonal()
+        status[k] = ekf.mag_status
+        nis[k] = ekf.mag_nis
+        acc_mode.append(ekf.acc_mode)
+        zupt.append(ekf.zupt_flag)
+        lost.append(ekf.lost)
+    inp = ekf.inputs
+    nis = np.where(status == MAG_UNUSED, -1.0, nis)
+    extra = {
+        "target_gyr_bias": out_x[:, BG_T], "target_acc_bias": out_x[:, BA_T], "base_gyr_bias": out_x[:, BG_B],
+        "cov_diag": out_cov, "mag_status": status, "mag_nis": nis,
+        "acc_mode": np.array(acc_mode, dtype=np.int8), "zupt": np.array(zupt, dtype=np.int8),
+        "lost": np.array(lost, dtype=np.int8),
+        "visible": inp.visible.astype(np.int8),
+        "still_base": inp.still_b.astype(np.int8), "still_target": inp.still_t.astype(np.int8),
+    }
+    if ekf.layout.calibrate:
+        extra["mag_calibration"] = out_x[-1, ekf.layout.cal].reshape(L, 3, 3)
+        extra["moment_scale"] = out_x[:, ekf.layout.moment_scale.start]
+    return Estimate(
+        time=np.asarray(rec.time, dtype=float), p_tb=out_x[:, P_TB].copy(), v_tb=out_x[:, V_TB].copy(),
+        q_bt=rot_to_quat(out_R[:, 0]), q_gb=rot_to_quat(out_R[:, 1]), method="ekf",
+        earth_field=out_x[:, B_G].copy(), cov_p_tb=cov_p, extra=extra,
+        attrs={"kinematics": ekf.options.kinematics, "magnet_found_at_start": int(ekf.init.magnet_found),
+               "magnetometers": ",".join(str(m) for m in (ekf.options.magnetometers or range(rec.setup.n_mag)))},
+    )

@@ -1,0 +1,533 @@
+"""Initial state of the tracking filter (and a starting point for the smoother).
+
+The paper starts from zero position with a large covariance and needs about 10 s
+to converge. When the magnet is within reach of the magnetometers at the start
+we do better by solving for the starting pose directly:
+
+1. **Inclination** of trunk and hand from their accelerometers (averaged over
+   the first samples; a unit at rest reads ``R_gx^T (0, 0, g)``).
+2. **Position, relative heading and earth field** by multi-start nonlinear
+   least squares of the magnetometer model (:func:`fgtrack.models.magnetic.magnetometer_model`)
+   to the averaged first magnetometer samples. The unknowns are ``p_tb`` (3),
+   the hand's heading relative to the trunk about the vertical (1) and the
+   earth field in frame b (3); the inclinations fix the other two degrees of
+   freedom of ``R_bt``. A vectorised evaluation over a grid of candidate
+   positions and headings (the earth field solved linearly for each) picks the
+   starts for :func:`scipy.optimize.least_squares`.
+3. **Heading** of the trunk from the fitted earth field: frame g has x along the
+   field's horizontal component, so ``R_gb``'s yaw is chosen to make ``B_g``'s y
+   component zero (the gauge the filter keeps).
+
+The fit counts as having found the magnet when it explains the readings
+clearly better than the earth field alone and is consistent with the model's
+noise (:meth:`FitResult.found`). If not (the magnet out of reach, or fewer
+than three magnetometers to separate it from the earth field) the position
+starts at zero with a large covariance, as in the paper, and the earth field is
+taken from the median of the magnetometers.
+
+:class:`PoseFit` and :func:`solve_pose_fit` are the reusable parts: the filter
+calls them again (with its own orientations and earth field, a single sample)
+to locate the magnet when it comes into reach or after a big error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.stats import chi2
+
+from fgtrack.models.magnetic import MagneticParams, earth_field_reading, magnetometer_model
+from fgtrack.models.noise import NoiseParameters, magnetometer_sigma
+from fgtrack.rotations import exp_so3
+
+_EZ = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass
+class InitOptions:
+    """Options of the initialisation.
+
+    Attributes
+    ----------
+    n_samples : int
+        Leading samples averaged for the inclinations and the magnetic fit
+        (3 samples = 50 ms at 60 Hz: short enough for a hand moving at a few
+        cm/s to blur the readings less than the model errors).
+    min_detection : float
+        The fit counts as having found the magnet only if it lowers the weighted
+        residual sum of squares of the earth-field-only explanation by at least
+        this much (100: a 10-sigma detection) ...
+    fit_quantile : float
+        ... and its weighted residual is below this chi-square quantile.
+    visible_snr : float
+        The filter tries to (re)locate the magnet when the magnetometers'
+        readings spread (in frame b, about their median) by this many times
+        the per-axis sigma of an earth-field-only reading.
+    n_starts : int
+        Best grid candidates refined by least squares.
+    radii : tuple of float, m
+        Distances of the candidate grid from the centre of the magnetometers.
+    n_headings : int
+        Candidate relative headings, evenly spaced over 360 deg.
+    sigma_position_found, sigma_position_lost : float, m
+        1-sigma of the initial position when the fit found the magnet (added to
+        the fit's own covariance, for model errors) / when not.
+    sigma_angle : float, rad
+        Initial 1-sigma of both orientations' error angles (inclination from a
+        biased accelerometer, heading from the fit).
+    sigma_relative_heading_lost : float, rad
+        Initial 1-sigma of the relative orientation when the magnet was not found
+        (its heading about the vertical is then a guess).
+    sigma_velocity_still, sigma_velocity_moving : float, m/s
+        Initial velocity 1-sigma when both units start still / not.
+    sigma_earth_field : float
+        Initial 1-sigma of B_g's x and z components, relative to its norm.
+    """
+
+    n_samples: int = 3
+    min_detection: float = 100.0
+    fit_quantile: float = 0.9999
+    n_starts: int = 4
+    radii: tuple = (0.08, 0.15, 0.25, 0.4)
+    n_headings: int = 8
+    visible_snr: float = 5.0
+    sigma_position_found: float = 0.01
+    sigma_position_lost: float = 0.3
+    sigma_angle: float = np.deg2rad(3.0)
+    sigma_relative_heading_lost: float = np.deg2rad(30.0)
+    sigma_velocity_still: float = 0.05
+    sigma_velocity_moving: float = 0.5
+    sigma_earth_field: float = 0.05
+
+
+@dataclass
+class InitialState:
+    """Starting point of the filter.
+
+    Attributes
+    ----------
+    p_tb, v_tb : (3,) arrays, m and m/s
+    R_bt, R_gb : (3, 3) arrays
+    B_g : (3,) array, unit of /mag; ``B_g[1] == 0`` (heading gauge)
+    magnet_found : bool
+        Whether the magnetic fit located the magnet.
+    cost : float
+        Weighted residual sum of squares of the fit (NaN when not run).
+    cov_pose : (6, 6) array
+        Covariance of ``(p_tb [m], dtheta_bt [rad])``, correlated through the fit.
+    sigma_velocity : float, m/s
+    """
+
+    p_tb: np.ndarray
+    v_tb: np.ndarray
+    R_bt: np.ndarray
+    R_gb: np.ndarray
+    B_g: np.ndarray
+    magnet_found: bool
+    cost: float
+    cov_pose: np.ndarray
+    sigma_velocity: float
+
+
+def tilt_rotation(f: np.ndarray) -> np.ndarray:
+    """A rotation ``R_gx`` with zero yaw under which specific force ``f`` is gravity.
+
+    The smallest rotation taking the measured up direction ``f / |f|`` (frame x)
+    onto the z axis of frame g; any yaw ``Rz(psi) R_gx`` reads the same.
+
+    Parameters
+    ----------
+    f : (3,) array, m/s^2
+        Specific force of a unit at rest, in its own frame.
+
+    Returns
+    -------
+    (3, 3) array
+    """
+    u = f / np.linalg.norm(f)
+    axis = np.cross(u, _EZ)
+    s, c = np.linalg.norm(axis), float(u @ _EZ)
+    if s < 1e-9:
+        # Already up, or upside down (then half a turn about x).
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    return exp_so3(axis / s * np.arctan2(s, c))
+
+
+def rot_z(psi: float) -> np.ndarray:
+    """Rotation by ``psi`` [rad] about z, (3, 3)."""
+    c, s = np.cos(psi), np.sin(psi)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def heading_from_field(R_tilt_b: np.ndarray, B_b: np.ndarray):
+    """Trunk orientation and earth field in frame g from the field in frame b.
+
+    Parameters
+    ----------
+    R_tilt_b : (3, 3) array
+        Zero-yaw trunk orientation (from :func:`tilt_rotation`).
+    B_b : (3,) array
+        Earth field in frame b.
+
+    Returns
+    -------
+    R_gb : (3, 3) array
+        ``Rz(psi) R_tilt_b`` with psi making the field's y component in g zero.
+    B_g : (3,) array
+        ``(B_h, 0, B_z)`` with ``B_h >= 0``.
+    """
+    h = R_tilt_b @ B_b
+    psi = np.arctan2(-h[1], h[0])
+    return rot_z(psi) @ R_tilt_b, np.array([np.hypot(h[0], h[1]), 0.0, h[2]])
+
+
+def mean_readings(x: np.ndarray) -> np.ndarray:
+    """Mean over the first axis ignoring NaN rows; NaN where no sample is finite.
+
+    Parameters
+    ----------
+    x : (n, ...) array
+
+    Returns
+    -------
+    (...) array
+    """
+    ok = np.isfinite(x)
+    count = ok.sum(axis=0)
+    total = np.where(ok, x, 0.0).sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
+def earth_field_b(y: np.ndarray, params: MagneticParams, use=None) -> np.ndarray:
+    """Earth field in frame b from magnetometer readings, ignoring the magnet.
+
+    Each magnetometer's reading mapped into frame b (``(A_l R_bl^T)^{-1} y_l``);
+    the median over magnetometers resists one sensor near the magnet.
+
+    Parameters
+    ----------
+    y : (L, 3) array, unit of /mag (NaN rows ignored)
+    params : MagneticParams
+    use : (L,) bool array, optional
+
+    Returns
+    -------
+    (3,) array
+    """
+    M = params.calibration @ np.swapaxes(params.mag_rotation, -1, -2)
+    ok = np.all(np.isfinite(y), axis=1) if use is None else use
+    z = np.linalg.solve(M[ok], y[ok][..., None])[..., 0]
+    return np.median(z, axis=0)
+
+
+@dataclass
+class PoseFit:
+    """One magnetic pose-fit problem: readings, fixed orientations and which unknowns are free.
+
+    The unknowns are ``p_tb`` (3), optionally the hand's heading ``dpsi`` about
+    the vertical (1) and optionally the earth field in frame b (3), in that
+    order in the parameter vector. The relative orientation is
+    ``R_bt(dpsi) = R_ref_b^T Rz(dpsi) R_ref_t``: at the start ``R_ref_b``,
+    ``R_ref_t`` are the zero-yaw inclinations of trunk and hand; when the filter
+    re-acquires the magnet they are its current ``R_gb`` and ``R_gb R_bt``.
+
+    Attributes
+    ----------
+    y : (L, 3) array, unit of /mag (anything where ``valid`` is false)
+    valid : (L, 3) bool array
+        Finite, unsaturated axes.
+    R_ref_b, R_ref_t : (3, 3) arrays
+    params : MagneticParams
+    noise : NoiseParameters
+    unit_per_uT : float
+    fit_heading : bool
+    B_b : (3,) array or None
+        The earth field in frame b if known (then not fitted).
+    orientation_sigma : float, rad
+        Uncertainty of the fixed part of ``R_bt`` (its inclination), carried
+        into the weights as a model error of ``orientation_sigma`` times the
+        magnet's field: otherwise a good fit with a slightly wrong tilt would
+        fail the consistency test when the sensors' noise is small.
+    """
+
+    y: np.ndarray
+    valid: np.ndarray
+    R_ref_b: np.ndarray
+    R_ref_t: np.ndarray
+    params: MagneticParams
+    noise: NoiseParameters
+    unit_per_uT: float
+    fit_heading: bool = True
+    B_b: np.ndarray | None = None
+    orientation_sigma: float = 0.0
+
+    @property
+    def n_unknowns(self) -> int:
+        return 3 + int(self.fit_heading) + (3 if self.B_b is None else 0)
+
+    def unpack(self, x: np.ndarray):
+        """``(p, dpsi, B_b)`` from a parameter vector (dpsi 0 and B_b fixed when not fitted)."""
+        dpsi = x[3] if self.fit_heading else 0.0
+        B_b = x[3 + int(self.fit_heading):] if self.B_b is None else self.B_b
+        return x[:3], dpsi, B_b
+
+    def relative_rotation(self, dpsi):
+        """``R_bt`` for relative heading(s) dpsi [rad]: ``R_ref_b^T Rz(dpsi) R_ref_t``, (..., 3, 3)."""
+        dpsi = np.asarray(dpsi, dtype=float)
+        c, s = np.cos(dpsi), np.sin(dpsi)
+        Rz = np.zeros(dpsi.shape + (3, 3))
+        Rz[..., 0, 0], Rz[..., 0, 1], Rz[..., 1, 0], Rz[..., 1, 1], Rz[..., 2, 2] = c, -s, s, c, 1.0
+        return self.R_ref_b.T @ Rz @ self.R_ref_t
+
+    def heading_axis(self) -> np.ndarray:
+        """Axis (frame t) of the right perturbation of R_bt that dpsi makes: ``R_ref_t^T e_z``."""
+        return self.R_ref_t.T @ _EZ
+
+    def predict(self, p, dpsi, B_b):
+        """Readings, their earth-field part and per-axis model sigma, (..., L, 3), (..., L, 3), (..., L)."""
+        eye = np.eye(3)
+        y = magnetometer_model(p, self.relative_rotation(dpsi), eye, B_b, self.params)
+        earth = earth_field_reading(eye, B_b, self.params)
+        sig = magnetometer_sigma(earth, y - earth, self.noise, self.unit_per_uT)
+        if self.orientation_sigma:
+            sig = np.sqrt(sig**2 + (self.orientation_sigma * np.linalg.norm(y - earth, axis=-1)) ** 2)
+        return y, earth, sig
+
+
+@dataclass
+class FitResult:
+    """Solution of a :class:`PoseFit`.
+
+    Attributes
+    ----------
+    p_tb : (3,) array, m
+    R_bt : (3, 3) array
+    B_b : (3,) array
+    cost : float
+        Weighted residual sum of squares (chi-square with ``dof`` degrees of freedom if consistent).
+    cost_without_magnet : float
+        The same for the best explanation by the earth field alone.
+    dof : int
+    cov_pose : (6, 6) array
+        Covariance of ``(p_tb, dtheta_bt)`` (before the floors of :func:`pose_covariance`).
+    magnet_field : float
+        Predicted magnet field at the nearest magnetometer, unit of /mag.
+    """
+
+    p_tb: np.ndarray
+    R_bt: np.ndarray
+    B_b: np.ndarray
+    cost: float
+    cost_without_magnet: float
+    dof: int
+    cov_pose: np.ndarray
+    magnet_field: float
+
+    def found(self, options: "InitOptions") -> bool:
+        """Whether the magnet shows clearly and the fit is good enough to trust."""
+        return bool(self.cost_without_magnet - self.cost >= options.min_detection
+                    and self.cost <= chi2.ppf(options.fit_quantile, max(self.dof, 1)))
+
+
+def _solve_field_linear(fit: PoseFit, magnet_part: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """Weighted least-squares earth field in b given the magnet's part, (..., 3).
+
+    ``y_l - magnet_l = M_l B_b`` with ``M_l = A_l R_bl^T``; rows of invalid axes get zero weight.
+    """
+    M = fit.params.calibration @ np.swapaxes(fit.params.mag_rotation, -1, -2)    # (L, 3, 3)
+    w = weight * fit.valid                                                        # (..., L, 3)
+    resid = np.where(fit.valid, fit.y, 0.0) - magnet_part
+    A = np.einsum("...li,lij,lik->...jk", w, M, M)
+    b = np.einsum("...li,lij,...li->...j", w, M, resid)
+    return np.linalg.solve(A + 1e-12 * np.eye(3), b[..., None])[..., 0]
+
+
+def _grid(fit: PoseFit, options: InitOptions):
+    """Candidate (p, dpsi) pairs: 26 directions at several radii around the magnetometers, times headings."""
+    d = np.array([[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)], float)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    centre = fit.params.mag_position.mean(axis=0)
+    pos = (centre + np.asarray(options.radii)[:, None, None] * d).reshape(-1, 3)
+    n_psi = options.n_headings if fit.fit_heading else 1
+    psi = np.arange(n_psi) * (2 * np.pi / n_psi)
+    P, S = np.meshgrid(np.arange(len(pos)), np.arange(len(psi)), indexing="ij")
+    return pos[P.ravel()], psi[S.ravel()]
+
+
+def _screen(fit: PoseFit, options: InitOptions):
+    """Weighted costs of all grid candidates (earth field solved for each if free); best first.
+
+    Returns the candidates' parameter vectors (n, n_unknowns) sorted by cost.
+    """
+    p, psi = _grid(fit, options)
+    eye = np.eye(3)
+    magnet = magnetometer_model(p, fit.relative_rotation(psi), eye, np.zeros(3), fit.params)   # (n, L, 3)
+    # Weights with the magnet part as predicted: a fair ranking across distances.
+    B0 = earth_field_b(np.where(fit.valid, fit.y, np.nan), fit.params) if fit.B_b is None else fit.B_b
+    B0 = np.where(np.isfinite(B0), B0, 0.0)
+    sig = magnetometer_sigma(earth_field_reading(eye, B0, fit.params), magnet, fit.noise, fit.unit_per_uT)
+    w = np.broadcast_to((1.0 / sig**2)[..., None], magnet.shape)
+    B_b = _solve_field_linear(fit, magnet, w) if fit.B_b is None else np.broadcast_to(fit.B_b, p.shape)
+    r = np.where(fit.valid, fit.y - magnet - earth_field_reading(eye, B_b, fit.params), 0.0)
+    cost = np.sum(w * r * r, axis=(-1, -2))
+    parts = [p] + ([psi[:, None]] if fit.fit_heading else []) + ([B_b] if fit.B_b is None else [])
+    return np.concatenate(parts, axis=1)[np.argsort(cost)]
+
+
+def _residual(x, fit: PoseFit, weights):
+    y, _, _ = fit.predict(*fit.unpack(x))
+    return ((fit.y - y) * weights)[fit.valid]
+
+
+def _jacobian(x, fit: PoseFit, weights):
+    p, dpsi, B_b = fit.unpack(x)
+    _, jac = magnetometer_model(p, fit.relative_rotation(dpsi), np.eye(3), B_b, fit.params, jacobians=True)
+    cols = [jac.p_tb]
+    if fit.fit_heading:
+        # dR_bt/d dpsi: a right perturbation of R_bt about R_ref_t^T e_z.
+        cols.append((jac.theta_bt @ fit.heading_axis())[..., None])
+    if fit.B_b is None:
+        cols.append(jac.earth_field)
+    J = np.concatenate(cols, axis=-1)                                            # (L, 3, n)
+    return -(J * weights[..., None])[fit.valid]
+
+
+def _refine(fit: PoseFit, x0: np.ndarray):
+    """Least squares from one start, the weights re-evaluated once at the first solution.
+
+    Returns the solution, its weighted cost and its covariance (the inverse
+    Gauss-Newton information; huge along directions the data leave free).
+    """
+    x = x0
+    for _ in range(2):
+        _, _, sig = fit.predict(*fit.unpack(x))
+        weights = np.broadcast_to((1.0 / sig)[:, None], fit.y.shape)
+        sol = least_squares(_residual, x, jac=_jacobian, args=(fit, weights), method="lm", max_nfev=60)
+        x = sol.x
+    J = sol.jac
+    return x, 2.0 * sol.cost, np.linalg.pinv(J.T @ J, rcond=1e-12)
+
+
+def solve_pose_fit(fit: PoseFit, options: InitOptions | None = None) -> FitResult | None:
+    """Multi-start least-squares solution of a :class:`PoseFit`.
+
+    The grid candidates are ranked by a vectorised evaluation; the best
+    ``options.n_starts`` distinct ones are refined and the lowest cost wins.
+
+    Returns
+    -------
+    FitResult or None
+        None when there are fewer valid axes than unknowns.
+    """
+    options = options or InitOptions()
+    n_obs = int(np.count_nonzero(fit.valid))
+    if n_obs < fit.n_unknowns:
+        return None
+    candidates = _screen(fit, options)
+    best = (None, np.inf, None)
+    chosen = []
+    for x0 in candidates:
+        p0, psi0, _ = fit.unpack(x0)
+        # Distinct starts only: skip candidates next to one already refined.
+        if any(np.linalg.norm(p0 - q) < 0.05 and abs(np.angle(np.exp(1j * (psi0 - s)))) < 0.5 for q, s in chosen):
+            continue
+        chosen.append((p0, psi0))
+        x, cost, cov = _refine(fit, x0)
+        if cost < best[1]:
+            best = (x, cost, cov)
+        if len(chosen) >= options.n_starts:
+            break
+    x, cost, cov = best
+    p, dpsi, B_b = fit.unpack(x)
+    y, earth, _ = fit.predict(p, dpsi, B_b)
+    G = np.zeros((6, fit.n_unknowns))
+    G[:3, :3] = np.eye(3)
+    if fit.fit_heading:
+        G[3:, 3] = fit.heading_axis()
+    return FitResult(p_tb=p.copy(), R_bt=fit.relative_rotation(dpsi), B_b=np.array(B_b, dtype=float),
+                     cost=float(cost), cost_without_magnet=_cost_without_magnet(fit),
+                     dof=n_obs - fit.n_unknowns, cov_pose=G @ cov @ G.T,
+                     magnet_field=float(np.max(np.linalg.norm((y - earth)[fit.valid.any(axis=1)], axis=-1))))
+
+
+def _cost_without_magnet(fit: PoseFit) -> float:
+    """Weighted residual sum of squares of the readings explained by the earth field alone."""
+    eye = np.eye(3)
+    B0 = fit.B_b
+    if B0 is None:
+        B0 = earth_field_b(np.where(fit.valid, fit.y, np.nan), fit.params)
+        B0 = np.where(np.isfinite(B0), B0, 0.0)
+    zero = np.zeros(fit.y.shape)
+    sig = magnetometer_sigma(earth_field_reading(eye, B0, fit.params), zero, fit.noise, fit.unit_per_uT)
+    w = np.broadcast_to((1.0 / sig**2)[:, None], fit.y.shape)
+    B_b = _solve_field_linear(fit, zero, w) if fit.B_b is None else fit.B_b
+    r = np.where(fit.valid, fit.y - earth_field_reading(eye, B_b, fit.params), 0.0)
+    return float(np.sum(w * r * r))
+
+
+def pose_covariance(cov: np.ndarray, options: InitOptions) -> np.ndarray:
+    """Covariance of (p_tb, dtheta_bt) for the filter from a fit's covariance.
+
+    Floors cover the inclinations (biased accelerometers) and model errors; a
+    ceiling keeps directions the fit left free from becoming meaningless.
+    """
+    c = cov.copy()
+    c[:3, :3] += options.sigma_position_found**2 * np.eye(3)
+    c[3:, 3:] += options.sigma_angle**2 * np.eye(3)
+    w, V = np.linalg.eigh(0.5 * (c + c.T))
+    cap = max(options.sigma_position_lost, options.sigma_relative_heading_lost) ** 2
+    return (V * np.minimum(w, cap)) @ V.T
+
+
+def initial_state(acc_b, acc_t, mag, params: MagneticParams, noise: NoiseParameters, unit_per_uT: float,
+                  mag_valid=None, still: bool = True, options: InitOptions | None = None) -> InitialState:
+    """Initial state from the first samples of a recording.
+
+    Parameters
+    ----------
+    acc_b, acc_t : (n, 3) arrays, m/s^2
+        First accelerometer samples of base and target (NaN rows allowed).
+    mag : (n, L, 3) array, unit of /mag
+        First magnetometer samples.
+    params : MagneticParams
+    noise : NoiseParameters
+    unit_per_uT : float
+        1 for readings in uT, ``1 / earth_field_uT`` for normalized ones.
+    mag_valid : (n, L, 3) bool array, optional
+        Usable axes (finite, unsaturated); default: finite.
+    still : bool
+        Whether both units start at rest (sets the velocity's initial sigma).
+    options : InitOptions, optional
+
+    Returns
+    -------
+    InitialState
+    """
+    options = options or InitOptions()
+    fb, ft = mean_readings(acc_b), mean_readings(acc_t)
+    R_tilt_b = tilt_rotation(fb) if np.all(np.isfinite(fb)) else np.eye(3)
+    R_tilt_t = tilt_rotation(ft) if np.all(np.isfinite(ft)) else np.eye(3)
+    if mag_valid is None:
+        mag_valid = np.isfinite(mag)
+    y = mean_readings(np.where(mag_valid, mag, np.nan))
+    valid = np.isfinite(y)
+    y = np.where(valid, y, 0.0)
+    sigma_v = options.sigma_velocity_still if still else options.sigma_velocity_moving
+    fit = PoseFit(y, valid, R_tilt_b, R_tilt_t, params, noise, unit_per_uT, orientation_sigma=options.sigma_angle)
+    # 7 unknowns: only with >= 3 magnetometers is there a margin to tell a bad fit.
+    res = solve_pose_fit(fit, options) if np.count_nonzero(valid) >= 9 else None
+    if res is not None and res.found(options):
+        R_gb, B_g = heading_from_field(R_tilt_b, res.B_b)
+        return InitialState(res.p_tb, np.zeros(3), res.R_bt, R_gb, B_g, True, res.cost,
+                            pose_covariance(res.cov_pose, options), sigma_v)
+    # The paper's start: zero position, large covariance; hand heading aligned with the trunk.
+    use = np.all(valid, axis=1)
+    # With no usable magnetometer the heading is arbitrary: field along the trunk's horizontal x.
+    B_b = earth_field_b(y, params, use) if use.any() else R_tilt_b.T @ np.array([1.0, 0.0, 0.0])
+    R_gb, B_g = heading_from_field(R_tilt_b, B_b)
+    cov = np.diag([options.sigma_position_lost**2] * 3 + [options.sigma_relative_heading_lost**2] * 3)
+    return InitialState(np.zeros(3), np.zeros(3), R_tilt_b.T @ R_tilt_t, R_gb, B_g, False,
+                        np.nan if res is None else res.cost, cov, sigma_v)

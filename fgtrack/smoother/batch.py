@@ -1,0 +1,114 @@
+"""Smoothing one stretch of samples in batch: build, optimise, read the result back."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from factors import keys
+from factors.calibration import read_params
+from factors.magnetometer import earth_field_3d
+from factors.relative import relative_pose, relative_velocity
+from fgtrack.rotations import rot_to_quat
+from fgtrack.smoother.covariance import p_tb_covariance
+from fgtrack.smoother.initial import InitialGuess
+from fgtrack.smoother.lm import levenberg_marquardt
+from fgtrack.smoother.options import SmootherOptions
+from fgtrack.smoother.problem import Problem, build_problem, fill_missing
+
+
+@dataclass
+class StretchResult:
+    """Per-sample estimates of one stretch (N samples) and how the optimisation went.
+
+    Attributes
+    ----------
+    p_tb, v_tb : (N, 3) arrays, m and m/s, frame b
+    q_bt, q_gb : (N, 4) arrays
+    earth_field : (N, 3) array, unit of /mag
+    bias_base, bias_target : (N, 6) arrays, [acc; gyr]
+    cov_p_tb : (N, 3, 3) array or None, m^2
+    params : MagneticParams
+        Calibrated magnetic parameters.
+    info : dict
+        Iterations, costs, timings, factor counts.
+    """
+
+    p_tb: np.ndarray
+    v_tb: np.ndarray
+    q_bt: np.ndarray
+    q_gb: np.ndarray
+    earth_field: np.ndarray
+    bias_base: np.ndarray
+    bias_target: np.ndarray
+    params: object
+    cov_p_tb: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+
+
+def read_states(values: gtsam.Values, problem: Problem, rec, n: int) -> dict:
+    """Per-sample relative state from the global one at ``values``."""
+    gyr_b = fill_missing(rec.time, rec.base_gyr)
+    out = {name: np.empty((n, d)) for name, d in
+           (("p_tb", 3), ("v_tb", 3), ("q_bt", 4), ("q_gb", 4), ("bias_base", 6), ("bias_target", 6))}
+    R_bt = np.empty((n, 3, 3))
+    R_gb = np.empty((n, 3, 3))
+    for k in range(n):
+        trunk, hand = values.atPose3(keys.trunk_pose(k)), values.atPose3(keys.hand_pose(k))
+        j = int(problem.bias_block[k])
+        bb, bt = values.atConstantBias(keys.trunk_bias(j)), values.atConstantBias(keys.hand_bias(j))
+        rel = relative_pose(trunk, hand)
+        out["p_tb"][k] = rel.p_tb
+        R_bt[k], R_gb[k] = rel.R_bt, rel.R_gb
+        out["v_tb"][k] = relative_velocity(trunk, hand, values.atVector(keys.trunk_vel(k)),
+                                           values.atVector(keys.hand_vel(k)), gyr_b[k] - bb.gyroscope())
+        out["bias_base"][k] = bb.vector()
+        out["bias_target"][k] = bt.vector()
+    out["q_bt"], out["q_gb"] = rot_to_quat(R_bt), rot_to_quat(R_gb)
+    fields = np.stack([values.atVector(keys.earth_field(j)) for j in range(int(problem.knot[-1]) + 1)])
+    out["earth_field"] = earth_field_3d(fields[problem.knot])
+    return out
+
+
+def smooth_stretch(rec, guess: InitialGuess, options: SmootherOptions) -> StretchResult:
+    """Batch Levenberg-Marquardt over all samples of ``rec`` (a recording or a window of one).
+
+    Parameters
+    ----------
+    rec : fgtrack.types.Recording
+        With the selected magnetometers only.
+    guess : InitialGuess
+        One row per sample of ``rec``.
+    options : SmootherOptions
+
+    Returns
+    -------
+    StretchResult
+    """
+    t0 = time.perf_counter()
+    problem = build_problem(rec, guess, options)
+    t_build = time.perf_counter() - t0
+    run = lambda p, values, its, tol: levenberg_marquardt(p.graph, values, its, options.lambda_initial, tol,
+                                                          options.verbose, p.batches, p.ordering)
+    values, iterations, qr_steps = problem.values, 0, 0
+    if problem.stage1 is not None:
+        # Only into the right basin: the calibrated stage refines anyway.
+        first = run(problem.stage1, problem.stage1.values, options.stage1_iterations, options.stage1_tolerance)
+        iterations, qr_steps = first.iterations, first.qr_steps
+        values = gtsam.Values(problem.values)
+        values.update(first.values)  # the states; calibration variables stay at the setup
+    lm = run(problem, values, options.max_iterations, options.relative_tolerance)
+    lm.iterations += iterations
+    lm.qr_steps += qr_steps
+    t_lm = time.perf_counter() - t0 - t_build
+    states = read_states(lm.values, problem, rec, rec.n)
+    cov = p_tb_covariance(problem.graph, lm.values, rec.n, problem.batches, problem.ordering) if options.covariance else None
+    info = dict(iterations=lm.iterations, initial_cost=lm.initial_cost, final_cost=lm.final_cost,
+                converged=lm.converged, solver=lm.solver, qr_steps=lm.qr_steps, build_seconds=t_build, lm_seconds=t_lm,
+                n_factors=problem.graph.size(), n_variables=problem.values.size(),
+                **{f"factors_{k}": v for k, v in problem.counts.items()})
+    return StretchResult(params=read_params(lm.values, rec.setup, problem.layout), cov_p_tb=cov, info=info,
+                         **states)

@@ -1,0 +1,161 @@
+"""Options of the factor-graph smoother, with documented defaults."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from fgtrack.models.noise import NoiseParameters
+from fgtrack.models.stillness import GlrtOptions
+
+
+@dataclass
+class SmootherOptions:
+    """Options of :func:`fgtrack.smoother.run_smoother`.
+
+    Attributes
+    ----------
+    magnetometers : list of int or None
+        Indices of the magnetometers to use; None = all.
+    calibrate : str
+        ``"none"``, ``"geometry"`` (moment scale, magnet offset, magnetometer
+        positions) or ``"full"`` (also a residual 3x3 map per magnetometer). Default ``"full"``.
+    lag : float or None, s
+        Fixed-lag mode (IncrementalFixedLagSmoother) with this lag; None = batch.
+    covariance : bool
+        Compute the marginal covariance of p_tb (frame b) for every sample.
+    noise : NoiseParameters
+        Sensor noise and model-error defaults (shared with the EKF).
+    glrt : GlrtOptions
+        Stillness detector; centred window (offline).
+    substeps : int
+        Preintegration sub-steps per sample interval between linearly
+        interpolated samples (>= 4: a zero-order hold biases a noise-free
+        trajectory by millimetres).
+    bias_spacing : float, s
+        One trunk and one hand bias variable per this many seconds, linked by
+        the bias random walk (ImuFactor within a block); 0 = per-sample biases
+        with CombinedImuFactor. Blocks cut the variables per sample from 30 to
+        18 dimensions (faster solves); a MEMS bias hardly moves in a second.
+    interpolation : str
+        ``"cubic"`` (Catmull-Rom through four samples) or ``"linear"``
+        between the samples: how the sub-steps' inputs are interpolated.
+    integration_sigma : float, m/sqrt(s)
+        sqrt of gtsam's ``integrationCovariance`` (1e-3: 1e-6 m^2/s, below
+        which Cholesky fails on long chains).
+    field_knot_spacing : float, s
+        One earth-field variable per this many seconds, linked by a random walk
+        ``noise.earth_field_walk_uT``.
+    calibrated_magnet_relative : float or None
+        ``noise.mag_magnet_relative`` (5 %: datasheet moment, ruler offsets,
+        dipole approximation) replaced by this when the moment scale, magnet
+        offset or magnetometer positions are calibrated: what remains is mainly
+        the dipole approximation of a real magnet (about (size / distance)^2).
+        None keeps the noise value.
+    staged : bool
+        Solve without calibration variables first, then with them from that
+        solution. From a poor EKF start (35 mm, 7.5 deg, hand still relative to
+        the trunk) the calibration variables let LM slide into a wrong basin
+        (0.2-0.5 m off); the uncalibrated problem has no such freedom.
+    stage1_iterations : int
+        At most this many LM iterations without calibration.
+    stage1_tolerance : float
+        Relative cost decrease that ends the uncalibrated stage.
+    huber_k : float or None
+        Huber threshold of the magnetometer factors in sigmas (None: Gaussian).
+    inclination_sigma : float, m/s^2
+        Gravity-inclination factor of a still unit (noise plus tremor).
+    inclination_stride : int
+        Use every n-th still sample (the factor costs a Python call).
+    zupt_sigma : float, m/s
+        Zero-velocity prior on a still unit (C++ factor, every still sample).
+    relative_sigma_acc : float, m/s^2
+        Relative-accelerometer factor (hand and trunk feel the same acceleration).
+    relative_zupt_sigma : float, m/s
+        Zero relative velocity when the hand rests relative to the trunk.
+    relative_stride : int
+        Every n-th sample where the relative gate is open.
+    relative_gate_acc : float, m/s^2
+        Gate: the hand's and trunk's specific forces agree to this (magnitudes,
+        and the rotation-induced difference at the initial guess) over the window.
+    relative_gate_gyr : float, rad/s
+        Gate: relative angular rate below this over the window.
+    relative_gate_speed : float, m/s
+        Relative zero velocity only where the initial guess's |v_tb| is below this.
+    volume_reach : float, m
+        Half-size of the measurement volume around the magnetometer array.
+    volume_sigma : float, m
+        Soft bound's 1-sigma outside the volume.
+    volume_stride : int
+    trunk_position_sigma : float, m
+        Seated-trunk prior: the trunk stays within about this of its start
+        (a chest moves < 0.3 m while seated). Pins global position and tilt.
+    trunk_prior_spacing : float, s
+        One seated-trunk prior per this many seconds (priors are treated as
+        independent, so denser ones would be stronger than intended).
+    initial_velocity_sigma : float, m/s
+        Weak priors on both units' first velocities (at the initial guess).
+    first_position_sigma : float, m
+        Prior on the trunk's first position (global position gauge).
+    max_iterations : int
+        Levenberg-Marquardt iterations (each: one linearisation).
+    lambda_initial : float
+        Initial damping, relative to the Hessian diagonal (Marquardt scaling).
+    relative_tolerance : float
+        Stop when an accepted step lowers the cost by less than this fraction.
+    window : float, s
+        Recordings longer than ``window`` + ``overlap`` are smoothed in
+        overlapping windows of this length, so memory stays bounded.
+    overlap : float, s
+        Overlap of consecutive windows; the switch is at its middle.
+    verbose : bool
+        Print one line per LM iteration.
+    """
+
+    magnetometers: list | None = None
+    calibrate: str = "full"
+    lag: float | None = None
+    covariance: bool = False
+    noise: NoiseParameters = field(default_factory=NoiseParameters)
+    glrt: GlrtOptions = field(default_factory=GlrtOptions)
+    substeps: int = 4
+    bias_spacing: float = 1.0
+    interpolation: str = "cubic"
+    integration_sigma: float = 1e-3
+    field_knot_spacing: float = 1.0
+    calibrated_magnet_relative: float | None = 0.01
+    staged: bool = True
+    stage1_iterations: int = 8
+    stage1_tolerance: float = 1e-3
+    huber_k: float | None = 2.0
+    inclination_sigma: float = 0.05
+    inclination_stride: int = 3
+    zupt_sigma: float = 0.01
+    relative_sigma_acc: float = 0.1
+    relative_zupt_sigma: float = 0.01
+    relative_stride: int = 3
+    relative_gate_acc: float = 0.1
+    relative_gate_gyr: float = 0.05
+    relative_gate_speed: float = 0.05
+    volume_reach: float = 0.8
+    volume_sigma: float = 0.01
+    volume_stride: int = 6
+    trunk_position_sigma: float = 0.3
+    trunk_prior_spacing: float = 1.0
+    initial_velocity_sigma: float = 1.0
+    first_position_sigma: float = 1e-3
+    max_iterations: int = 30
+    lambda_initial: float = 1e-5
+    relative_tolerance: float = 1e-5
+    window: float = 90.0
+    overlap: float = 10.0
+    verbose: bool = False
+
+    def summary(self) -> dict:
+        """Flat dict of the options (for Estimate.attrs)."""
+        out = {}
+        for k, v in asdict(self).items():
+            if isinstance(v, dict):
+                out.update({f"{k}.{kk}": vv for kk, vv in v.items() if vv is not None})
+            elif v is not None:
+                out[k] = v if not isinstance(v, list) else ",".join(map(str, v))
+        return out

@@ -1,0 +1,395 @@
+"""Building the factor graph and its initial values for one stretch of samples.
+
+Variables per sample k (keyframe = every sample, so every magnetometer sample
+has its state): trunk and hand Pose3 in g, their velocities in g and IMU biases;
+one 2-D earth-field variable (B_x, B_z) per ``field_knot_spacing`` seconds; the
+calibration variables of the mode. Factors:
+
+- CombinedImuFactor for each unit and interval, preintegrated in ``substeps``
+  sub-steps between interpolated samples (cubic by default; bias random walk included);
+- one magnetometer factor per sample (all valid magnetometers, Huber, per-axis
+  sigma from :func:`fgtrack.models.noise.magnetometer_sigma` at the initial guess);
+- GLRT-gated gravity inclination and zero velocity of each still unit;
+- gated relative accelerometer and relative zero velocity;
+- a soft measurement-volume bound; priors (gauge, biases, calibration).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from scipy.ndimage import maximum_filter1d
+
+from factors import keys
+from factors.calibration import CalibrationLayout, insert_initial, prior_factors
+from factors.constraints import relative_zero_velocity_factor, volume_factor, zero_velocity_factor
+from factors.inertial import inclination_factor, relative_accelerometer_factor
+from factors.magnetometer import MagnetometerBatch, magnetometer_noise
+from fgtrack.models.constraints import MeasurementVolume
+from fgtrack.models.magnetic import MagneticParams, earth_field_reading, magnetometer_model
+from fgtrack.models.noise import magnetometer_sigma
+from fgtrack.models.stillness import detect_still
+from fgtrack.smoother.initial import InitialGuess
+from fgtrack.smoother.options import SmootherOptions
+
+
+@dataclass
+class Problem:
+    """A factor graph with its initial values.
+
+    Attributes
+    ----------
+    graph : gtsam.NonlinearFactorGraph
+    values : gtsam.Values
+    knot : (N,) int array
+        Earth-field knot of each sample.
+    bias_block : (N,) int array
+        Index of the bias variables b(j), c(j) each sample uses (= k when
+        biases are per sample).
+    ordering : gtsam.Ordering
+        Elimination order (:func:`time_ordering`).
+    stage1 : Problem or None
+        The same problem without calibration variables (magnetometer sigma
+        without the calibrated reduction), solved first when ``options.staged``.
+    batches : list
+        Objects with ``prepare(values, jacobians)`` and ``clear()`` that the
+        optimiser calls around each linearisation / evaluation
+        (:class:`factors.magnetometer.MagnetometerBatch`).
+    counts : dict
+        Number of factors of each kind.
+    """
+
+    graph: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    knot: np.ndarray
+    bias_block: np.ndarray
+    layout: CalibrationLayout = field(default_factory=CalibrationLayout)
+    ordering: gtsam.Ordering | None = None
+    stage1: "Problem | None" = None
+    batches: list = field(default_factory=list)
+    counts: dict = field(default_factory=dict)
+
+
+def fill_missing(time: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Rows of NaN (packet loss) bridged by linear interpolation in time, (N, 3) -> (N, 3)."""
+    x = np.array(x, dtype=float)
+    good = np.all(np.isfinite(x), axis=1)
+    if good.all():
+        return x
+    if not good.any():
+        return np.zeros_like(x)
+    for c in range(x.shape[1]):
+        x[~good, c] = np.interp(time[~good], time[good], x[good, c])
+    return x
+
+
+def imu_params(gravity: float, options: SmootherOptions) -> gtsam.PreintegrationCombinedParams:
+    """Continuous-time noise of the CombinedImuFactor; frame g z-up, gravity (0, 0, -g)."""
+    noise = options.noise
+    p = gtsam.PreintegrationCombinedParams.MakeSharedU(float(gravity))
+    eye = np.eye(3)
+    p.setGyroscopeCovariance(noise.gyr_noise_density**2 * eye)
+    p.setAccelerometerCovariance(noise.acc_noise_density**2 * eye)
+    p.setIntegrationCovariance(options.integration_sigma**2 * eye)
+    p.setBiasAccCovariance(noise.acc_bias_walk**2 * eye)
+    p.setBiasOmegaCovariance(noise.gyr_bias_walk**2 * eye)
+    return p
+
+
+def imu_params_plain(gravity: float, options: SmootherOptions) -> gtsam.PreintegrationParams:
+    """As :func:`imu_params` for the ImuFactor (the bias walk is a between-factor of the bias blocks)."""
+    noise = options.noise
+    p = gtsam.PreintegrationParams.MakeSharedU(float(gravity))
+    eye = np.eye(3)
+    p.setGyroscopeCovariance(noise.gyr_noise_density**2 * eye)
+    p.setAccelerometerCovariance(noise.acc_noise_density**2 * eye)
+    p.setIntegrationCovariance(options.integration_sigma**2 * eye)
+    return p
+
+
+def interpolation_weights(substeps: int, scheme: str) -> np.ndarray:
+    """(substeps, 4) weights of samples k-1, k, k+1, k+2 at each sub-step's midpoint.
+
+    ``"linear"``: between samples k and k+1. ``"cubic"``: Catmull-Rom through the
+    four neighbours, whose integral over the interval is exact for cubics
+    (``(-y0 + 13 y1 + 13 y2 - y3) / 24``): linear interpolation leaves an error
+    ``-dt^2/12 y''`` in each interval's mean rate, which is systematic where
+    the angular acceleration keeps its sign.
+    """
+    s = (np.arange(substeps) + 0.5) / substeps
+    if scheme == "linear":
+        return np.stack([0 * s, 1 - s, s, 0 * s], axis=1)
+    if scheme == "cubic":
+        s2, s3 = s * s, s * s * s
+        return 0.5 * np.stack([-s + 2 * s2 - s3, 2 - 5 * s2 + 3 * s3, s + 4 * s2 - 3 * s3, -s2 + s3], axis=1)
+    raise ValueError(f"interpolation: {scheme!r}, expected 'linear' or 'cubic'")
+
+
+def preintegrate(params, acc: np.ndarray, gyr: np.ndarray, time: np.ndarray, k: int, bias: np.ndarray,
+                 weights: np.ndarray, combined: bool = True):
+    """Preintegrate interval k -> k+1 in sub-steps between interpolated samples.
+
+    Each sub-step uses the interpolated input at its midpoint (``weights`` from
+    :func:`interpolation_weights`): gtsam rotates a step's acceleration by the
+    orientation at the step's start (zero-order hold), which on one 60 Hz step
+    per interval drifts a noise-free trajectory by millimetres.
+    """
+    make = gtsam.PreintegratedCombinedMeasurements if combined else gtsam.PreintegratedImuMeasurements
+    pim = make(params, gtsam.imuBias.ConstantBias(bias[:3], bias[3:]))
+    n = acc.shape[0]
+    idx = np.clip(np.arange(k - 1, k + 3), 0, n - 1)  # ends: repeat the edge sample
+    a = weights @ acc[idx]
+    w = weights @ gyr[idx]
+    dt = (time[k + 1] - time[k]) / weights.shape[0]
+    for i in range(weights.shape[0]):
+        pim.integrateMeasurement(a[i], w[i], dt)
+    return pim
+
+
+def knots_of(time: np.ndarray, spacing: float) -> np.ndarray:
+    """Earth-field knot index of every sample, (N,) int."""
+    return np.floor((time - time[0]) / spacing + 1e-9).astype(int)
+
+
+def valid_mag(mag: np.ndarray, mag_range: float | None) -> np.ndarray:
+    """(N, L) bool: finite readings that are not saturated."""
+    ok = np.all(np.isfinite(mag), axis=-1)
+    if mag_range is not None:
+        ok &= ~np.any(np.abs(np.nan_to_num(mag)) >= mag_range, axis=-1)
+    return ok
+
+
+def relative_gate(rec, guess: InitialGuess, acc_b, gyr_b, acc_t, gyr_t, options: SmootherOptions) -> np.ndarray:
+    """(N,) bool: the hand rests relative to the trunk (same specific force, no relative rotation).
+
+    Compares magnitudes of the specific forces (as in the paper), the relative
+    angular rate and the rotation-induced acceleration difference at the
+    initial guess, each as a maximum over the GLRT's centred window.
+    """
+    w_b = gyr_b - guess.bias_base[:, 3:]
+    w_t = gyr_t - guess.bias_target[:, 3:]
+    d_mag = np.abs(np.linalg.norm(acc_t, axis=1) - np.linalg.norm(acc_b, axis=1))
+    w_rel = np.linalg.norm(w_t - np.einsum("nji,nj->ni", guess.R_bt, w_b), axis=1)
+    wdot = np.gradient(w_b, rec.time, axis=0)
+    p = guess.p_tb
+    rot = np.linalg.norm(np.cross(wdot, p) + np.cross(w_b, np.cross(w_b, p)), axis=1)
+    W = max(1, int(options.glrt.window))
+    mx = lambda x: maximum_filter1d(x, W, mode="nearest")
+    return (mx(d_mag) < options.relative_gate_acc) & (mx(rot) < options.relative_gate_acc) & \
+        (mx(w_rel) < options.relative_gate_gyr)
+
+
+def insert_states(values: gtsam.Values, guess: InitialGuess, gyr_b: np.ndarray, bias_block: np.ndarray) -> None:
+    """Global navigation states of both units from the relative initial guess; biases per block (mean)."""
+    n = guess.R_gb.shape[0]
+    for k in range(n):
+        R_gb = guess.R_gb[k]
+        w_b = gyr_b[k] - guess.bias_base[k, 3:]
+        p_t = guess.p_b[k] + R_gb @ guess.p_tb[k]
+        v_t = guess.v_b[k] + R_gb @ (guess.v_tb[k] + np.cross(w_b, guess.p_tb[k]))
+        values.insert(keys.trunk_pose(k), gtsam.Pose3(gtsam.Rot3(R_gb), guess.p_b[k]))
+        values.insert(keys.hand_pose(k), gtsam.Pose3(gtsam.Rot3(R_gb @ guess.R_bt[k]), p_t))
+        values.insert(keys.trunk_vel(k), np.array(guess.v_b[k]))
+        values.insert(keys.hand_vel(k), v_t)
+    for j in range(int(bias_block[-1]) + 1):
+        for key, b in ((keys.trunk_bias(j), guess.bias_base), (keys.hand_bias(j), guess.bias_target)):
+            mean = b[bias_block == j].mean(axis=0)
+            values.insert(key, gtsam.imuBias.ConstantBias(mean[:3], mean[3:]))
+
+
+def time_ordering(n: int, knot: np.ndarray, bias_block: np.ndarray, values: gtsam.Values) -> gtsam.Ordering:
+    """Elimination order along time, the calibration variables last.
+
+    The graph is a chain in time plus a few global variables (calibration) that
+    touch every magnetometer factor; eliminating sample by sample keeps every
+    clique at one sample's states plus the globals. Measured: 25 % faster than
+    COLAMD with Cholesky, 3.5x with QR.
+    """
+    order = gtsam.Ordering()
+    per_sample = (keys.trunk_pose, keys.trunk_vel, keys.hand_pose, keys.hand_vel)
+    placed = set()
+
+    def put(key):
+        if key not in placed:
+            order.push_back(key)
+            placed.add(key)
+
+    for k in range(n):
+        for f in per_sample:
+            put(f(k))
+        last = k == n - 1
+        if last or bias_block[k + 1] != bias_block[k]:  # a block's biases after its last sample
+            put(keys.trunk_bias(int(bias_block[k])))
+            put(keys.hand_bias(int(bias_block[k])))
+        if last or knot[k + 1] != knot[k]:
+            put(keys.earth_field(int(knot[k])))
+    for key in values.keys():
+        put(key)
+    return order
+
+
+def magnetometer_factors(rec, guess: InitialGuess, layout: CalibrationLayout, options: SmootherOptions,
+                         knot: np.ndarray) -> tuple[gtsam.NonlinearFactorGraph, MagnetometerBatch]:
+    """One magnetometer factor per sample with a valid reading, sigma at the initial guess.
+
+    With the moment, the offsets or the magnetometers calibrated, what is left of
+    the magnet model error is mainly the dipole approximation itself, so the
+    relative error ``options.calibrated_magnet_relative`` replaces the noise's.
+    """
+    setup, noise = rec.setup, options.noise
+    unit = 1.0 if setup.mag_unit == "uT" else 1.0 / setup.earth_field_uT
+    mp = MagneticParams.from_setup(setup)
+    ok = valid_mag(rec.mag, setup.mag_range)
+    y_hat = magnetometer_model(guess.p_tb, guess.R_bt, guess.R_gb, guess.earth_field, mp)
+    earth = earth_field_reading(guess.R_gb, guess.earth_field, mp)
+    if options.calibrated_magnet_relative is not None and (layout.scale or layout.magnet or layout.positions):
+        noise = dataclasses.replace(noise, mag_magnet_relative=options.calibrated_magnet_relative)
+    sigma = magnetometer_sigma(earth, y_hat - earth, noise, unit)      # (N, L)
+    batch = MagnetometerBatch(mp, layout)
+    graph = gtsam.NonlinearFactorGraph()
+    for k in range(rec.n):
+        mags = np.flatnonzero(ok[k])
+        if mags.size:
+            graph.add(batch.add(k, int(knot[k]), rec.mag[k, mags], mags,
+                                magnetometer_noise(sigma[k, mags], options.huber_k)))
+    return graph, batch
+
+
+def build_problem(rec, guess: InitialGuess, options: SmootherOptions) -> Problem:
+    """Graph and initial values for the whole of ``rec`` (a recording or a window of one).
+
+    Parameters
+    ----------
+    rec : fgtrack.types.Recording
+        With the selected magnetometers only.
+    guess : InitialGuess
+        One row per sample of ``rec``.
+    options : SmootherOptions
+        Each window of a long recording is its own problem, with its own gauge.
+
+    Returns
+    -------
+    Problem
+    """
+    setup = rec.setup
+    n, g = rec.n, setup.gravity
+    t = rec.time
+    acc_b, gyr_b = fill_missing(t, rec.base_acc), fill_missing(t, rec.base_gyr)
+    acc_t, gyr_t = fill_missing(t, rec.target_acc), fill_missing(t, rec.target_gyr)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    counts = {}
+    noise = options.noise
+    layout = CalibrationLayout.of(setup, options.calibrate)
+
+    per_sample_bias = not options.bias_spacing
+    bias_block = np.arange(n) if per_sample_bias else knots_of(t, options.bias_spacing)
+    insert_states(values, guess, gyr_b, bias_block)
+    kb_b = lambda k: keys.trunk_bias(int(bias_block[k]))
+    kb_t = lambda k: keys.hand_bias(int(bias_block[k]))
+
+    # --- IMU chains: CombinedImuFactor with per-sample biases, or ImuFactor within bias blocks.
+    weights = interpolation_weights(options.substeps, options.interpolation)
+    if per_sample_bias:
+        params = imu_params(g, options)
+        for k in range(n - 1):
+            for kp, kv, kb, acc, gyr, b in ((keys.trunk_pose, keys.trunk_vel, keys.trunk_bias, acc_b, gyr_b,
+                                              guess.bias_base),
+                                             (keys.hand_pose, keys.hand_vel, keys.hand_bias, acc_t, gyr_t,
+                                              guess.bias_target)):
+                graph.add(gtsam.CombinedImuFactor(kp(k), kv(k), kp(k + 1), kv(k + 1), kb(k), kb(k + 1),
+                                                  preintegrate(params, acc, gyr, t, k, b[k], weights)))
+    else:
+        params = imu_params_plain(g, options)
+        for k in range(n - 1):
+            for kp, kv, kb, acc, gyr, key_b in ((keys.trunk_pose, keys.trunk_vel, kb_b, acc_b, gyr_b, kb_b),
+                                                (keys.hand_pose, keys.hand_vel, kb_t, acc_t, gyr_t, kb_t)):
+                b = values.atConstantBias(key_b(k)).vector()
+                graph.add(gtsam.ImuFactor(kp(k), kv(k), kp(k + 1), kv(k + 1), key_b(k),
+                                          preintegrate(params, acc, gyr, t, k, b, weights, combined=False)))
+        walk = np.r_[np.full(3, noise.acc_bias_walk), np.full(3, noise.gyr_bias_walk)] * np.sqrt(options.bias_spacing)
+        for j in range(1, int(bias_block[-1]) + 1):
+            for kb in (keys.trunk_bias, keys.hand_bias):
+                graph.add(gtsam.BetweenFactorConstantBias(kb(j - 1), kb(j), gtsam.imuBias.ConstantBias(),
+                                                          gtsam.noiseModel.Diagonal.Sigmas(walk)))
+    counts["imu"] = 2 * (n - 1)
+    bias_sigma = np.r_[np.full(3, noise.acc_bias_initial), np.full(3, noise.gyr_bias_initial)]
+    for kb in (keys.trunk_bias(0), keys.hand_bias(0)):
+        graph.add(gtsam.PriorFactorConstantBias(kb, gtsam.imuBias.ConstantBias(),
+                                                gtsam.noiseModel.Diagonal.Sigmas(bias_sigma)))
+
+    # Weak priors on the first velocities: harmless in batch, they make the first fixed-lag steps well posed.
+    for kv in (keys.trunk_vel(0), keys.hand_vel(0)):
+        v0 = values.atVector(kv)
+        graph.add(gtsam.PriorFactorVector(kv, v0, gtsam.noiseModel.Isotropic.Sigma(3, options.initial_velocity_sigma)))
+
+    # --- Gauge: global position (first trunk position) and a seated trunk.
+    graph.add(gtsam.PoseTranslationPrior3D(keys.trunk_pose(0), guess.p_b[0],
+                                           gtsam.noiseModel.Isotropic.Sigma(3, options.first_position_sigma)))
+    stride = max(1, int(round(options.trunk_prior_spacing / rec.dt)))
+    seat = gtsam.noiseModel.Isotropic.Sigma(3, options.trunk_position_sigma)
+    for k in range(stride, n, stride):
+        graph.add(gtsam.PoseTranslationPrior3D(keys.trunk_pose(k), guess.p_b[0], seat))
+    counts["trunk_prior"] = len(range(stride, n, stride)) + 1
+
+    # --- Earth field: 2-D knots (B_x, B_z), B_y = 0 being the heading gauge, with a random walk.
+    unit = 1.0 if setup.mag_unit == "uT" else 1.0 / setup.earth_field_uT
+    knot = knots_of(t, options.field_knot_spacing)
+    n_knots = int(knot[-1]) + 1
+    walk = noise.earth_field_walk_uT * unit * np.sqrt(options.field_knot_spacing)
+    for j in range(n_knots):
+        values.insert(keys.earth_field(j), np.mean(guess.earth_field[knot == j], axis=0)[[0, 2]])
+        if j:
+            graph.add(gtsam.BetweenFactorVector(keys.earth_field(j - 1), keys.earth_field(j), np.zeros(2),
+                                                gtsam.noiseModel.Isotropic.Sigma(2, walk)))
+
+
+    # --- Stillness of each unit (GLRT, centred window): inclination and zero velocity.
+    still_b = detect_still(acc_b, gyr_b - guess.bias_base[:, 3:], g, options.glrt)
+    still_t = detect_still(acc_t, gyr_t - guess.bias_target[:, 3:], g, options.glrt)
+    counts["still_base"], counts["still_target"] = int(still_b.sum()), int(still_t.sum())
+    for still, acc, kp, kb, kv in ((still_b, acc_b, keys.trunk_pose, kb_b, keys.trunk_vel),
+                                   (still_t, acc_t, keys.hand_pose, kb_t, keys.hand_vel)):
+        idx = np.flatnonzero(still)
+        for k in idx:
+            graph.add(zero_velocity_factor(kv(k), options.zupt_sigma))
+        for k in idx[::max(1, options.inclination_stride)]:
+            graph.add(inclination_factor(kp(k), kb(k), acc[k], g, options.inclination_sigma))
+
+    # --- Hand at rest relative to the trunk: relative accelerometer and relative zero velocity.
+    rel = relative_gate(rec, guess, acc_b, gyr_b, acc_t, gyr_t, options)
+    counts["relative_rest"] = int(rel.sum())
+    for k in np.flatnonzero(rel)[::max(1, options.relative_stride)]:
+        acc_b_corr = acc_b[k] - guess.bias_base[k, :3]
+        graph.add(relative_accelerometer_factor(keys.trunk_pose(k), keys.hand_pose(k), kb_t(k),
+                                                acc_t[k], acc_b_corr, options.relative_sigma_acc))
+        if np.linalg.norm(guess.v_tb[k]) > options.relative_gate_speed:
+            continue  # steady relative motion also passes the acceleration gate
+        graph.add(relative_zero_velocity_factor(keys.trunk_pose(k), keys.hand_pose(k), keys.trunk_vel(k),
+                                                keys.hand_vel(k), gyr_b[k] - guess.bias_base[k, 3:],
+                                                options.relative_zupt_sigma))
+
+    # --- Soft measurement-volume bound.
+    volume = MeasurementVolume.around(setup.mag_position, options.volume_reach)
+    for k in range(0, n, max(1, options.volume_stride)):
+        graph.add(volume_factor(keys.trunk_pose(k), keys.hand_pose(k), volume, options.volume_sigma))
+    # --- Magnetometers and calibration; without calibration first if staged.
+    stage1 = None
+    if options.staged and layout != CalibrationLayout():
+        mag1, batch1 = magnetometer_factors(rec, guess, CalibrationLayout(), options, knot)
+        graph1 = gtsam.NonlinearFactorGraph()
+        graph1.push_back(graph)
+        graph1.push_back(mag1)
+        values1 = gtsam.Values(values)
+        stage1 = Problem(graph=graph1, values=values1, knot=knot, bias_block=bias_block, batches=[batch1],
+                         ordering=time_ordering(n, knot, bias_block, values1), counts=dict(counts))
+    mag, batch = magnetometer_factors(rec, guess, layout, options, knot)
+    counts["magnetometer"] = len(batch)
+    graph.push_back(mag)
+    insert_initial(values, setup, layout)
+    graph.push_back(prior_factors(setup, layout))
+    return Problem(graph=graph, values=values, knot=knot, layout=layout, batches=[batch], counts=counts,
+                   ordering=time_ordering(n, knot, bias_block, values), bias_block=bias_block, stage1=stage1)

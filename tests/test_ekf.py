@@ -1,0 +1,342 @@
+"""The causal EKF (fgtrack.ekf) and its initialisation, on simulated trials.
+
+Accuracy tests use short trials; the paper-size benchmark is experiments/benchmark_ekf.py.
+"""
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from fgtrack.cli import main
+from fgtrack.ekf import (MAG_ACCEPTED, MAG_INFLATED, MAG_REJECTED, MAG_UNUSED, B_G, P_TB, EkfOptions,
+                         ErrorStateEkf, hold_missing, run_ekf)
+from fgtrack.errors import InputError
+from fgtrack.initialization import InitOptions, initial_state
+from fgtrack.models.magnetic import MagneticParams
+from fgtrack.models.noise import NoiseParameters
+from fgtrack.recording import read_estimate, write_recording
+from fgtrack.rotations import quat_angle, quat_to_rot, rotation_angle
+from fgtrack.simulation import ImuErrorOptions, MagnetometerErrorOptions, SimulationOptions, simulate
+
+#: Noise parameters matching noise-free (ideal) data: no model error, a small sensor floor.
+IDEAL_NOISE = NoiseParameters(mag_noise_uT=0.02, mag_earth_relative=1e-4, mag_magnet_relative=1e-3)
+
+
+def errors(est, rec, t_from):
+    """RMS position error [m], relative and global orientation errors [deg] for t >= t_from, and the masks."""
+    ref = rec.reference
+    m = rec.time >= t_from
+    pe = np.linalg.norm(est.p_tb - ref.p_tb, axis=1)[m]
+    ro = np.rad2deg(quat_angle(est.q_bt, ref.q_bt))[m]
+    go = np.rad2deg(quat_angle(est.q_gb, ref.q_gb))[m]
+    rms = lambda x: float(np.sqrt(np.mean(x**2)))
+    return rms(pe), rms(ro), rms(go), pe
+
+
+def assert_finite(est, n):
+    for name in ("p_tb", "v_tb", "q_bt", "q_gb", "earth_field", "cov_p_tb"):
+        a = getattr(est, name)
+        assert a.shape[0] == n and np.all(np.isfinite(a)), name
+
+
+@pytest.fixture(scope="module")
+def realistic():
+    """One realistic 30 s trial per condition (packet loss included)."""
+    return {c: simulate(SimulationOptions(condition=c, seed=0, duration=30.0)) for c in (1, 2, 3)}
+
+
+# --------------------------------------------------------------------------- accuracy
+
+
+@pytest.mark.parametrize("condition", [1, 2, 3])
+def test_ideal_data_is_tracked_to_a_millimetre_and_a_tenth_of_a_degree(condition):
+    rec = simulate(SimulationOptions(condition=condition, seed=0, duration=20.0, ideal=True))
+    est = run_ekf(rec, EkfOptions(noise=IDEAL_NOISE))
+    assert_finite(est, rec.n)
+    pos, rel, glob, pe = errors(est, rec, t_from=1.0)
+    assert pos <= 1e-3 and pe.max() <= 5e-3
+    assert rel <= 0.1
+    assert glob <= 0.1
+
+
+@pytest.mark.parametrize("condition", [1, 2, 3])
+def test_realistic_trial_position_error_is_bounded(realistic, condition):
+    rec = realistic[condition]
+    est = run_ekf(rec)
+    assert_finite(est, rec.n)
+    pos, rel, glob, _ = errors(est, rec, t_from=10.0)
+    assert pos <= 0.03, pos
+    assert rel <= 5.0 and glob <= 5.0
+
+
+def white_noise_trial(condition: int, seed: int, duration: float):
+    """The ideal trial (true setup, dipole field) with only the sensors' white noise added."""
+    opts = SimulationOptions(condition=condition, seed=seed, duration=duration).ideal_copy()
+    imu = dataclasses.replace(ImuErrorOptions(), gyr_bias_sigma=0.0, acc_bias_sigma=0.0,
+                              gyr_bias_walk=0.0, acc_bias_walk=0.0)
+    mag = dataclasses.replace(MagnetometerErrorOptions.off(), enabled=True, noise_uT=0.2)
+    return simulate(dataclasses.replace(opts, ideal=False, imu=imu, magnetometer=mag))
+
+
+def test_position_covariance_is_consistent_on_white_noise_runs():
+    # The filter told the truth about the data: white noise only, no biases, no model error.
+    noise = NoiseParameters(mag_earth_relative=0.0, mag_magnet_relative=0.0, gyr_bias_initial=1e-5,
+                            acc_bias_initial=1e-4, gyr_bias_walk=1e-7, acc_bias_walk=1e-6,
+                            earth_field_walk_uT=1e-4)
+    n_runs = 20
+    nees = []
+    for seed in range(n_runs):
+        rec = white_noise_trial(3, seed, 10.0)
+        est = run_ekf(rec, EkfOptions(noise=noise, calibrate=False))
+        d = est.p_tb - rec.reference.p_tb
+        nees.append(np.einsum("ni,nij,nj->n", d, np.linalg.inv(est.cov_p_tb), d))
+    mean = np.mean(nees, axis=0)[rec.time >= 2.0]          # over runs, at each sample
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * n_runs) / n_runs
+    inside = np.mean((mean >= lo) & (mean <= hi))
+    assert lo <= mean.mean() <= hi
+    assert inside >= 0.85, inside
+
+
+# --------------------------------------------------------------------------- initialisation
+
+
+def test_initial_pose_from_the_first_samples_when_the_magnet_is_in_reach():
+    rec = simulate(SimulationOptions(condition=3, seed=0, duration=2.0, ideal=True))
+    params = MagneticParams.from_setup(rec.setup)
+    st = initial_state(rec.base_acc[:3], rec.target_acc[:3], rec.mag[:3], params, IDEAL_NOISE,
+                       1.0 / rec.setup.earth_field_uT)
+    ref = rec.reference
+    assert st.magnet_found
+    assert np.linalg.norm(st.p_tb - ref.p_tb[0]) < 2e-3
+    assert np.rad2deg(rotation_angle(st.R_gb, quat_to_rot(ref.q_gb[0]))) < 0.5
+    assert np.rad2deg(rotation_angle(st.R_bt, quat_to_rot(ref.q_bt[0]))) < 2.0
+    assert st.B_g[1] == 0.0
+
+
+def test_magnet_out_of_reach_gives_the_papers_zero_start():
+    rec = simulate(SimulationOptions(condition=3, seed=0, duration=2.0, ideal=True))
+    far = dataclasses.replace(rec.setup, magnet_moment=rec.setup.magnet_moment * 1e-4)   # "out of reach"
+    params = MagneticParams.from_setup(far)
+    st = initial_state(rec.base_acc[:3], rec.target_acc[:3], rec.mag[:3], params, NoiseParameters(),
+                       1.0 / rec.setup.earth_field_uT, options=InitOptions())
+    assert not st.magnet_found
+    assert np.all(st.p_tb == 0.0)
+    assert np.all(np.diag(st.cov_pose)[:3] >= InitOptions().sigma_position_lost**2)
+
+
+def test_start_out_of_reach_is_located_once_the_magnet_shows(realistic):
+    rec = realistic[1]                    # condition 1 starts with the hand half a metre away
+    est = run_ekf(rec)
+    lost = est.extra["lost"].astype(bool)
+    assert lost[0] and not lost[-1]
+    found = np.argmin(lost)
+    assert found < 5 * 60                 # within a few seconds, not the paper's 10 s
+    pe = np.linalg.norm(est.p_tb - rec.reference.p_tb, axis=1)
+    assert np.median(pe[found + 30: found + 300]) < 0.02
+
+
+# --------------------------------------------------------------------------- state, gauge, options
+
+
+def test_heading_gauge_keeps_the_earth_fields_y_component_zero(realistic):
+    est = run_ekf(realistic[2])
+    assert np.all(est.earth_field[:, 1] == 0.0)
+    assert np.all(est.extra["cov_diag"][:, B_G.start + 1] == 0.0)
+
+
+def test_paper_kinematics_option_runs_and_full_is_better_with_a_turning_trunk(realistic):
+    rec = realistic[2]
+    full = errors(run_ekf(rec), rec, 10.0)[0]
+    paper = errors(run_ekf(rec, EkfOptions(kinematics="paper")), rec, 10.0)[0]
+    assert full < paper
+
+
+def test_bad_options_raise_input_error(realistic):
+    rec = realistic[3]
+    with pytest.raises(InputError):
+        run_ekf(rec, EkfOptions(kinematics="exact"))
+    with pytest.raises(InputError):
+        run_ekf(rec, EkfOptions(magnetometers=(0, 7)))
+    with pytest.raises(InputError):
+        run_ekf(rec, EkfOptions(magnetometers=()))
+
+
+def test_single_magnetometer_case_runs_finite(realistic):
+    rec = realistic[3]
+    est = run_ekf(rec, EkfOptions(magnetometers=(0,)))
+    assert_finite(est, rec.n)
+    assert est.extra["mag_status"].shape == (rec.n, 1)
+
+
+# --------------------------------------------------------------------------- resilience
+
+
+def test_hold_missing_bridges_nan_rows_causally():
+    x = np.arange(15, dtype=float).reshape(5, 3)
+    x[[0, 2, 3]] = np.nan
+    held = hold_missing(x)
+    np.testing.assert_array_equal(held[[0, 1, 2, 3, 4]], x[[1, 1, 1, 1, 4]])
+
+
+def test_missing_samples_skip_their_unit_and_keep_every_row_finite(realistic):
+    rec = realistic[3]
+    lossy = dataclasses.replace(rec, base_acc=rec.base_acc.copy(), base_gyr=rec.base_gyr.copy(),
+                                target_acc=rec.target_acc.copy(), target_gyr=rec.target_gyr.copy(),
+                                mag=rec.mag.copy())
+    rng = np.random.default_rng(1)
+    for arrays in ((lossy.base_acc, lossy.base_gyr), (lossy.target_acc, lossy.target_gyr)):
+        for start in rng.integers(60, rec.n - 20, size=10):
+            for a in arrays:
+                a[start:start + 5] = np.nan                     # bursts of lost IMU packets
+    lossy.mag[300:330, 2] = np.nan                              # one magnetometer silent for 0.5 s
+    lossy.mag[400, :] = np.nan                                  # every magnetometer lost at once
+    est = run_ekf(lossy)
+    assert_finite(est, rec.n)
+    status = est.extra["mag_status"]
+    assert np.all(status[300:330, 2] == MAG_UNUSED) and np.all(status[400] == MAG_UNUSED)
+    assert np.mean(status[300:330, [0, 1, 3]] == MAG_ACCEPTED) > 0.9
+    base = errors(run_ekf(rec), rec, 10.0)[0]
+    assert errors(est, rec, 10.0)[0] < base + 0.005
+
+
+def test_saturated_axes_are_left_out(realistic):
+    rec = realistic[3]
+    # Saturate the strongest 2 % of the readings (the magnet close to a sensor).
+    limit = np.nanpercentile(np.abs(rec.mag), 98)
+    clipped = np.clip(rec.mag, -limit, limit)
+    saturating = dataclasses.replace(rec, mag=clipped, setup=dataclasses.replace(rec.setup, mag_range=limit))
+    unaware = dataclasses.replace(rec, mag=clipped, setup=dataclasses.replace(rec.setup, mag_range=None))
+    est = run_ekf(saturating)
+    assert_finite(est, rec.n)
+    # Taken at face value the clipped axes drag the state; left out they do not.
+    assert errors(est, rec, 10.0)[0] < errors(run_ekf(unaware), rec, 10.0)[0]
+    # A sample with a clipped axis uses the magnetometer's other axes.
+    ekf = ErrorStateEkf(saturating, EkfOptions())
+    k = int(np.argmax(np.any(np.abs(clipped) >= 0.999 * limit, axis=(1, 2))[1:])) + 1
+    for i in range(k + 1):
+        if i:
+            ekf.propagate(i)
+        ekf.update(i)
+    l, a = np.argwhere(np.abs(clipped[k]) >= 0.999 * limit)[0]
+    assert not ekf.use[3 * l + a]
+
+
+def test_a_disturbed_magnetometer_is_gated_out_and_readmitted(realistic):
+    rec = realistic[3]
+    mag = rec.mag.copy()
+    mag[900:1200, 1] += 0.3                                    # 5 s of a local disturbance on magnetometer 1
+    est = run_ekf(dataclasses.replace(rec, mag=mag))
+    status = est.extra["mag_status"]
+    assert np.mean(np.isin(status[900:1200, 1], (MAG_REJECTED, MAG_INFLATED))) > 0.5
+    assert np.mean(status[1300:, 1] == MAG_ACCEPTED) > 0.9
+    assert errors(est, rec, 10.0)[0] < 0.03
+
+
+def test_filter_recovers_from_a_large_state_error(realistic):
+    rec = realistic[3]
+    ekf = ErrorStateEkf(rec, EkfOptions())
+    err = []
+    for k in range(rec.n):
+        if k:
+            ekf.propagate(k)
+        ekf.update(k)
+        if k == 600:
+            ekf.x[P_TB] += np.array([0.15, -0.1, 0.1])         # a 20 cm jump the covariance knows nothing of
+        err.append(np.linalg.norm(ekf.x[P_TB] - rec.reference.p_tb[k]))
+    assert np.median(err[-300:]) < 0.02
+
+
+# --------------------------------------------------------------------------- command line
+
+
+@pytest.fixture(scope="module")
+def recording_file(tmp_path_factory, realistic):
+    path = tmp_path_factory.mktemp("ekf") / "trial.h5"
+    rec = realistic[3]
+    short = dataclasses.replace(rec, time=rec.time[:600], base_acc=rec.base_acc[:600], base_gyr=rec.base_gyr[:600],
+                                target_acc=rec.target_acc[:600], target_gyr=rec.target_gyr[:600], mag=rec.mag[:600],
+                                reference=None)
+    write_recording(path, short)
+    return path
+
+
+def test_cli_filter_writes_a_valid_estimate(recording_file, tmp_path, capsys):
+    out = tmp_path / "est.h5"
+    assert main(["filter", str(recording_file), "-o", str(out)]) == 0
+    est = read_estimate(out)
+    assert est.method == "ekf" and est.p_tb.shape == (600, 3) and est.cov_p_tb.shape == (600, 3, 3)
+    assert main(["filter", str(recording_file), "-o", str(out), "--magnetometers", "0", "--kinematics", "paper"]) == 0
+    assert read_estimate(out).extra["mag_status"].shape == (600, 1)
+
+
+@pytest.mark.parametrize("bad", ["0,4", "a", "1,1", "-1"])
+def test_cli_bad_magnetometer_index_exits_2(recording_file, tmp_path, capsys, bad):
+    assert main(["filter", str(recording_file), "-o", str(tmp_path / "x.h5"), f"--magnetometers={bad}"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "magnetometers" in err
+    assert not (tmp_path / "x.h5").exists()
+
+
+# --------------------------------------------------------------------------- speed
+
+
+@pytest.mark.slow
+def test_a_70_s_trial_runs_at_least_100_times_faster_than_real_time():
+    rec = simulate(SimulationOptions(condition=3, seed=0, duration=70.0))
+    run_ekf(rec)                                                # warm-up (imports, caches)
+    best = min(_timed(rec) for _ in range(3))
+    assert best <= 0.7, best
+
+
+def _timed(rec):
+    start = time.perf_counter()
+    run_ekf(rec)
+    return time.perf_counter() - start
+
+
+# --------------------------------------------------------------------------- model changes made for the filter's speed
+
+
+def test_single_vector_fast_paths_match_the_vectorised_ones():
+    from fgtrack.models.kinematics import _cross
+    from fgtrack.rotations import exp_so3, skew
+
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=(20, 3)) * np.array([[1.0], [1e-5]] * 10)     # large and tiny angles
+    np.testing.assert_allclose(np.stack([exp_so3(x) for x in v]), exp_so3(v), atol=1e-15)
+    np.testing.assert_allclose(np.stack([skew(x) for x in v]), skew(v), atol=0)
+    w = rng.normal(size=(20, 3))
+    np.testing.assert_allclose(np.stack([_cross(a, b) for a, b in zip(v, w)]), np.cross(v, w), atol=1e-15)
+    np.testing.assert_allclose(_cross(v, w), np.cross(v, w), atol=1e-15)
+
+
+def test_strapdown_step_returns_the_start_jacobians_on_request():
+    from fgtrack.models.kinematics import ImuPair, relative_acceleration, strapdown_step
+    from fgtrack.rotations import exp_so3
+
+    rng = np.random.default_rng(4)
+    u0 = ImuPair(*(rng.normal(size=3) for _ in range(4)))
+    u1 = ImuPair(*(rng.normal(size=3) for _ in range(4)))
+    p, v, R_bt, R_gb = rng.normal(size=3), rng.normal(size=3), exp_so3(rng.normal(size=3)), exp_so3(rng.normal(size=3))
+    plain = strapdown_step(p, v, R_bt, R_gb, u0, u1, 0.02)
+    *state, jac = strapdown_step(p, v, R_bt, R_gb, u0, u1, 0.02, jacobians=True)
+    for a, b in zip(plain, state):
+        np.testing.assert_array_equal(a, b)
+    _, ref = relative_acceleration(p, v, R_bt, u0.f_t, u0.f_b, u0.w_b, (u1.w_b - u0.w_b) / 0.02, jacobians=True)
+    for name in ("p", "v", "theta_bt", "target_acc_bias", "base_gyr_bias"):
+        np.testing.assert_allclose(getattr(jac, name), getattr(ref, name), atol=1e-15)
+
+
+def test_magnetometer_sigma_is_the_documented_formula():
+    from fgtrack.models.noise import magnetometer_sigma
+
+    rng = np.random.default_rng(5)
+    e, m = rng.normal(size=(7, 4, 3)), rng.normal(size=(7, 4, 3))
+    nz = NoiseParameters()
+    k = 1 / 49.0
+    expected = np.sqrt((nz.mag_noise_uT * k) ** 2 + (nz.mag_earth_relative * np.linalg.norm(e, axis=-1)) ** 2
+                       + (nz.mag_magnet_relative * np.linalg.norm(m, axis=-1)) ** 2)
+    np.testing.assert_allclose(magnetometer_sigma(e, m, nz, k), expected, rtol=1e-14)

@@ -1,0 +1,227 @@
+"""Robustness of both estimators to the simulator's faults (issue #6).
+
+For each fault, on a realistic condition-3 trial, the position RMS after the
+first SKIP_S seconds must stay within RMS_FACTOR times that of the same seed
+without the fault (everything else the seed draws is unchanged), and the
+estimate must be finite everywhere. The hand out of reach for 20 s is judged
+as the issue states it: bounded while away (the measurement volume holds the
+estimate), recovered within RECOVERY_S of coming back, and the RMS outside the
+excursion and its recovery within RMS_FACTOR of the clean trial's. Both
+estimators must give bit-identical estimates for the same input twice.
+
+Cost: the EKF takes 1-3 s per 30-s trial, the smoother 15-45 s, so the default
+suite runs the EKF on every fault (seed 0) and the smoother on the saturation
+fault and on a short determinism trial; everything else is ``slow``.
+``experiments/robustness.py`` prints the whole table.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fgtrack.evaluation import evaluate
+from fgtrack.models.constraints import MeasurementVolume
+from fgtrack.simulation import SimulationOptions, simulate
+from fgtrack.simulation.faults import FaultOptions
+
+CONDITION = 3
+DURATION = 30.0
+#: Left out at the start of every trial [s].
+SKIP_S = 5.0
+#: Allowed growth of the position RMS with a fault.
+RMS_FACTOR = 1.5
+#: The hand out of reach: leaves at 5 s, 20 s away (plus a 1 s move each way), back on its path at 27 s.
+REACH = (5.0, 22.0)
+REACH_DURATION = 36.0
+RECOVERY_S = 2.0
+#: Out of reach, bounded: the estimate stays within the measurement volume (plus this margin) [m] ...
+VOLUME_MARGIN = 0.2
+#: ... and the error below this [m] (the hand is held about 0.85 m from the panel).
+AWAY_BOUND_M = 1.2
+#: Recovered: from RECOVERY_S after the return on, the largest error is at most the larger of
+#: RECOVERY_FACTOR times the clean trial's over the same samples and that plus RECOVERY_FLOOR_MM.
+RECOVERY_FACTOR = 1.5
+RECOVERY_FLOOR_MM = 10.0
+
+FAULTS = {
+    "packet_loss": FaultOptions(packet_loss=0.10),
+    "gap": FaultOptions(gap=(DURATION / 2, 2.0)),
+    "saturation": FaultOptions(mag_range=50.0),
+    "out_of_reach": FaultOptions(out_of_reach=REACH),
+    "disturbance": FaultOptions(disturbance=(1, DURATION / 3, 10.0)),
+}
+
+
+def _duration(fault: str) -> float:
+    return REACH_DURATION if fault == "out_of_reach" else DURATION
+
+
+def _run(estimator: str, rec):
+    if estimator == "ekf":
+        from fgtrack.ekf import run_ekf
+
+        return run_ekf(rec)
+    from fgtrack.smoother import run_smoother
+
+    return run_smoother(rec)
+
+
+_CACHE: dict = {}
+
+
+def trial(estimator: str, fault: str | None, seed: int, duration: float):
+    """(recording, estimate) of one trial, cached for the session (the clean trial serves every fault)."""
+    key = (estimator, fault, seed, duration)
+    if key not in _CACHE:
+        faults = FAULTS[fault] if fault else FaultOptions()
+        rec = simulate(SimulationOptions(condition=CONDITION, seed=seed, duration=duration, faults=faults))
+        _CACHE[key] = rec, _run(estimator, rec)
+    return _CACHE[key]
+
+
+def errors_mm(rec, est):
+    s = evaluate(rec, est, skip=SKIP_S).series
+    assert s.covered.all()
+    return s.time, s.pos_err_mm
+
+
+def rms(x) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+def assert_finite(est):
+    for name in ("p_tb", "v_tb", "q_bt", "q_gb", "earth_field"):
+        assert np.all(np.isfinite(getattr(est, name))), name
+
+
+def check_fault(estimator: str, fault: str, seed: int) -> None:
+    duration = _duration(fault)
+    rec0, est0 = trial(estimator, None, seed, duration)
+    rec1, est1 = trial(estimator, fault, seed, duration)
+    assert_finite(est1)
+    t, e0 = errors_mm(rec0, est0)
+    _, e1 = errors_mm(rec1, est1)
+    if fault != "out_of_reach":
+        assert rms(e1) <= RMS_FACTOR * rms(e0), f"RMS {rms(e1):.1f} mm with the fault vs {rms(e0):.1f} mm without"
+        return
+    start, length = REACH
+    back = start + length
+    away = (t >= start) & (t < back + RECOVERY_S)
+    after = t >= back + RECOVERY_S
+    # Bounded: inside the measurement volume, no divergence.
+    volume = MeasurementVolume.around(rec1.setup.mag_position, 0.8)
+    p_away = est1.p_tb[(rec1.time >= start) & (rec1.time < back + RECOVERY_S)]
+    excess = np.max(np.abs(p_away - volume.center) - volume.half_size)
+    assert excess <= VOLUME_MARGIN, f"estimate {excess:.3f} m outside the measurement volume"
+    assert e1[away].max() < 1e3 * AWAY_BOUND_M, f"error {e1[away].max():.0f} mm while away"
+    # Recovered within RECOVERY_S of the return.
+    bound = max(RECOVERY_FACTOR * e0[after].max(), e0[after].max() + RECOVERY_FLOOR_MM)
+    assert e1[after].max() <= bound, (f"max error {e1[after].max():.1f} mm from {back + RECOVERY_S:g} s on "
+                                      f"(clean {e0[after].max():.1f} mm)")
+    keep = ~away
+    assert rms(e1[keep]) <= RMS_FACTOR * rms(e0[keep]), (
+        f"RMS outside the excursion {rms(e1[keep]):.1f} mm vs {rms(e0[keep]):.1f} mm without it")
+
+
+# --------------------------------------------------------------------------- known failures
+# Measured with the estimators as of 2026-12-12 07:10 (experiments/robustness.py; "a -> b mm" is the RMS
+# without -> with the fault). Non-strict xfail: the suite stays green and an XPASS shows a failure that
+# went away (then delete its entry).
+
+_SYSTEMATIC = {
+    ("ekf", "gap"): "EKF: during the 2 s gap the held gyroscope input leaves the trunk and hand orientation "
+                    "25-35 deg off; the first updates after it throw the position metres out of the volume "
+                    "(6.3 m, seed 1) and it needs ~7 s to come back (3.2 -> 1055 mm seed 1, 3.1 -> 44 mm seed 0)",
+    ("smoother", "packet_loss"): "smoother bridges lost IMU rows by linear interpolation (fill_missing) and "
+                                 "preintegrates them with the sensor's normal covariance (1.9 -> 7.2 mm seed 0; "
+                                 "the same from a truth initial guess; magnetometer losses alone cost nothing)",
+    ("smoother", "gap"): "smoother interpolates the IMU across the 2 s gap with full confidence; even from a truth "
+                         "initial guess LM does not converge in 30 iterations (112 mm), from the EKF's it ends "
+                         "at 82-895 mm",
+    ("smoother", "disturbance"): "smoother's trial-wide self-calibration absorbs the 10 s disturbance (magnetometer "
+                                 "1's gain map off by 0.11 instead of 0.009), so the error spreads over the whole "
+                                 "trial, 15.6 mm even before the object arrives (1.9 -> 14.2 mm seed 0, 2.5 -> 98 mm "
+                                 "seed 2); with calibrate='none' it stays in the window; Huber k=2 does not "
+                                 "down-weight a persistent offset",
+}
+_EKF_DISTURBANCE = ("EKF rejects the disturbed magnetometer, but mag_recover re-admits it after 10 rejections "
+                    "with its noise inflated to sit on the gate, so its biased readings keep pulling the state "
+                    "(inflated in 50-95 % of the window) and the orientation error lingers after it; with "
+                    "mag_recover disabled the RMS is 3.1-3.4 mm")
+_SPORADIC = {
+    ("ekf", "disturbance", 1): _EKF_DISTURBANCE + " (3.2 -> 30.4 mm)",
+    ("ekf", "disturbance", 2): _EKF_DISTURBANCE + " (3.1 -> 8.7 mm)",
+    ("ekf", "disturbance", 4): _EKF_DISTURBANCE + " (3.0 -> 18.0 mm)",
+    ("ekf", "packet_loss", 1): "EKF: 3.2 -> 5.6 mm (ratio 1.73; cause not isolated: interpolating the lost "
+                               "IMU rows offline does not help)",
+    ("ekf", "saturation", 4): "EKF never locates the magnet (lost all trial, relative orientation ~175 deg off) "
+                              "while 78 % of the magnetometer samples have their x axis saturated (3.0 -> 567 mm)",
+    ("smoother", "saturation", 1): "smoother drops a magnetometer's whole sample when one axis saturates "
+                                   "(valid_mag), 60 % of them here: 2.0 -> 3.2 mm (ratio 1.61)",
+}
+
+
+def _case(estimator: str, fault: str, seed: int, slow: bool = False):
+    marks = [pytest.mark.slow] if slow else []
+    reason = _SYSTEMATIC.get((estimator, fault)) or _SPORADIC.get((estimator, fault, seed))
+    if reason:
+        marks.append(pytest.mark.xfail(reason=reason, strict=False))
+    return pytest.param(estimator, fault, seed, marks=marks, id=f"{estimator}-{fault}-{seed}")
+
+
+CASES = (
+    [_case("ekf", f, 0) for f in FAULTS]
+    + [_case("ekf", f, s, slow=True) for f in FAULTS for s in (1, 2, 3, 4)]
+    + [_case("smoother", "saturation", 0)]
+    + [_case("smoother", f, s, slow=True) for f in FAULTS for s in (0, 1, 2) if (f, s) != ("saturation", 0)]
+)
+
+
+@pytest.mark.parametrize("estimator, fault, seed", CASES)
+def test_fault_keeps_the_position_error_bounded(estimator, fault, seed):
+    check_fault(estimator, fault, seed)
+
+
+@pytest.mark.parametrize("seed", [0, pytest.param(2, marks=pytest.mark.slow), pytest.param(4, marks=pytest.mark.slow)])
+def test_ekf_detects_the_disturbed_magnetometer(seed):
+    # The paper's proposal: detect local disturbances per magnetometer. The EKF's per-magnetometer
+    # gate flags (rejects or inflates) the disturbed one, not the others. Measured share of flagged
+    # samples once the object is ramped in: 1.0 / 0.65 / 1.0 / 1.0 / 0.87 for seeds 0-4 (seed 1 has
+    # the weakest object, 6 uT), at most 0.04 at the other magnetometers.
+    index, start, length = FAULTS["disturbance"].disturbance
+    rec, est = trial("ekf", "disturbance", seed, DURATION)
+    from fgtrack.ekf import MAG_INFLATED, MAG_REJECTED, MAG_UNUSED
+
+    status = est.extra["mag_status"]
+    window = (rec.time >= start + 0.5) & (rec.time < start + length - 0.5)
+    st = status[window]
+    flagged = np.isin(st, (MAG_REJECTED, MAG_INFLATED)).sum(axis=0) / np.maximum((st != MAG_UNUSED).sum(axis=0), 1)
+    assert flagged[index] >= 0.5
+    assert np.all(np.delete(flagged, index) <= 0.1)
+
+
+# --------------------------------------------------------------------------- determinism
+
+
+def _assert_identical(a, b):
+    for name in ("time", "p_tb", "v_tb", "q_bt", "q_gb", "earth_field"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert (a.cov_p_tb is None) == (b.cov_p_tb is None)
+    if a.cov_p_tb is not None:
+        assert np.array_equal(a.cov_p_tb, b.cov_p_tb)
+    assert set(a.extra) == set(b.extra)
+    for name, value in a.extra.items():
+        assert np.array_equal(np.asarray(value), np.asarray(b.extra[name]), equal_nan=True), name
+
+
+MANY = FaultOptions(packet_loss=0.05, gap=(4.0, 1.0), mag_range=60.0, disturbance=(2, 7.0, 3.0))
+
+
+@pytest.mark.parametrize("estimator", ["ekf", "smoother"])
+def test_same_input_gives_bit_identical_estimates(estimator):
+    duration = 12.0 if estimator == "smoother" else DURATION
+    opts = SimulationOptions(condition=CONDITION, seed=5, duration=duration, faults=MANY)
+    a, b = _run(estimator, simulate(opts)), _run(estimator, simulate(opts))
+    assert_finite(a)
+    _assert_identical(a, b)

@@ -1,0 +1,188 @@
+"""The factor-graph smoother: windows, ideal data (stays at / converges to the truth), realistic data, CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fgtrack.errors import InputError
+from fgtrack.models.noise import NoiseParameters
+from fgtrack.rotations import quat_angle, quat_to_rot
+from fgtrack.simulation import SimulationOptions, simulate
+from fgtrack.smoother import SmootherOptions, run_smoother
+from fgtrack.smoother.initial import InitialGuess, from_estimate
+from fgtrack.smoother.problem import interpolation_weights
+from fgtrack.smoother.run import windows
+
+#: Noise model of ideal (error-free) data: tiny magnetometer model errors, so the
+#: magnetometers pin the state and nothing else can pull it off the truth.
+IDEAL_NOISE = NoiseParameters(mag_noise_uT=0.002, mag_earth_relative=5e-5, mag_magnet_relative=5e-4)
+IDEAL = dict(noise=IDEAL_NOISE)
+
+
+def truth_guess(rec) -> InitialGuess:
+    """Initial guess at the simulator's truth (trunk global position/velocity at zero: not in the reference)."""
+    ref, ex = rec.reference, rec.reference.extra
+    n = rec.n
+    return InitialGuess(R_gb=quat_to_rot(ref.q_gb), R_bt=quat_to_rot(ref.q_bt), p_tb=ref.p_tb.copy(),
+                        v_tb=ex["v_tb"].copy(), p_b=np.zeros((n, 3)), v_b=np.zeros((n, 3)),
+                        bias_base=np.hstack([ex["base_acc_bias"], ex["base_gyr_bias"]]),
+                        bias_target=np.hstack([ex["target_acc_bias"], ex["target_gyr_bias"]]),
+                        earth_field=np.array(ex["earth_field"]))
+
+
+def errors(est, rec, t_min=0.0):
+    """(position error max [m], relative orientation max [deg], global orientation max [deg], position RMS [m])."""
+    ref = rec.reference
+    m = rec.time >= t_min
+    d = np.linalg.norm(est.p_tb - ref.p_tb, axis=1)[m]
+    return (d.max(), np.rad2deg(quat_angle(est.q_bt, ref.q_bt)[m]).max(),
+            np.rad2deg(quat_angle(est.q_gb, ref.q_gb)[m]).max(), np.sqrt(np.mean(d**2)))
+
+
+@pytest.fixture(scope="module")
+def ideal_rec():
+    return simulate(SimulationOptions(condition=3, seed=0, duration=8.0, ideal=True))
+
+
+@pytest.fixture(scope="module")
+def ideal_ekf(ideal_rec):
+    from fgtrack.ekf import run_ekf
+    return run_ekf(ideal_rec)
+
+
+def test_windows_cover_every_sample_once():
+    t = np.arange(0, 600.0, 1 / 60)
+    ws = windows(t, 60.0, 10.0)
+    owned = np.zeros(t.size, dtype=int)
+    for k0, k1, own0, own1 in ws:
+        assert k0 <= own0 < own1 <= k1
+        assert t[k1 - 1] - t[k0] <= 60.0 + 10.0 + 1e-9
+        owned[own0:own1] += 1
+    assert np.all(owned == 1)
+    # The switch is away from both window edges.
+    for (k0, k1, own0, own1), nxt in zip(ws[:-1], ws[1:]):
+        assert t[own1] - t[nxt[0]] == pytest.approx(5.0, abs=0.02)
+        assert t[k1 - 1] - t[own1] >= 4.9
+    assert windows(t[:4200], 60.0, 10.0) == [(0, 4200, 0, 4200)]
+
+
+def test_interpolation_weights_sum_to_one_and_integrate_cubics():
+    for scheme in ("linear", "cubic"):
+        w = interpolation_weights(4, scheme)
+        np.testing.assert_allclose(w.sum(axis=1), 1.0)
+    # Midpoint rule over the sub-steps of a cubic through 4 samples: mean over the interval.
+    y = lambda s: 0.3 + s - 0.7 * s**2 + 0.2 * s**3
+    w = interpolation_weights(64, "cubic")
+    mean = (w @ y(np.array([-1.0, 0.0, 1.0, 2.0]))).mean()
+    s = np.linspace(0, 1, 20001)
+    assert mean == pytest.approx(np.trapezoid(y(s), s), abs=1e-4)
+
+
+@pytest.mark.parametrize("bias_spacing", [1.0, 0.0])  # bias blocks + ImuFactor; per-sample CombinedImuFactor
+def test_ideal_data_started_at_truth_stays_there(ideal_rec, bias_spacing):
+    opts = SmootherOptions(bias_spacing=bias_spacing, **IDEAL)
+    est = run_smoother(ideal_rec, opts, initial=truth_guess(ideal_rec))
+    e_p, e_rel, e_glob, _ = errors(est, ideal_rec)
+    assert e_p <= 0.5e-3
+    assert e_rel <= 0.05
+    # Global tilt rests on pseudo-measurements (a "still" unit reads gravity; the simulated
+    # subject still sways a little) and on 8 s of double-integrated acceleration: 0.06 deg measured.
+    assert e_glob <= 0.1
+    assert est.method == "smoother" and est.attrs["converged"]
+    assert est.p_tb.shape == (ideal_rec.n, 3) and np.all(np.isfinite(est.q_gb))
+
+
+def test_ideal_data_from_ekf_converges_to_truth(ideal_rec, ideal_ekf):
+    est = run_smoother(ideal_rec, SmootherOptions(**IDEAL), initial=ideal_ekf)
+    e_p, e_rel, e_glob, _ = errors(est, ideal_rec)
+    assert e_p <= 0.5e-3
+    assert e_rel <= 0.05
+    assert e_glob <= 0.1
+    # ... and far better than where it started.
+    assert errors(ideal_ekf, ideal_rec)[0] > 5 * e_p
+
+
+def test_ekf_and_smoother_agree_within_covariances(ideal_rec, ideal_ekf):
+    est = run_smoother(ideal_rec, SmootherOptions(covariance=True), initial=ideal_ekf)
+    assert est.cov_p_tb.shape == (ideal_rec.n, 3, 3)
+    assert np.all(np.linalg.eigvalsh(est.cov_p_tb) > 0)
+    m = ideal_rec.time >= 2.0  # after the EKF's start-up
+    d = (ideal_ekf.p_tb - est.p_tb)[m]
+    C = (ideal_ekf.cov_p_tb + est.cov_p_tb)[m]
+    d2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(C), d)
+    # Chi-square with 3 dof: 99 % quantile 11.3; allow a few outliers.
+    assert np.mean(d2 < 11.34) > 0.95
+    # The smoother is the more certain of the two.
+    assert np.median(np.trace(est.cov_p_tb[m], axis1=1, axis2=2)) < np.median(
+        np.trace(ideal_ekf.cov_p_tb[m], axis1=1, axis2=2))
+
+
+def test_realistic_short_trial_improves_on_ekf():
+    from fgtrack.ekf import run_ekf
+    rec = simulate(SimulationOptions(condition=3, seed=2, duration=20.0))
+    ekf = run_ekf(rec)
+    est = run_smoother(rec, initial=ekf)
+    rms_s, rms_e = errors(est, rec, 5.0)[3], errors(ekf, rec, 5.0)[3]
+    assert rms_s < 0.5 * rms_e
+    assert rms_s < 5e-3
+    assert 0.9 < float(est.extra["calibration/moment_scale"]) < 1.1
+    assert est.extra["calibration/mag_gain"].shape == (rec.setup.n_mag, 3, 3)
+    for name in ("bias/base_gyr", "bias/target_acc"):
+        assert est.extra[name].shape == (rec.n, 3)
+
+
+def test_magnetometer_subset_and_fixed_lag(ideal_rec, ideal_ekf):
+    opts = SmootherOptions(magnetometers=[0, 2], lag=1.0, **IDEAL)
+    est = run_smoother(ideal_rec, opts, initial=ideal_ekf)
+    assert est.attrs["mode"] == "fixed-lag" and est.attrs["magnetometers"] == "0,2"
+    e_p, e_rel, _, rms = errors(est, ideal_rec, 2.0)
+    assert rms < 2e-3 and e_rel < 1.0
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(calibrate="all"), "calibrate"),
+    (dict(magnetometers=[0, 7]), "magnetometers"),
+    (dict(lag=-1.0), "lag"),
+    (dict(overlap=100.0), "overlap"),
+])
+def test_bad_options_are_input_errors(ideal_rec, ideal_ekf, change, message):
+    with pytest.raises(InputError, match=message):
+        run_smoother(ideal_rec, dataclasses.replace(SmootherOptions(), **change), initial=ideal_ekf)
+
+
+def test_initial_guess_of_wrong_length_is_input_error(ideal_rec, ideal_ekf):
+    short = dataclasses.replace(ideal_ekf, p_tb=ideal_ekf.p_tb[:10])
+    with pytest.raises(InputError, match="initial"):
+        run_smoother(ideal_rec, initial=short)
+
+
+def test_initial_guess_holds_fix_where_ekf_was_lost(ideal_ekf):
+    ekf = dataclasses.replace(ideal_ekf, extra=dict(ideal_ekf.extra))
+    lost = np.zeros(ekf.p_tb.shape[0], dtype=np.int8)
+    lost[:30] = 1
+    ekf.extra["lost"] = lost
+    g = from_estimate(ekf, lost.size)
+    np.testing.assert_allclose(g.p_tb[:30], np.broadcast_to(ekf.p_tb[30], (30, 3)))
+    assert np.all(g.earth_field[:, 1] == 0)
+
+
+def test_cli_end_to_end(tmp_path, capsys):
+    from fgtrack.cli import main
+    from fgtrack.recording import read_estimate, write_recording
+
+    rec = simulate(SimulationOptions(condition=1, seed=3, duration=6.0))
+    path = tmp_path / "trial.h5"
+    write_recording(path, rec)
+    out = tmp_path / "est.h5"
+    assert main(["smooth", str(path), "-o", str(out), "--calibrate", "geometry", "--magnetometers", "0,1,3"]) == 0
+    est = read_estimate(out)
+    assert est.method == "smoother" and est.p_tb.shape == (rec.n, 3)
+    assert est.attrs["calibrate"] == "geometry"
+    assert "calibration/magnet_position" in est.extra
+    assert "smoother" in capsys.readouterr().out
+    assert main(["smooth", str(path), "-o", str(out), "--calibrate", "bogus"]) == 2
+    assert "calibrate" in capsys.readouterr().err
+    assert main(["smooth", str(tmp_path / "missing.h5"), "-o", str(out)]) == 2
