@@ -47,6 +47,17 @@ on the earth field alone and tries the multi-start pose fit of
 :mod:`fgtrack.initialization` whenever the magnet shows; the same fit rescues
 it when a big error has the gates rejecting most magnetometers.
 
+**Faults.** A short IMU loss is bridged by holding the last input with
+process noise growing with its age; beyond ``gap_hold_s`` the held input is
+no longer integrated (the relative pose coasts), and after a gap of
+``gap_reset_s`` or more the orientations and the relative pose are
+re-determined from the first samples back (accelerometer inclinations,
+heading from the magnetometers' common field, the multi-start dipole fit).
+A magnetometer failing its gate while the others agree with the state is
+flagged as locally disturbed and kept out (``extra["mag_disturbed"]``);
+saturated axes are left out of the updates and enter the pose fits as
+one-sided constraints (:class:`fgtrack.initialization.PoseFit`).
+
 Everything that depends only on the measurements (held IMU inputs and gap
 ages, NaN and saturation masks, GLRT flags, gates, visibility of the magnet) is
 computed for the whole recording before the loop, so the per-sample work is a
@@ -55,6 +66,7 @@ fixed set of small numpy operations.
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import asdict, dataclass, field
 
@@ -62,10 +74,11 @@ import numpy as np
 from scipy.stats import chi2
 
 from fgtrack.errors import InputError
-from fgtrack.initialization import InitOptions, PoseFit, initial_state, pose_covariance, solve_pose_fit
+from fgtrack.initialization import (InitOptions, PoseFit, earth_field_b, initial_state, pose_covariance,
+                                   solve_pose_fit, tilt_rotation)
 from fgtrack.models.constraints import MeasurementVolume, zero_velocity_model
 from fgtrack.models.inertial import inclination_model, relative_accelerometer_model
-from fgtrack.models.kinematics import ImuPair, strapdown_step
+from fgtrack.models.kinematics import AccelerationJacobians, ImuPair, strapdown_step
 from fgtrack.models.magnetic import MagneticParams, magnetometer_model
 from fgtrack.models.noise import NoiseParameters, magnetometer_sigma
 from fgtrack.recording import setup_sigma
@@ -119,7 +132,11 @@ class EkfOptions:
     mag_recover : int
         After this many consecutive rejections a magnetometer is used again with
         its noise inflated so that its innovation sits on the gate (so a big
-        state error cannot lock the filter out for good).
+        state error cannot lock the filter out for good) -- unless the other
+        magnetometers agree with the state (at least two, and at least half of
+        the others present, pass their gates): then it is this sensor that is
+        inconsistent (a local disturbance, flagged in ``extra["mag_disturbed"]``)
+        and it stays rejected until its readings fit again.
     glrt_level : GlrtOptions
         The stricter detector (GlrtOptions' defaults, causal) that, with the two
         gates below, decides when a unit's accelerometer reads gravity only.
@@ -175,6 +192,30 @@ class EkfOptions:
         magnetometers and would otherwise read as the magnet's field.
     estimate_moment_scale : bool
         With ``calibrate``: also the moment scale (else it stays 1).
+    gap_reset_s : float, s
+        After an IMU's samples were missing for at least this long, the
+        orientations and the relative pose are re-determined from the data
+        at its first sample back (:meth:`ErrorStateEkf._reset_after_gap`):
+        the inclinations from the accelerometers, the trunk heading from the
+        magnetometers' common field and the relative pose by the multi-start
+        dipole fit, with covariances to match; velocity restarts at zero with
+        ``init.sigma_velocity_moving``. (A held gyroscope input over seconds
+        leaves the orientations tens of degrees off; updates linearised there
+        throw the position out.)
+    gap_hold_s : float, s
+        Once an IMU has been missing this long its held input is no longer
+        integrated: the relative pose then coasts (position on the decaying
+        velocity, relative orientation kept; the trunk's orientation kept too
+        if the base is missing), since a held rate or specific force is wrong
+        by more, the longer it is held, than assuming no motion.
+    gap_velocity_tau : float, s
+        Time constant of that velocity's decay.
+    gap_tilt_floor : float, rad
+        1-sigma of an inclination taken from one accelerometer sample after a
+        gap, added to ...
+    gap_tilt_factor : float
+        ... this times ``| |f| - g | / g`` [rad] (the sample's acceleration
+        read as tilt).
     reacquire_interval : int
         Samples between attempts to (re)locate the magnet by the multi-start
         fit of :mod:`fgtrack.initialization` while the filter has no valid fix
@@ -203,6 +244,11 @@ class EkfOptions:
     gap_jerk: float = 50.0
     reacquire_interval: int = 15
     relinearize_every: int = 2
+    gap_reset_s: float = 0.3
+    gap_hold_s: float = 0.25
+    gap_velocity_tau: float = 0.3
+    gap_tilt_floor: float = np.deg2rad(3.0)
+    gap_tilt_factor: float = 1.0
     calibrate: bool = True
     estimate_moment_scale: bool = True
 
@@ -281,11 +327,23 @@ class _Inputs:
     age_b: np.ndarray         # (N,) int: samples since the base IMU's last valid sample
     age_t: np.ndarray         # (N,) int: the same for the target IMU
     visible: np.ndarray       # (N,) bool: the magnet's field shows in the readings
+    mag_sat: np.ndarray = None     # (N, L, 3) int8: -1 / +1 where an axis is saturated (clipped), else 0
+    mag_limit: float = np.inf      # its limit, unit of /mag
+    gap_end_b: np.ndarray = None   # (N,) bool: the base IMU's first sample after a long gap
+    gap_end_t: np.ndarray = None   # (N,) bool: the same for the target IMU
 
     def __post_init__(self):
         # Python lists of the per-sample flags: indexing them in the loop is
         # several times cheaper than indexing numpy arrays.
-        for name in ("acc_b_ok", "acc_t_ok", "relative", "zupt", "mag_any", "mag_all", "visible", "age_b", "age_t"):
+        n = len(self.time)
+        if self.mag_sat is None:
+            self.mag_sat = np.zeros(self.mag.shape, dtype=np.int8)
+        self.sat_any_list = self.mag_sat.any(axis=(1, 2)).tolist()
+        for name in ("gap_end_b", "gap_end_t"):
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros(n, dtype=bool))
+        for name in ("acc_b_ok", "acc_t_ok", "relative", "zupt", "mag_any", "mag_all", "visible", "age_b", "age_t",
+                     "gap_end_b", "gap_end_t"):
             setattr(self, name + "_list", getattr(self, name).tolist())
         self.inc_b_list = np.isfinite(self.sigma_inc_b).tolist()
         self.inc_t_list = np.isfinite(self.sigma_inc_t).tolist()
@@ -348,26 +406,46 @@ def prepare_inputs(rec: Recording, options: EkfOptions) -> _Inputs:
     with np.errstate(invalid="ignore"):
         relative = acc_b_ok & acc_t_ok & (norm_diff < options.relative_norm_gate) & slow & ~(still_b & still_t)
     mag_valid = np.isfinite(rec.mag)
+    mag_sat = np.zeros(rec.mag.shape, dtype=np.int8)
+    limit = np.inf
     if rec.setup.mag_range is not None:
+        limit = 0.999 * float(rec.setup.mag_range)
         with np.errstate(invalid="ignore"):
-            mag_valid &= np.abs(rec.mag) < 0.999 * rec.setup.mag_range
+            clipped = mag_valid & (np.abs(rec.mag) >= limit)
+        mag_valid &= ~clipped
+        mag_sat[clipped] = np.sign(rec.mag[clipped]).astype(np.int8)
     unit_per_uT = 1.0 if rec.setup.mag_unit == "uT" else 1.0 / rec.setup.earth_field_uT
     earth_norm = rec.setup.earth_field_uT * unit_per_uT
     sigma = float(magnetometer_sigma(np.array([earth_norm, 0.0, 0.0]), np.zeros(3), options.noise, unit_per_uT))
     visible = magnet_visible(rec.mag, mag_valid, MagneticParams.from_setup(rec.setup), earth_norm, sigma,
                              options.init.visible_snr)
+    age_b = samples_since_valid(acc_b_ok & np.all(np.isfinite(rec.base_gyr), axis=1))
+    age_t = samples_since_valid(acc_t_ok & np.all(np.isfinite(rec.target_gyr), axis=1))
+    time = np.asarray(rec.time, dtype=float)
     return _Inputs(
-        time=np.asarray(rec.time, dtype=float), f_b=f_b, w_b=w_b, f_t=f_t, w_t=w_t, visible=visible,
+        time=time, f_b=f_b, w_b=w_b, f_t=f_t, w_t=w_t, visible=visible,
+        gap_end_b=_gap_ends(age_b, time, options.gap_reset_s), gap_end_t=_gap_ends(age_t, time, options.gap_reset_s),
         acc_b_ok=acc_b_ok, acc_t_ok=acc_t_ok, still_b=still_b, still_t=still_t,
         imu=np.stack([f_b, w_b, f_t, w_t], axis=1),
-        age_b=samples_since_valid(acc_b_ok & np.all(np.isfinite(rec.base_gyr), axis=1)),
-        age_t=samples_since_valid(acc_t_ok & np.all(np.isfinite(rec.target_gyr), axis=1)),
+        age_b=age_b, age_t=age_t, mag_sat=mag_sat, mag_limit=limit,
         sigma_inc_b=_inclination_sigma(level_b, acc_b_ok, options),
         sigma_inc_t=_inclination_sigma(level_t, acc_t_ok, options),
         relative=relative, zupt=still_b & still_t,
         mag=np.where(mag_valid, rec.mag, 0.0), mag_valid=mag_valid,
         mag_any=mag_valid.any(axis=(1, 2)), mag_all=mag_valid.all(axis=(1, 2)),
     )
+
+
+def _gap_ends(age: np.ndarray, time: np.ndarray, min_gap: float) -> np.ndarray:
+    """First valid samples after at least ``min_gap`` seconds without one (not the recording's first), (N,) bool."""
+    out = np.zeros(len(age), dtype=bool)
+    if len(age) < 2:
+        return out
+    k = np.flatnonzero((age[1:] == 0) & (age[:-1] > 0)) + 1
+    last = k - age[k - 1] - 1                  # the last valid sample before the gap
+    ok = (last >= 0) & (time[k] - time[np.maximum(last, 0)] >= min_gap)
+    out[k[ok]] = True
+    return out
 
 
 def magnet_visible(mag: np.ndarray, valid: np.ndarray, params: MagneticParams, earth_norm: float,
@@ -406,6 +484,18 @@ def magnet_visible(mag: np.ndarray, valid: np.ndarray, params: MagneticParams, e
             warnings.simplefilter("ignore", RuntimeWarning)     # all-NaN samples
             dev = np.nanmax(np.linalg.norm(z - np.nanmedian(z, axis=1, keepdims=True), axis=-1), axis=1)
         dev = np.where(enough, np.nan_to_num(dev, nan=0.0), 0.0)
+        # Samples with a magnetometer missing axes (saturated): the residual of the
+        # least-squares common field on every valid axis (more axes than its 3 unknowns).
+        partial = (valid.any(axis=2) & ~ok).any(axis=1) & (valid.sum(axis=(1, 2)) >= 5)
+        if partial.any():
+            M = params.calibration @ np.swapaxes(params.mag_rotation, -1, -2)            # (L, 3, 3)
+            w = valid[partial].astype(float)                                            # (n, L, 3)
+            yv = np.where(valid[partial], mag[partial], 0.0)
+            A = np.einsum("nli,lij,lik->njk", w, M, M)
+            b = np.einsum("nli,lij,nli->nj", w, M, yv)
+            B = np.linalg.solve(A + 1e-12 * np.eye(3), b[..., None])[..., 0]
+            res = np.where(valid[partial], yv - np.einsum("lij,nj->nli", M, B), 0.0)
+            dev[partial] = np.maximum(dev[partial], np.abs(res).max(axis=(1, 2)))
     return dev >= snr * sigma
 
 
@@ -479,6 +569,8 @@ class ErrorStateEkf:
             li, ai, ci = np.meshgrid(np.arange(L), np.arange(3), np.arange(9), indexing="ij")
             self.cal_rows = (3 * li + ai).ravel()
             self.cal_cols = (lay.cal.start + 9 * li + ci).ravel()
+            li, ai, ji = np.meshgrid(np.arange(L), np.arange(3), np.arange(3), indexing="ij")
+            self.cal_flat = ((3 * li + ai) * n + lay.cal.start + 9 * li + 3 * ai + ji).ravel()
         # Flat indices of the mags' 3x3 diagonal blocks in an (m_s x m_s) S whose first
         # 3L rows are the mags (one table per possible m_s).
         li, a, b = np.meshgrid(np.arange(L), np.arange(3), np.arange(3), indexing="ij")
@@ -510,17 +602,23 @@ class ErrorStateEkf:
         self.all_accepted = np.full(L, MAG_ACCEPTED, dtype=np.int8)
         self.no_status = np.zeros(L, dtype=np.int8)
         self.no_nis = np.full(L, np.nan)
+        self.no_disturbed = np.zeros(L, dtype=bool)
+        self.disturbed = self.no_disturbed
         self.mag_status, self.mag_nis = self.no_status, self.no_nis
         self.u0 = ImuPair(None, None, None, None)
         self.bias_rows = np.zeros((4, 3))           # rows of inputs.imu: f_b, w_b, f_t, w_t
         self.u1 = ImuPair(None, None, None, None)
+        self.gap_pending_b = self.gap_pending_t = False
+        self.n_gap_resets = 0
 
     def _init_state(self, rec: Recording) -> None:
         o, inp = self.options, self.inputs
         n0 = min(o.init.n_samples, len(inp.time))
         st = initial_state(rec.base_acc[:n0], rec.target_acc[:n0], rec.mag[:n0], self.params, o.noise,
                            self.unit_per_uT, inp.mag_valid[:n0],
-                           still=bool(inp.zupt[n0 - 1]), options=o.init)
+                           still=bool(inp.zupt[n0 - 1]), options=o.init,
+                           saturated=np.where(inp.mag_valid[:n0].any(axis=0), 0, inp.mag_sat[n0 - 1]),
+                           limit=inp.mag_limit)
         self.init = st
         # With one magnetometer a single sample cannot locate the magnet: track
         # from the paper's zero start instead of waiting for a fix.
@@ -563,12 +661,23 @@ class ErrorStateEkf:
         R_bt0 = self.R_bt
         # F is re-linearised every `relinearize_every` samples: it changes little in 17 ms.
         relin = self.Phi is None or k % self.options.relinearize_every == 0
-        out = strapdown_step(x[P_TB], x[V_TB], R_bt0, self.R_gb, u0, u1, dt, self.full, jacobians=relin)
-        x[P_TB], x[V_TB], self.R_bt, self.R_gb = out[:4]
+        age_b, age_t = max(inp.age_b_list[k - 1], inp.age_b_list[k]), max(inp.age_t_list[k - 1], inp.age_t_list[k])
+        hold = self.options.gap_hold_s
+        coast_b, coast_t = age_b * dt > hold, age_t * dt > hold
+        if coast_b or coast_t:
+            relin = relin and not (coast_b and coast_t)
+        out = _strapdown_single(x[P_TB], x[V_TB], R_bt0, self.R_gb, u0, u1, dt, self.full, relin)
+        if coast_b or coast_t:
+            # Held inputs no longer trusted: coast (see EkfOptions.gap_hold_s).
+            x[P_TB] += x[V_TB] * dt
+            x[V_TB] *= np.exp(-dt / self.options.gap_velocity_tau)
+            if not coast_b:
+                self.R_gb = out[3]
+        else:
+            x[P_TB], x[V_TB], self.R_bt, self.R_gb = out[:4]
         if relin:
             self._linearize(out[4], R_bt0, 0.5 * (u0.w_t + u1.w_t), 0.5 * (u0.w_b + u1.w_b))
         qn = self.qn
-        age_b, age_t = max(inp.age_b_list[k - 1], inp.age_b_list[k]), max(inp.age_t_list[k - 1], inp.age_t_list[k])
         if age_b or age_t:
             qn = self._gap_noise(age_b * dt, age_t * dt, dt)
         self._propagate_covariance(dt, qn, fresh=relin)
@@ -640,6 +749,11 @@ class ErrorStateEkf:
         inp = self.inputs
         use = self.use
         use[:] = False
+        if inp.gap_end_b_list[k] or inp.gap_end_t_list[k]:
+            self.gap_pending_b |= inp.gap_end_b_list[k]
+            self.gap_pending_t |= inp.gap_end_t_list[k]
+        if (self.gap_pending_b or self.gap_pending_t) and inp.mag_any_list[k]:
+            self._reset_after_gap(k)
         visible = inp.visible_list[k]
         if visible and (self.lost or 2 * self.n_rejecting > self.L):
             self._try_reacquire(k)
@@ -689,9 +803,7 @@ class ErrorStateEkf:
         params = self.params_earth if self.lost else self.params
         x = self.x
         p, B_g = x[P_TB], x[B_G]
-        y, jac = magnetometer_model(p, self.R_bt, self.R_gb, B_g, params, jacobians=True)
-        # The reading is linear in B_g, so its earth-field part (earth_field_reading) is d y/d B_g B_g.
-        earth = jac.earth_field @ B_g
+        y, earth, d_p, d_bt, d_gb, d_B, d_s, zl = _mag_rows(p, self.R_bt, self.R_gb, B_g, params)
         sig = magnetometer_sigma(earth, y - earth, self.options.noise, self.unit_per_uT)
         Hm, lay = self.Hm, self.layout
         if self.lost:
@@ -699,13 +811,14 @@ class ErrorStateEkf:
             Hm[:, :, P_TB] = 0.0
             Hm[:, :, TH_BT] = 0.0
         else:
-            Hm[:, :, P_TB] = jac.p_tb
-            Hm[:, :, TH_BT] = jac.theta_bt
-        Hm[:, :, B_G] = jac.earth_field
-        Hm[:, :, TH_GB] = jac.theta_gb
+            Hm[:, :, P_TB] = d_p
+            Hm[:, :, TH_BT] = d_bt
+        Hm[:, :, B_G] = d_B
+        Hm[:, :, TH_GB] = d_gb
         if lay.calibrate:
-            self.H[self.cal_rows, self.cal_cols] = jac.calibration.ravel()
-            Hm[:, :, lay.moment_scale] = 0.0 if self.lost else jac.moment_scale
+            # d y_li / d A_l[i, j] = (R_bl^T z_l)_j: the only non-zero entries of the calibration block.
+            self.H.flat[self.cal_flat] = np.repeat(zl, 3, axis=0).ravel()
+            Hm[:, :, lay.moment_scale] = 0.0 if self.lost else d_s
         self.r_mag[:] = self.inputs.mag[k] - y
         self.Rv_mag[:] = (sig * sig)[:, None]
 
@@ -740,11 +853,22 @@ class ErrorStateEkf:
         if complete and self.n_rejecting == 0 and ok.all():
             # The common case: every magnetometer present and consistent.
             self.mag_status, self.mag_nis = self.all_accepted, d2
+            self.disturbed = self.no_disturbed
             return None
         present = np.full(L, True) if complete else dof > 0
-        self.rejections = np.where(ok | ~present, 0, self.rejections + 1)
+        # A magnetometer that fails while the others agree with the state is
+        # itself inconsistent (a local disturbance): it stays rejected and is
+        # not counted towards the recovery, which is for a wrong state (most
+        # magnetometers failing).
+        passed = ok & present
+        n_passed, n_present = int(np.count_nonzero(passed)), int(np.count_nonzero(present))
+        others_ok = n_passed - passed
+        others = n_present - present
+        disturbed = present & ~ok & (others_ok >= 2) & (2 * others_ok >= others)
+        self.disturbed = disturbed
+        self.rejections = np.where(ok | ~present | disturbed, 0, self.rejections + 1)
         self.n_rejecting = int(np.count_nonzero(self.rejections >= self.options.mag_recover))
-        inflate = present & ~ok & (self.rejections >= self.options.mag_recover)
+        inflate = present & ~ok & ~disturbed & (self.rejections >= self.options.mag_recover)
         self.mag_status = np.where(ok & present, MAG_ACCEPTED, np.where(inflate, MAG_INFLATED,
                                    np.where(present, MAG_REJECTED, MAG_UNUSED))).astype(np.int8)
         self.mag_nis = np.where(present, d2, np.nan)
@@ -776,6 +900,13 @@ class ErrorStateEkf:
         keep[rows] = False
         return keep
 
+    def _saturation(self, k: int) -> dict:
+        """PoseFit keywords for sample k's saturated axes."""
+        inp = self.inputs
+        if not inp.sat_any_list[k]:
+            return {}
+        return {"saturated": inp.mag_sat[k], "limit": inp.mag_limit}
+
     def _try_reacquire(self, k: int) -> None:
         """Locate the magnet by the multi-start fit at sample k and restart the pose from it.
 
@@ -794,7 +925,7 @@ class ErrorStateEkf:
         R_gt = self.R_gb @ self.R_bt
         fit = PoseFit(inp.mag[k], valid, self.R_gb, R_gt, self.params, o.noise, self.unit_per_uT,
                       fit_heading=np.count_nonzero(valid) >= 6, B_b=B_b,
-                      orientation_sigma=self._tilt_sigma(R_gt.T @ np.array([0.0, 0.0, 1.0])))
+                      orientation_sigma=self._tilt_sigma(R_gt.T @ np.array([0.0, 0.0, 1.0])), **self._saturation(k))
         res = solve_pose_fit(fit, o.init)
         if res is None or not res.found(o.init):
             return
@@ -805,6 +936,68 @@ class ErrorStateEkf:
                 return
         self._reset_pose(res.p_tb, res.R_bt, pose_covariance(res.cov_pose, o.init))
         self.lost = False
+
+    def _reset_after_gap(self, k: int) -> None:
+        """Re-determine what the data at sample k can after a long IMU gap (see ``EkfOptions.gap_reset_s``).
+
+        After a base gap: the trunk's inclination from its accelerometer and
+        its heading from the magnetometers' common field (the earth field in
+        b fitted jointly with the magnet, as at the start; Wahba's problem with
+        the filter's ``B_g``). After either: the hand's inclination from its
+        accelerometer and the relative pose by the multi-start fit (the
+        filter's orientation and earth field fixed). Covariances of the
+        re-determined parts are restarted, uncorrelated with the rest; if the
+        fit does not find the magnet the filter goes lost (two or more
+        magnetometers) and re-acquires it when it shows.
+        """
+        inp, o = self.inputs, self.options
+        base = self.gap_pending_b
+        self.gap_pending_b = self.gap_pending_t = False
+        self.n_gap_resets += 1
+        valid, y = inp.mag_valid[k], inp.mag[k]
+        f_b, f_t = inp.f_b[k], inp.f_t[k]
+        g = self.gravity
+
+        def tilt_sigma(f):
+            return float(np.hypot(o.gap_tilt_floor, o.gap_tilt_factor * abs(np.linalg.norm(f) - g) / g))
+
+        sig_b, sig_t = tilt_sigma(f_b), tilt_sigma(f_t)
+        R_tilt_t = tilt_rotation(f_t)
+        n_valid = int(np.count_nonzero(valid))
+        if base:
+            R_tilt_b = tilt_rotation(f_b)
+            B_b = None
+            if n_valid >= 9:
+                fit = PoseFit(y, valid, R_tilt_b, R_tilt_t, self.params, o.noise, self.unit_per_uT,
+                              orientation_sigma=sig_t, **self._saturation(k))
+                res = solve_pose_fit(fit, o.init)
+                if res is not None and res.found(o.init):
+                    B_b = res.B_b
+            if B_b is None:
+                full = valid.all(axis=1)
+                B_b = earth_field_b(y, self.params, full) if full.any() else self.R_gb.T @ self.x[B_G]
+            self.R_gb = _wahba(np.array([[0.0, 0.0, 1.0], self.x[B_G]]), np.array([f_b, B_b]),
+                               np.array([1.0 / sig_b**2, 1.0 / np.deg2rad(2.0) ** 2]))
+            P = self.P
+            P[TH_GB, :] = 0.0
+            P[:, TH_GB] = 0.0
+            P[TH_GB, TH_GB] = (sig_b**2 + o.init.sigma_angle**2) * _I3
+        B_b = self.R_gb.T @ self.x[B_G]
+        res = None
+        if n_valid >= 3:
+            fit = PoseFit(y, valid, self.R_gb, R_tilt_t, self.params, o.noise, self.unit_per_uT,
+                          fit_heading=n_valid >= 6, B_b=B_b, orientation_sigma=sig_t, **self._saturation(k))
+            res = solve_pose_fit(fit, o.init)
+        if res is not None and res.found(o.init):
+            cov = pose_covariance(res.cov_pose, o.init)
+            cov[3:, 3:] += sig_t**2 * _I3
+            self._reset_pose(res.p_tb, res.R_bt, cov)
+            self.lost = False
+        else:
+            cov = np.diag([o.init.sigma_position_lost**2] * 3 + [o.init.sigma_relative_heading_lost**2] * 3)
+            self._reset_pose(self.x[P_TB].copy(), self.R_bt, cov)
+            self.lost = self.L >= 2
+            self.last_attempt = -(10**9)
 
     def _tilt_sigma(self, axis: np.ndarray) -> float:
         """1-sigma [rad] of R_bt's error angle perpendicular to ``axis`` (frame t), per axis."""
@@ -892,6 +1085,139 @@ class ErrorStateEkf:
                 P[:, sl] = P[:, sl] @ G.T
 
 
+def _exp3(x: float, y: float, z: float) -> np.ndarray:
+    """Rodrigues' formula for one rotation vector given as floats (as :func:`fgtrack.rotations.exp_so3`)."""
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-8:
+        a = 1 - th2 / 6 + th2 * th2 / 120
+        b = 0.5 - th2 / 24 + th2 * th2 / 720
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1 - math.cos(th)) / th2
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    return np.array([
+        1.0 + b * (x * x - th2), bxy - a * z, bxz + a * y,
+        bxy + a * z, 1.0 + b * (y * y - th2), byz - a * x,
+        bxz - a * y, byz + a * x, 1.0 + b * (z * z - th2),
+    ]).reshape(3, 3)
+
+
+def _rel_acc(p, v, R, ft, fb, w, wd, full):
+    """:func:`fgtrack.models.kinematics.relative_acceleration` on floats (lists), one sample."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    a0 = r00 * ft[0] + r01 * ft[1] + r02 * ft[2] - fb[0]
+    a1 = r10 * ft[0] + r11 * ft[1] + r12 * ft[2] - fb[1]
+    a2 = r20 * ft[0] + r21 * ft[1] + r22 * ft[2] - fb[2]
+    if full:
+        w0, w1, w2 = w
+        p0, p1, p2 = p
+        v0, v1, v2 = v
+        d0, d1, d2 = wd
+        q0, q1, q2 = w1 * p2 - w2 * p1, w2 * p0 - w0 * p2, w0 * p1 - w1 * p0          # w x p
+        a0 -= 2.0 * (w1 * v2 - w2 * v1) + (d1 * p2 - d2 * p1) + (w1 * q2 - w2 * q1)
+        a1 -= 2.0 * (w2 * v0 - w0 * v2) + (d2 * p0 - d0 * p2) + (w2 * q0 - w0 * q2)
+        a2 -= 2.0 * (w0 * v1 - w1 * v0) + (d0 * p1 - d1 * p0) + (w0 * q1 - w1 * q0)
+    return a0, a1, a2
+
+
+def _strapdown_single(p, v, R_bt, R_gb, u0: ImuPair, u1: ImuPair, dt: float, full: bool, jacobians: bool):
+    """:func:`fgtrack.models.kinematics.strapdown_step` for one sample in scalar arithmetic.
+
+    The same integration rule; numpy's per-call overhead dominates these 3-vector
+    operations, so they are done on Python floats (tested against strapdown_step).
+    """
+    wb0, wb1 = u0.w_b.tolist(), u1.w_b.tolist()
+    wt0, wt1 = u0.w_t.tolist(), u1.w_t.tolist()
+    wd = [(b - a) / dt for a, b in zip(wb0, wb1)]
+    wbm = [0.5 * (a + b) for a, b in zip(wb0, wb1)]
+    wtm = [0.5 * (a + b) for a, b in zip(wt0, wt1)]
+    h = 0.5 * dt
+    R_gb1 = R_gb @ _exp3(dt * wbm[0], dt * wbm[1], dt * wbm[2])
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R = R_bt.tolist()
+    # relative rate w_t - R_bt^T w_b at the start, then at the midpoint with R predicted there
+    x0, x1, x2 = wb0
+    R_mid = R_bt @ _exp3(h * (wt0[0] - (r00 * x0 + r10 * x1 + r20 * x2)),
+                         h * (wt0[1] - (r01 * x0 + r11 * x1 + r21 * x2)),
+                         h * (wt0[2] - (r02 * x0 + r12 * x1 + r22 * x2)))
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R_mid.tolist()
+    x0, x1, x2 = wbm
+    R_bt1 = R_bt @ _exp3(dt * (wtm[0] - (m00 * x0 + m10 * x1 + m20 * x2)),
+                         dt * (wtm[1] - (m01 * x0 + m11 * x1 + m21 * x2)),
+                         dt * (wtm[2] - (m02 * x0 + m12 * x1 + m22 * x2)))
+    pl, vl = p.tolist(), v.tolist()
+    ft0 = u0.f_t.tolist()
+    a0 = _rel_acc(pl, vl, R, ft0, u0.f_b.tolist(), wb0, wd, full)
+    pp = [pi + dt * vi + 0.5 * dt * dt * ai for pi, vi, ai in zip(pl, vl, a0)]
+    vp = [vi + dt * ai for vi, ai in zip(vl, a0)]
+    a1 = _rel_acc(pp, vp, R_bt1.tolist(), u1.f_t.tolist(), u1.f_b.tolist(), wb1, wd, full)
+    c = dt * dt / 6.0
+    p1 = np.array([pi + dt * vi + c * (2.0 * ai + bi) for pi, vi, ai, bi in zip(pl, vl, a0, a1)])
+    v1 = np.array([vi + h * (ai + bi) for vi, ai, bi in zip(vl, a0, a1)])
+    if not jacobians:
+        return p1, v1, R_bt1, R_gb1
+    d_theta = -(R_bt @ _skew3(*ft0))
+    if full:
+        W = _skew3(*wb0)
+        d_p = -(_skew3(*wd) + W @ W)
+        d_v = -2.0 * W
+        q = [wb0[1] * pl[2] - wb0[2] * pl[1], wb0[2] * pl[0] - wb0[0] * pl[2], wb0[0] * pl[1] - wb0[1] * pl[0]]
+        d_bg = -(_skew3(*[2.0 * a + b for a, b in zip(vl, q)]) + W @ _skew3(*pl))
+    else:
+        d_p = d_v = d_bg = np.zeros((3, 3))
+    return p1, v1, R_bt1, R_gb1, AccelerationJacobians(p=d_p, v=d_v, theta_bt=d_theta, target_acc_bias=-R_bt,
+                                                       base_gyr_bias=d_bg)
+
+
+def _skew3(x: float, y: float, z: float) -> np.ndarray:
+    return np.array([0.0, -z, y, z, 0.0, -x, -y, x, 0.0]).reshape(3, 3)
+
+
+def _mag_rows(p, R_bt, R_gb, B_g, params: MagneticParams):
+    """:func:`magnetometer_model` for one sample with the Jacobians the filter uses only.
+
+    Returns ``y`` (L, 3), its earth-field part, the Jacobians w.r.t. p_tb,
+    dθ_bt, dθ_gb, B_g (L, 3, 3) each and the moment scale (L, 3, 1), and
+    ``R_bl^T z_l`` (L, 3), which the calibration entries multiply.
+    """
+    k, s = params.field_scale, params.moment_scale
+    R_bl = params.mag_rotation
+    M = params.calibration @ np.swapaxes(R_bl, -1, -2)                 # (L, 3, 3)
+    m_tb = R_bt @ (params.magnet_rotation @ params.magnet_moment)
+    pm = R_bt @ params.magnet_position
+    r = (p + pm) - params.mag_position                                # (L, 3)
+    m_b = s * m_tb
+    B_b = B_g @ R_gb
+    rho2 = (r * r).sum(axis=1)[:, None, None]
+    inv5 = k * rho2**-2.5
+    rr = r[:, :, None] * r[:, None, :]
+    J = (3.0 * rr - rho2 * _I3) * inv5
+    rm = (r @ m_b)[:, None, None]
+    rmT = r[:, :, None] * m_b
+    G = inv5 * (3.0 * (rm * _I3 + rmT + rmT.transpose(0, 2, 1)) - (15.0 / rho2) * rm * rr)
+    Jm = J @ m_tb                                                     # (L, 3): field per unit scale
+    z = B_b + s * Jm
+    MG = M @ G
+    MJ = M @ J
+    d_s = M @ Jm[:, :, None]                                          # (L, 3, 1)
+    earth = M @ B_b
+    y = earth + s * d_s[:, :, 0]
+    d_bt = -(MG @ (skew(pm) @ R_bt) + MJ @ (skew(m_b) @ R_bt))
+    d_gb = M @ skew(B_b)
+    d_B = M @ R_gb.T
+    zl = (z[:, None, :] @ R_bl)[:, 0, :]
+    return y, earth, MG, d_bt, d_gb, d_B, d_s, zl
+
+
+def _wahba(v: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The rotation R minimising ``sum_i w_i |v_i/|v_i| - R u_i/|u_i||^2`` (SVD solution), (3, 3)."""
+    vn = v / np.linalg.norm(v, axis=1, keepdims=True)
+    un = u / np.linalg.norm(u, axis=1, keepdims=True)
+    U, _, Vt = np.linalg.svd((w[:, None] * vn).T @ un)
+    D = np.diag([1.0, 1.0, np.linalg.det(U) * np.linalg.det(Vt)])
+    return U @ D @ Vt
+
+
 def _solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
     """``S^-1 B`` for the (symmetric positive definite, well scaled) innovation covariance.
 
@@ -967,7 +1293,10 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate
         ``base_gyr_bias`` (N, 3); ``cov_diag`` (N, 24) the error-state
         variances; ``mag_status`` (N, L) int8 (0 unused, 1 accepted,
         2 rejected, 3 inflated), ``mag_nis`` (N, L) the normalised innovation
-        squared of each magnetometer (-1 where unused);
+        squared of each magnetometer (-1 where unused); ``mag_disturbed``
+        (N, L) int8: 1 where that magnetometer failed its gate while the others
+        agreed with the state (a local disturbance: rejected, not re-admitted
+        by the recovery rule);
         ``acc_mode`` (N,) int8 (0 none, 1 inclination, 2 relative model);
         ``zupt``, ``still_base``, ``still_target`` (N,) int8; ``lost`` (N,) int8
         (no position fix: start out of reach, before the magnet was located);
@@ -995,6 +1324,7 @@ def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
     cov_p = np.empty((n, 3, 3))
     status = np.zeros((n, L), dtype=np.int8)
     nis = np.empty((n, L))
+    disturbed = np.zeros((n, L), dtype=np.int8)
     acc_mode, zupt, lost = [], [], []
     for k in range(n):
         if k:
@@ -1008,6 +1338,7 @@ def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
         out_cov[k] = P.diagonal()
         status[k] = ekf.mag_status
         nis[k] = ekf.mag_nis
+        disturbed[k] = ekf.disturbed
         acc_mode.append(ekf.acc_mode)
         zupt.append(ekf.zupt_flag)
         lost.append(ekf.lost)
@@ -1015,7 +1346,7 @@ def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
     nis = np.where(status == MAG_UNUSED, -1.0, nis)
     extra = {
         "target_gyr_bias": out_x[:, BG_T], "target_acc_bias": out_x[:, BA_T], "base_gyr_bias": out_x[:, BG_B],
-        "cov_diag": out_cov, "mag_status": status, "mag_nis": nis,
+        "cov_diag": out_cov, "mag_status": status, "mag_nis": nis, "mag_disturbed": disturbed,
         "acc_mode": np.array(acc_mode, dtype=np.int8), "zupt": np.array(zupt, dtype=np.int8),
         "lost": np.array(lost, dtype=np.int8),
         "visible": inp.visible.astype(np.int8),

@@ -219,8 +219,27 @@ def earth_field_b(y: np.ndarray, params: MagneticParams, use=None) -> np.ndarray
     """
     M = params.calibration @ np.swapaxes(params.mag_rotation, -1, -2)
     ok = np.all(np.isfinite(y), axis=1) if use is None else use
+    if not np.any(ok):
+        return earth_field_b_axes(y, params)
     z = np.linalg.solve(M[ok], y[ok][..., None])[..., 0]
     return np.median(z, axis=0)
+
+
+def earth_field_b_axes(y: np.ndarray, params: MagneticParams) -> np.ndarray:
+    """Least-squares earth field in frame b from the finite axes of the readings, (3,).
+
+    For readings where no magnetometer has all three axes (e.g. one axis of
+    each saturated): every finite axis is a linear equation ``y_li = (M_l B_b)_i``.
+    Not robust to the magnet like the median of :func:`earth_field_b`; NaN
+    when fewer than three axes are finite.
+    """
+    M = params.calibration @ np.swapaxes(params.mag_rotation, -1, -2)
+    ok = np.isfinite(y)
+    if np.count_nonzero(ok) < 3:
+        return np.full(3, np.nan)
+    A = M[ok]                                        # (n, 3): the rows of the valid axes
+    sol, _, rank, _ = np.linalg.lstsq(A, y[ok], rcond=None)
+    return sol if rank == 3 else np.full(3, np.nan)
 
 
 @dataclass
@@ -239,6 +258,12 @@ class PoseFit:
     y : (L, 3) array, unit of /mag (anything where ``valid`` is false)
     valid : (L, 3) bool array
         Finite, unsaturated axes.
+    saturated : (L, 3) array of -1, 0, +1, optional
+        Axes clipped at ``-limit`` / ``+limit`` (left out of ``valid``); their
+        predictions are kept beyond the limit by a one-sided (hinge)
+        residual, which resolves fits that the remaining axes leave ambiguous.
+    limit : float
+        The saturation limit, unit of /mag.
     R_ref_b, R_ref_t : (3, 3) arrays
     params : MagneticParams
     noise : NoiseParameters
@@ -263,6 +288,20 @@ class PoseFit:
     fit_heading: bool = True
     B_b: np.ndarray | None = None
     orientation_sigma: float = 0.0
+    saturated: np.ndarray | None = None
+    limit: float = np.inf
+
+    def censored(self, y_pred: np.ndarray, sig: np.ndarray) -> np.ndarray:
+        """Weighted violations of the saturated axes, (..., L, 3): zero where consistent.
+
+        A saturated axis (``saturated`` +1 / -1: clipped at ``+-limit``) says
+        that the field's component is beyond the limit; a prediction inside it
+        is penalised by its distance to the limit in units of the model sigma.
+        """
+        if self.saturated is None:
+            return np.zeros(np.shape(y_pred))
+        gap = self.limit - self.saturated * y_pred
+        return np.where((self.saturated != 0) & (gap > 0), gap, 0.0) / np.asarray(sig)[..., None]
 
     @property
     def n_unknowns(self) -> int:
@@ -371,15 +410,21 @@ def _screen(fit: PoseFit, options: InitOptions):
     sig = magnetometer_sigma(earth_field_reading(eye, B0, fit.params), magnet, fit.noise, fit.unit_per_uT)
     w = np.broadcast_to((1.0 / sig**2)[..., None], magnet.shape)
     B_b = _solve_field_linear(fit, magnet, w) if fit.B_b is None else np.broadcast_to(fit.B_b, p.shape)
-    r = np.where(fit.valid, fit.y - magnet - earth_field_reading(eye, B_b, fit.params), 0.0)
+    pred = magnet + earth_field_reading(eye, B_b, fit.params)
+    r = np.where(fit.valid, fit.y - pred, 0.0)
     cost = np.sum(w * r * r, axis=(-1, -2))
+    if fit.saturated is not None:
+        cost = cost + np.sum(fit.censored(pred, sig) ** 2, axis=(-1, -2))
     parts = [p] + ([psi[:, None]] if fit.fit_heading else []) + ([B_b] if fit.B_b is None else [])
     return np.concatenate(parts, axis=1)[np.argsort(cost)]
 
 
 def _residual(x, fit: PoseFit, weights):
-    y, _, _ = fit.predict(*fit.unpack(x))
-    return ((fit.y - y) * weights)[fit.valid]
+    y, _, sig = fit.predict(*fit.unpack(x))
+    r = ((fit.y - y) * weights)[fit.valid]
+    if fit.saturated is None:
+        return r
+    return np.concatenate([r, fit.censored(y, 1.0 / weights[:, 0])[fit.saturated != 0]])
 
 
 def _jacobian(x, fit: PoseFit, weights):
@@ -392,7 +437,13 @@ def _jacobian(x, fit: PoseFit, weights):
     if fit.B_b is None:
         cols.append(jac.earth_field)
     J = np.concatenate(cols, axis=-1)                                            # (L, 3, n)
-    return -(J * weights[..., None])[fit.valid]
+    out = -(J * weights[..., None])[fit.valid]
+    if fit.saturated is None:
+        return out
+    y, _, _ = fit.predict(p, dpsi, B_b)
+    active = fit.censored(y, 1.0 / weights[:, 0]) > 0
+    Jc = np.where(active[..., None], -fit.saturated[..., None] * J * weights[..., None], 0.0)
+    return np.concatenate([out, Jc[fit.saturated != 0]])
 
 
 def _refine(fit: PoseFit, x0: np.ndarray):
@@ -464,8 +515,9 @@ def _cost_without_magnet(fit: PoseFit) -> float:
     sig = magnetometer_sigma(earth_field_reading(eye, B0, fit.params), zero, fit.noise, fit.unit_per_uT)
     w = np.broadcast_to((1.0 / sig**2)[:, None], fit.y.shape)
     B_b = _solve_field_linear(fit, zero, w) if fit.B_b is None else fit.B_b
-    r = np.where(fit.valid, fit.y - earth_field_reading(eye, B_b, fit.params), 0.0)
-    return float(np.sum(w * r * r))
+    pred = earth_field_reading(eye, B_b, fit.params)
+    r = np.where(fit.valid, fit.y - pred, 0.0)
+    return float(np.sum(w * r * r) + np.sum(fit.censored(pred, sig) ** 2))
 
 
 def pose_covariance(cov: np.ndarray, options: InitOptions) -> np.ndarray:
@@ -483,7 +535,8 @@ def pose_covariance(cov: np.ndarray, options: InitOptions) -> np.ndarray:
 
 
 def initial_state(acc_b, acc_t, mag, params: MagneticParams, noise: NoiseParameters, unit_per_uT: float,
-                  mag_valid=None, still: bool = True, options: InitOptions | None = None) -> InitialState:
+                  mag_valid=None, still: bool = True, options: InitOptions | None = None,
+                  saturated=None, limit: float = np.inf) -> InitialState:
     """Initial state from the first samples of a recording.
 
     Parameters
@@ -501,6 +554,10 @@ def initial_state(acc_b, acc_t, mag, params: MagneticParams, noise: NoiseParamet
     still : bool
         Whether both units start at rest (sets the velocity's initial sigma).
     options : InitOptions, optional
+    saturated : (L, 3) array of -1, 0, +1, optional
+        Axes saturated (at ``+-limit``) in the first samples, see :class:`PoseFit`.
+    limit : float
+        Saturation limit, unit of /mag.
 
     Returns
     -------
@@ -516,17 +573,20 @@ def initial_state(acc_b, acc_t, mag, params: MagneticParams, noise: NoiseParamet
     valid = np.isfinite(y)
     y = np.where(valid, y, 0.0)
     sigma_v = options.sigma_velocity_still if still else options.sigma_velocity_moving
-    fit = PoseFit(y, valid, R_tilt_b, R_tilt_t, params, noise, unit_per_uT, orientation_sigma=options.sigma_angle)
+    fit = PoseFit(y, valid, R_tilt_b, R_tilt_t, params, noise, unit_per_uT, orientation_sigma=options.sigma_angle,
+                  saturated=None if saturated is None or not np.any(saturated) else saturated, limit=limit)
     # 7 unknowns: only with >= 3 magnetometers is there a margin to tell a bad fit.
-    res = solve_pose_fit(fit, options) if np.count_nonzero(valid) >= 9 else None
+    res = solve_pose_fit(fit, options) if np.count_nonzero(valid) >= 8 else None
     if res is not None and res.found(options):
         R_gb, B_g = heading_from_field(R_tilt_b, res.B_b)
         return InitialState(res.p_tb, np.zeros(3), res.R_bt, R_gb, B_g, True, res.cost,
                             pose_covariance(res.cov_pose, options), sigma_v)
     # The paper's start: zero position, large covariance; hand heading aligned with the trunk.
     use = np.all(valid, axis=1)
-    # With no usable magnetometer the heading is arbitrary: field along the trunk's horizontal x.
-    B_b = earth_field_b(y, params, use) if use.any() else R_tilt_b.T @ np.array([1.0, 0.0, 0.0])
+    B_b = earth_field_b(y, params, use) if use.any() else earth_field_b_axes(np.where(valid, y, np.nan), params)
+    if not np.all(np.isfinite(B_b)):
+        # With no usable magnetometer the heading is arbitrary: field along the trunk's horizontal x.
+        B_b = R_tilt_b.T @ np.array([1.0, 0.0, 0.0])
     R_gb, B_g = heading_from_field(R_tilt_b, B_b)
     cov = np.diag([options.sigma_position_lost**2] * 3 + [options.sigma_relative_heading_lost**2] * 3)
     return InitialState(np.zeros(3), np.zeros(3), R_tilt_b.T @ R_tilt_t, R_gb, B_g, False,

@@ -340,3 +340,87 @@ def test_magnetometer_sigma_is_the_documented_formula():
     expected = np.sqrt((nz.mag_noise_uT * k) ** 2 + (nz.mag_earth_relative * np.linalg.norm(e, axis=-1)) ** 2
                        + (nz.mag_magnet_relative * np.linalg.norm(m, axis=-1)) ** 2)
     np.testing.assert_allclose(magnetometer_sigma(e, m, nz, k), expected, rtol=1e-14)
+
+
+def test_fast_magnetometer_rows_match_the_model():
+    # _mag_rows is the filter's single-sample specialisation of magnetometer_model.
+    from fgtrack.ekf import _mag_rows
+    from fgtrack.models.magnetic import MagneticParams, magnetometer_model
+    from fgtrack.rotations import exp_so3
+    from fgtrack.simulation import SimulationOptions, simulate
+
+    rec = simulate(SimulationOptions(condition=3, seed=0, duration=2.0))
+    params = MagneticParams.from_setup(rec.setup)
+    params.moment_scale = 1.02
+    rng = np.random.default_rng(3)
+    p = params.mag_position.mean(axis=0) + rng.normal(0, 0.1, 3)
+    R_bt, R_gb = exp_so3(rng.normal(0, 1, 3)), exp_so3(rng.normal(0, 1, 3))
+    B_g = np.array([20.0, 0.0, -40.0])
+    y, jac = magnetometer_model(p, R_bt, R_gb, B_g, params, jacobians=True)
+    y2, earth, d_p, d_bt, d_gb, d_B, d_s, zl = _mag_rows(p, R_bt, R_gb, B_g, params)
+    for a, b in ((y, y2), (jac.p_tb, d_p), (jac.theta_bt, d_bt), (jac.theta_gb, d_gb),
+                 (jac.earth_field, d_B), (jac.moment_scale, d_s), (jac.earth_field @ B_g, earth)):
+        np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12)
+    cal = np.zeros((len(params.mag_position), 3, 9))
+    for i in range(3):
+        cal[:, i, 3 * i:3 * i + 3] = zl
+    np.testing.assert_allclose(cal, jac.calibration, rtol=1e-10, atol=1e-12)
+
+
+def _fault_trial(seed, duration, **faults):
+    from fgtrack.simulation import SimulationOptions, simulate
+    from fgtrack.simulation.faults import FaultOptions
+
+    return simulate(SimulationOptions(condition=3, seed=seed, duration=duration, faults=FaultOptions(**faults)))
+
+
+def test_long_imu_gap_is_followed_by_a_reset_not_a_divergence():
+    # 2 s without any unit: the held inputs are not integrated (coasting) and the pose is
+    # re-determined from the first samples back, so the error is back to millimetres at once.
+    rec = _fault_trial(1, 14.0, gap=(8.0, 2.0))
+    est = run_ekf(rec)
+    err = 1e3 * np.linalg.norm(est.p_tb - rec.reference.p_tb, axis=1)
+    t = rec.time
+    assert np.all(np.isfinite(est.p_tb))
+    assert err[(t >= 8.0) & (t < 10.0)].max() < 200.0          # coasting through the gap: bounded
+    assert err[(t >= 10.0) & (t < 14.0)].max() < 20.0          # recovered from the first sample back
+
+
+def test_disturbed_magnetometer_is_flagged_and_kept_out():
+    rec = _fault_trial(1, 16.0, disturbance=(1, 5.0, 8.0))
+    est = run_ekf(rec)
+    t = rec.time
+    window = (t >= 6.0) & (t < 12.0)
+    flag = est.extra["mag_disturbed"][window].mean(axis=0)
+    assert flag[1] > 0.5 and np.all(np.delete(flag, 1) < 0.05)
+    assert not np.any(est.extra["mag_status"][window, 1] == MAG_INFLATED)
+    err = 1e3 * np.linalg.norm(est.p_tb - rec.reference.p_tb, axis=1)
+    assert np.sqrt(np.mean(err[t >= 3.0] ** 2)) < 10.0
+
+
+def test_saturated_axes_are_left_out_and_their_limit_used_by_the_start_fit():
+    # Seed 4 with a 50 uT range: most samples have an x axis saturated on every magnetometer.
+    rec = _fault_trial(4, 6.0, mag_range=50.0)
+    est = run_ekf(rec)
+    assert est.attrs["magnet_found_at_start"] == 1
+    err = 1e3 * np.linalg.norm(est.p_tb - rec.reference.p_tb, axis=1)
+    assert np.sqrt(np.mean(err[rec.time >= 2.0] ** 2)) < 15.0
+
+
+@pytest.mark.parametrize("full", [True, False])
+def test_scalar_strapdown_matches_the_model(full):
+    from fgtrack.ekf import _strapdown_single
+    from fgtrack.models.kinematics import ImuPair, strapdown_step
+    from fgtrack.rotations import exp_so3
+
+    rng = np.random.default_rng(7)
+    p, v = rng.normal(0, 0.3, 3), rng.normal(0, 0.5, 3)
+    R_bt, R_gb = exp_so3(rng.normal(0, 1, 3)), exp_so3(rng.normal(0, 1, 3))
+    u0 = ImuPair(*(rng.normal(0, 3, (4, 3))))
+    u1 = ImuPair(*(rng.normal(0, 3, (4, 3))))
+    a = strapdown_step(p, v, R_bt, R_gb, u0, u1, 1 / 60, full, jacobians=True)
+    b = _strapdown_single(p, v, R_bt, R_gb, u0, u1, 1 / 60, full, True)
+    for x, y in zip(a[:4], b[:4]):
+        np.testing.assert_allclose(y, x, rtol=1e-12, atol=1e-14)
+    for name in ("p", "v", "theta_bt", "target_acc_bias", "base_gyr_bias"):
+        np.testing.assert_allclose(getattr(b[4], name), getattr(a[4], name), rtol=1e-12, atol=1e-14)

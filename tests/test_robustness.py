@@ -130,9 +130,9 @@ def check_fault(estimator: str, fault: str, seed: int) -> None:
 # went away (then delete its entry).
 
 _SYSTEMATIC = {
-    ("ekf", "gap"): "EKF: during the 2 s gap the held gyroscope input leaves the trunk and hand orientation "
-                    "25-35 deg off; the first updates after it throw the position metres out of the volume "
-                    "(6.3 m, seed 1) and it needs ~7 s to come back (3.2 -> 1055 mm seed 1, 3.1 -> 44 mm seed 0)",
+    ("ekf", "gap"): "EKF recovers at once after the 2 s gap (RMS outside it unchanged, 3.0-3.3 mm; at most 5-8 mm in "
+                    "the first 2 s after it), but during the 2 s without any data the hand moves 44-132 mm and the "
+                    "coasting estimate is 37-58 mm RMS off, so the whole-trial RMS is 3.5-5.2x the clean one",
     ("smoother", "packet_loss"): "smoother bridges lost IMU rows by linear interpolation (fill_missing) and "
                                  "preintegrates them with the sensor's normal covariance (1.9 -> 7.2 mm seed 0; "
                                  "the same from a truth initial guess; magnetometer losses alone cost nothing)",
@@ -145,18 +145,9 @@ _SYSTEMATIC = {
                                  "seed 2); with calibrate='none' it stays in the window; Huber k=2 does not "
                                  "down-weight a persistent offset",
 }
-_EKF_DISTURBANCE = ("EKF rejects the disturbed magnetometer, but mag_recover re-admits it after 10 rejections "
-                    "with its noise inflated to sit on the gate, so its biased readings keep pulling the state "
-                    "(inflated in 50-95 % of the window) and the orientation error lingers after it; with "
-                    "mag_recover disabled the RMS is 3.1-3.4 mm")
 _SPORADIC = {
-    ("ekf", "disturbance", 1): _EKF_DISTURBANCE + " (3.2 -> 30.4 mm)",
-    ("ekf", "disturbance", 2): _EKF_DISTURBANCE + " (3.1 -> 8.7 mm)",
-    ("ekf", "disturbance", 4): _EKF_DISTURBANCE + " (3.0 -> 18.0 mm)",
     ("ekf", "packet_loss", 1): "EKF: 3.2 -> 5.6 mm (ratio 1.73; cause not isolated: interpolating the lost "
                                "IMU rows offline does not help)",
-    ("ekf", "saturation", 4): "EKF never locates the magnet (lost all trial, relative orientation ~175 deg off) "
-                              "while 78 % of the magnetometer samples have their x axis saturated (3.0 -> 567 mm)",
     ("smoother", "saturation", 1): "smoother drops a magnetometer's whole sample when one axis saturates "
                                    "(valid_mag), 60 % of them here: 2.0 -> 3.2 mm (ratio 1.61)",
 }
