@@ -36,13 +36,22 @@ def earth_field_3d(e: np.ndarray) -> np.ndarray:
     return out
 
 
-def magnetometer_noise(sigma: np.ndarray, huber_k: float | None):
+#: Sigma multiplier of an axis left out of a factor (e.g. saturated): its residual then weighs nothing.
+UNUSED_AXIS_SCALE = 1e6
+
+
+def magnetometer_noise(sigma: np.ndarray, huber_k: float | None, axes: np.ndarray | None = None):
     """Diagonal noise of per-magnetometer sigma (L,) on 3 axes each, Huber-robust if ``huber_k``.
 
     The Huber weight is per component (``Scalar`` reweighting) so that one bad
     axis does not discount the whole sample and ``k`` keeps its meaning in sigmas.
+    ``axes`` (L, 3) bool: the axes to use; the others (e.g. saturated) get
+    ``UNUSED_AXIS_SCALE`` times their sigma, so the factor keeps its shape.
     """
-    base = gtsam.noiseModel.Diagonal.Sigmas(np.repeat(np.asarray(sigma, dtype=float), 3))
+    s = np.repeat(np.asarray(sigma, dtype=float), 3)
+    if axes is not None:
+        s = np.where(np.asarray(axes, dtype=bool).reshape(-1), s, s * UNUSED_AXIS_SCALE)
+    base = gtsam.noiseModel.Diagonal.Sigmas(s)
     if not huber_k:
         return base
     huber = gtsam.noiseModel.mEstimator.Huber.Create(
@@ -174,7 +183,10 @@ class MagnetometerBatch:
         self.params = copy.deepcopy(params)
         self.layout = layout
         self._k, self._j = [], []
+        self._mags, self._y = [], []
         self._cache = None
+        #: (N, L) per-magnetometer sigma the factors were built with (set by the problem builder), or None.
+        self.sigma = None
 
     def __len__(self) -> int:
         return len(self._k)
@@ -185,6 +197,8 @@ class MagnetometerBatch:
         mags = np.array([int(l) for l in mags])
         self._k.append(k)
         self._j.append(j)
+        self._mags.append(mags)
+        self._y.append(np.asarray(y, dtype=float).reshape(-1, 3))
         direct = _direct_error(k, j, y, mags, self.params, self.layout)
         y_flat = np.asarray(y, dtype=float).reshape(-1)
         rows = (3 * mags[:, None] + np.arange(3)).reshape(-1)
@@ -249,6 +263,20 @@ class MagnetometerBatch:
             J_pos=jac.mag_position, J_cal=jac.calibration,
         )
         self._cache = cache
+
+    def residuals(self, values: gtsam.Values, n: int) -> np.ndarray:
+        """(n, L, 3) residuals ``h(x) - y`` of every factor's magnetometers at ``values``; NaN where none."""
+        out = np.full((n, self.params.n_mag, 3), np.nan)
+        if not self._k:
+            return out
+        self.prepare(values, False)
+        try:
+            y_hat = self._cache["y"].reshape(len(self._k), self.params.n_mag, 3)
+            for i, (k, mags, y) in enumerate(zip(self._k, self._mags, self._y)):
+                out[k, mags] = y_hat[i, mags] - y
+        finally:
+            self.clear()
+        return out
 
     def clear(self) -> None:
         """Drop the prepared values (callbacks compute on their own again)."""

@@ -133,23 +133,13 @@ _SYSTEMATIC = {
     ("ekf", "gap"): "EKF recovers at once after the 2 s gap (RMS outside it unchanged, 3.0-3.3 mm; at most 5-8 mm in "
                     "the first 2 s after it), but during the 2 s without any data the hand moves 44-132 mm and the "
                     "coasting estimate is 37-58 mm RMS off, so the whole-trial RMS is 3.5-5.2x the clean one",
-    ("smoother", "packet_loss"): "smoother bridges lost IMU rows by linear interpolation (fill_missing) and "
-                                 "preintegrates them with the sensor's normal covariance (1.9 -> 7.2 mm seed 0; "
-                                 "the same from a truth initial guess; magnetometer losses alone cost nothing)",
-    ("smoother", "gap"): "smoother interpolates the IMU across the 2 s gap with full confidence; even from a truth "
-                         "initial guess LM does not converge in 30 iterations (112 mm), from the EKF's it ends "
-                         "at 82-895 mm",
-    ("smoother", "disturbance"): "smoother's trial-wide self-calibration absorbs the 10 s disturbance (magnetometer "
-                                 "1's gain map off by 0.11 instead of 0.009), so the error spreads over the whole "
-                                 "trial, 15.6 mm even before the object arrives (1.9 -> 14.2 mm seed 0, 2.5 -> 98 mm "
-                                 "seed 2); with calibrate='none' it stays in the window; Huber k=2 does not "
-                                 "down-weight a persistent offset",
+    ("smoother", "gap"): "smoother converges across the 2 s gap and is at clean level outside it (1.8-2.2 mm), but "
+                         "inside the 2 s without any data the bridged motion is up to 40 mm off (7.6 mm RMS over "
+                         "the trial, seed 0, against 1.8 mm clean)",
 }
 _SPORADIC = {
     ("ekf", "packet_loss", 1): "EKF: 3.2 -> 5.6 mm (ratio 1.73; cause not isolated: interpolating the lost "
                                "IMU rows offline does not help)",
-    ("smoother", "saturation", 1): "smoother drops a magnetometer's whole sample when one axis saturates "
-                                   "(valid_mag), 60 % of them here: 2.0 -> 3.2 mm (ratio 1.61)",
 }
 
 

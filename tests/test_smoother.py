@@ -186,3 +186,45 @@ def test_cli_end_to_end(tmp_path, capsys):
     assert main(["smooth", str(path), "-o", str(out), "--calibrate", "bogus"]) == 2
     assert "calibrate" in capsys.readouterr().err
     assert main(["smooth", str(tmp_path / "missing.h5"), "-o", str(out)]) == 2
+
+
+# --------------------------------------------------------------------------- robustness helpers
+
+
+def test_lost_runs_and_interval_inflation():
+    from fgtrack.smoother.problem import interval_inflation, lost_runs
+
+    good = np.ones(40, dtype=bool)
+    good[[5]] = False
+    good[20:26] = False
+    runs = lost_runs(good)
+    assert runs[5] == 1 and np.all(runs[20:26] == 6) and runs[4] == 0 and runs[26] == 0
+    t = np.arange(40) / 60.0
+    rng = np.random.default_rng(0)
+    x = np.cumsum(rng.normal(size=(40, 3)), axis=0)
+    q_a, q_g = interval_inflation(t, x, x, good)
+    assert np.all(q_a[[4, 5]] > 0) and q_a[3] == 0 and q_a[6] == 0
+    assert np.all(q_a[19:26] > q_a[5])       # grows with the gap length
+    assert np.count_nonzero(q_a) == 2 + 7
+
+
+def test_detect_disturbed_flags_only_the_outlying_magnetometer():
+    from fgtrack.smoother.disturbance import detect_disturbed
+
+    rng = np.random.default_rng(1)
+    r = np.abs(rng.normal(size=(600, 4)))
+    r[200:400, 2] += 20.0
+    r[100:110, :] += 20.0                     # all magnetometers alike: the magnet model, not a disturbance
+    flags = detect_disturbed(r, 1 / 60.0)
+    assert flags[210:390, 2].all()
+    assert not np.delete(flags, 2, axis=1).any()
+    assert not flags[:150, 2].any() and not flags[450:, 2].any()
+
+
+def test_magnetometer_noise_leaves_unused_axes_out():
+    from factors.magnetometer import UNUSED_AXIS_SCALE, magnetometer_noise
+
+    axes = np.array([[True, False, True], [True, True, True]])
+    noise = magnetometer_noise(np.array([2.0, 3.0]), None, axes)
+    s = noise.sigmas()
+    assert np.allclose(s, [2.0, 2.0 * UNUSED_AXIS_SCALE, 2.0, 3.0, 3.0, 3.0])

@@ -33,6 +33,22 @@ Gauge and observability (what fixes each direction the data leave free)
   (defaults :data:`fgtrack.recording.DEFAULT_SIGMA`). The moment's direction
   trades off against the hand orientation, so only its scale is estimated.
 
+Faults (issue #6)
+-----------------
+- Lost IMU rows are bridged (linear or cubic Hermite, whichever has the
+  smaller error for that gap length measured on the recording itself) and
+  the intervals touching them are preintegrated with the interpolation
+  error's covariance added, ``e^2 T`` for a gap of duration T (the error is
+  correlated across the gap); across a long gap that is effectively free
+  motion, held by continuity and the soft bounds. Stillness, inclination
+  and relative-rest factors are never put on a bridged sample.
+- Saturated magnetometer axes are left out one by one (a huge sigma on that row).
+- Local disturbances: after the uncalibrated stage, a magnetometer whose
+  whitened residual stays far above the others' (running median, relative
+  test with hysteresis, :mod:`.disturbance`) has those readings left out of the
+  calibrated solve, so the trial-wide calibration cannot absorb it; the flags
+  are ``Estimate.extra["mag_disturbed"]`` (N, L).
+
 Long recordings are smoothed in overlapping windows (``window``, ``overlap``;
 each window its own problem, switched at the middle of the overlap) so memory
 stays bounded; ``lag`` selects the fixed-lag mode (:mod:`.fixed_lag`).

@@ -14,10 +14,11 @@ from factors.magnetometer import earth_field_3d
 from factors.relative import relative_pose, relative_velocity
 from fgtrack.rotations import rot_to_quat
 from fgtrack.smoother.covariance import p_tb_covariance
+from fgtrack.smoother.disturbance import detect_disturbed, whitened_residual
 from fgtrack.smoother.initial import InitialGuess
 from fgtrack.smoother.lm import levenberg_marquardt
 from fgtrack.smoother.options import SmootherOptions
-from fgtrack.smoother.problem import Problem, build_problem, fill_missing
+from fgtrack.smoother.problem import Problem, build_problem, fill_missing, saturated_axes
 
 
 @dataclass
@@ -31,6 +32,8 @@ class StretchResult:
     earth_field : (N, 3) array, unit of /mag
     bias_base, bias_target : (N, 6) arrays, [acc; gyr]
     cov_p_tb : (N, 3, 3) array or None, m^2
+    mag_disturbed : (N, L) bool array or None
+        Magnetometer readings detected as locally disturbed and left out.
     params : MagneticParams
         Calibrated magnetic parameters.
     info : dict
@@ -47,6 +50,7 @@ class StretchResult:
     params: object
     cov_p_tb: np.ndarray | None = None
     info: dict = field(default_factory=dict)
+    mag_disturbed: np.ndarray | None = None
 
 
 def read_states(values: gtsam.Values, problem: Problem, rec, n: int) -> dict:
@@ -94,10 +98,21 @@ def smooth_stretch(rec, guess: InitialGuess, options: SmootherOptions) -> Stretc
     run = lambda p, values, its, tol: levenberg_marquardt(p.graph, values, its, options.lambda_initial, tol,
                                                           options.verbose, p.batches, p.ordering)
     values, iterations, qr_steps = problem.values, 0, 0
+    disturbed = np.zeros((rec.n, rec.setup.n_mag), dtype=bool)
     if problem.stage1 is not None:
         # Only into the right basin: the calibrated stage refines anyway.
         first = run(problem.stage1, problem.stage1.values, options.stage1_iterations, options.stage1_tolerance)
         iterations, qr_steps = first.iterations, first.qr_steps
+        if options.detect_disturbance:
+            # Uncalibrated, a local disturbance stays in its magnetometer's residual: leave those readings out.
+            b1 = problem.stage1.batches[0]
+            res = b1.residuals(first.values, rec.n)
+            res[saturated_axes(rec.mag, rec.setup.mag_range)] = np.nan  # left out of the factors
+            r = whitened_residual(res, b1.sigma)
+            disturbed = detect_disturbed(r, rec.dt, options.disturbance_window, options.disturbance_ratio,
+                                         options.disturbance_floor)
+            if disturbed.any():
+                problem = build_problem(rec, guess, options, exclude=disturbed)
         values = gtsam.Values(problem.values)
         values.update(first.values)  # the states; calibration variables stay at the setup
     lm = run(problem, values, options.max_iterations, options.relative_tolerance)
@@ -109,6 +124,6 @@ def smooth_stretch(rec, guess: InitialGuess, options: SmootherOptions) -> Stretc
     info = dict(iterations=lm.iterations, initial_cost=lm.initial_cost, final_cost=lm.final_cost,
                 converged=lm.converged, solver=lm.solver, qr_steps=lm.qr_steps, build_seconds=t_build, lm_seconds=t_lm,
                 n_factors=problem.graph.size(), n_variables=problem.values.size(),
-                **{f"factors_{k}": v for k, v in problem.counts.items()})
+                mag_disturbed=int(disturbed.sum()), **{f"factors_{k}": v for k, v in problem.counts.items()})
     return StretchResult(params=read_params(lm.values, rec.setup, problem.layout), cov_p_tb=cov, info=info,
-                         **states)
+                         mag_disturbed=disturbed, **states)

@@ -96,6 +96,16 @@ class SmootherOptions:
         Weak priors on both units' first velocities (at the initial guess).
     first_position_sigma : float, m
         Prior on the trunk's first position (global position gauge).
+    detect_disturbance : bool
+        After the uncalibrated stage, leave out the readings of a magnetometer
+        whose whitened residual stays far above the others'
+        (:mod:`fgtrack.smoother.disturbance`; needs ``staged`` and calibration).
+    disturbance_window : float, s
+        Running-median window of that test.
+    disturbance_ratio : float
+        Flag where the magnetometer's running median exceeds this times the others' median ...
+    disturbance_floor : float
+        ... and this many sigmas.
     max_iterations : int
         Levenberg-Marquardt iterations (each: one linearisation).
     lambda_initial : float
@@ -143,6 +153,10 @@ class SmootherOptions:
     trunk_prior_spacing: float = 1.0
     initial_velocity_sigma: float = 1.0
     first_position_sigma: float = 1e-3
+    detect_disturbance: bool = True
+    disturbance_window: float = 1.0
+    disturbance_ratio: float = 3.0
+    disturbance_floor: float = 3.0
     max_iterations: int = 30
     lambda_initial: float = 1e-5
     relative_tolerance: float = 1e-5

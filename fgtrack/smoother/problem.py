@@ -7,7 +7,8 @@ calibration variables of the mode. Factors:
 
 - CombinedImuFactor for each unit and interval, preintegrated in ``substeps``
   sub-steps between interpolated samples (cubic by default; bias random walk included);
-- one magnetometer factor per sample (all valid magnetometers, Huber, per-axis
+- one magnetometer factor per sample (all valid magnetometers, saturated axes
+  left out by a huge sigma, readings detected as locally disturbed left out, Huber, per-axis
   sigma from :func:`fgtrack.models.noise.magnetometer_sigma` at the initial guess);
 - GLRT-gated gravity inclination and zero velocity of each still unit;
 - gated relative accelerometer and relative zero velocity;
@@ -86,26 +87,197 @@ def fill_missing(time: np.ndarray, x: np.ndarray) -> np.ndarray:
     return x
 
 
-def imu_params(gravity: float, options: SmootherOptions) -> gtsam.PreintegrationCombinedParams:
-    """Continuous-time noise of the CombinedImuFactor; frame g z-up, gravity (0, 0, -g)."""
+def lost_runs(good: np.ndarray) -> np.ndarray:
+    """(N,) int: length (samples) of the run of lost samples each sample belongs to, 0 where good."""
+    good = np.asarray(good, dtype=bool)
+    out = np.zeros(good.size, dtype=int)
+    k, n = 0, good.size
+    while k < n:
+        if good[k]:
+            k += 1
+            continue
+        e = k
+        while e < n and not good[e]:
+            e += 1
+        out[k:e] = e - k
+        k = e
+    return out
+
+
+def _hermite(x: np.ndarray, a: int, b: int, s: np.ndarray, good: np.ndarray) -> np.ndarray:
+    """Cubic Hermite between samples a and b (fractions ``s``), slopes from the outer neighbours' differences.
+
+    Equal sample spacing assumed within the stencil; a missing outer neighbour: the chord's slope.
+    """
+    n = x.shape[0]
+    span = b - a
+    chord = (x[b] - x[a]) / span
+    m_a = x[a] - x[a - 1] if a >= 1 and good[a - 1] else chord
+    m_b = x[b + 1] - x[b] if b + 1 < n and good[b + 1] else chord
+    s = s[:, None]
+    s2, s3 = s * s, s * s * s
+    return ((2 * s3 - 3 * s2 + 1) * x[a] + (s3 - 2 * s2 + s) * span * m_a + (-2 * s3 + 3 * s2) * x[b]
+            + (s3 - s2) * span * m_b)
+
+
+def interpolation_errors(x: np.ndarray, good: np.ndarray, span: int) -> tuple[float, float]:
+    """RMS errors (per axis) of bridging ``span - 1`` lost samples, linear and cubic Hermite, from the data.
+
+    Measured on the recording itself: over all good stencils (k-1, k, k + span // 2,
+    k + span, k + span + 1), the midpoint's deviation from each interpolant
+    between k and k + span. No model of the motion.
+    """
+    n = x.shape[0]
+    h = span // 2
+    if span < 2 or n <= span + 2:
+        return 0.0, 0.0
+    k = np.arange(1, n - span - 1)
+    ok = good[k - 1] & good[k] & good[k + h] & good[k + span] & good[k + span + 1]
+    if not ok.any():
+        e = float(np.sqrt(np.mean(np.square(x[good] - np.mean(x[good], axis=0))))) if good.any() else 0.0
+        return e, e
+    k = k[ok]
+    s = h / span
+    line = x[k] + (x[k + span] - x[k]) * s
+    ma, mb = x[k] - x[k - 1], x[k + span + 1] - x[k + span]
+    cubic = ((2 * s**3 - 3 * s**2 + 1) * x[k] + (s**3 - 2 * s**2 + s) * span * ma + (-2 * s**3 + 3 * s**2) * x[k + span]
+             + (s**3 - s**2) * span * mb)
+    return (float(np.sqrt(np.mean(np.square(x[k + h] - line)))),
+            float(np.sqrt(np.mean(np.square(x[k + h] - cubic)))))
+
+
+def bridge(time: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lost rows (NaN) bridged; (filled (N, 3), error (N,) of the interpolant used, 0 on real rows).
+
+    Each run of lost samples between two real ones is bridged by whichever of
+    linear and cubic Hermite interpolation has the smaller error for that gap
+    length on this signal (:func:`interpolation_errors`; noisy signals favour
+    the line on short gaps, smooth ones the cubic). Runs at the ends hold the edge sample.
+    """
+    x = np.array(x, dtype=float)
+    good = np.all(np.isfinite(x), axis=1)
+    err = np.zeros(x.shape[0])
+    if good.all():
+        return x, err
+    if not good.any():
+        return np.zeros_like(x), err
+    filled = fill_missing(time, x)
+    runs = lost_runs(good)
+    cache = {}
+    n = x.shape[0]
+    k = 0
+    while k < n:
+        if good[k]:
+            k += 1
+            continue
+        m = runs[k]
+        a, b = k - 1, k + m
+        if m not in cache:
+            cache[m] = interpolation_errors(filled, good, m + 1)
+        e_lin, e_cub = cache[m]
+        if a >= 0 and b < n:
+            if e_cub < e_lin:
+                filled[k:b] = _hermite(filled, a, b, (np.arange(k, b) - a) / (b - a), good)
+            err[k:b] = min(e_lin, e_cub)
+        else:
+            err[k:b] = max(e_lin, e_cub)
+        k = b
+    return filled, err
+
+
+def interpolation_error(x: np.ndarray, good: np.ndarray, span: int) -> float:
+    """RMS error (per axis) of bridging ``span - 1`` lost samples by linear interpolation, from the data.
+
+    Measured on the recording itself: over all good triples (k, k + span // 2,
+    k + span), the midpoint's deviation from the straight line between the ends
+    (the largest interpolation error of such a gap). No model of the motion.
+    """
+    n = x.shape[0]
+    h = span // 2
+    if span < 2 or n <= span:
+        return 0.0
+    k = np.arange(n - span)
+    ok = good[k] & good[k + h] & good[k + span]
+    if not ok.any():
+        return float(np.sqrt(np.nanmean(np.square(x[good] - np.nanmean(x[good], axis=0))))) if good.any() else 0.0
+    k = k[ok]
+    line = x[k] + (x[k + span] - x[k]) * (h / span)
+    return float(np.sqrt(np.mean(np.square(x[k + h] - line))))
+
+
+def interval_inflation_from(time: np.ndarray, e_acc: np.ndarray, e_gyr: np.ndarray, good: np.ndarray) -> tuple:
+    """As :func:`interval_inflation` from per-sample interpolation errors (:func:`bridge`)."""
+    n = time.size
+    runs = lost_runs(good)
+    q_a, q_g = np.zeros(n - 1), np.zeros(n - 1)
+    if good.all() or n < 2:
+        return q_a, q_g
+    dt = float(np.median(np.diff(time)))
+    for k in range(n - 1):
+        j = k if runs[k] >= runs[k + 1] else k + 1
+        m = runs[j]
+        if m:
+            T = (m + 1) * dt
+            q_a[k], q_g[k] = e_acc[j] ** 2 * T, e_gyr[j] ** 2 * T
+    return q_a, q_g
+
+
+def interval_inflation(time: np.ndarray, acc: np.ndarray, gyr: np.ndarray, good: np.ndarray) -> tuple:
+    """Extra continuous-time variance density of each interval k -> k+1 from interpolated (lost) samples.
+
+    An interval touching a lost sample integrates an interpolated input whose
+    error ``e`` (the data's own :func:`interpolation_error` for that gap length)
+    is correlated across the whole gap of duration ``T``: its integral grows as
+    ``e T``, which a white density ``q`` matches with ``q = e^2 T``. Returns
+    (acc, gyr) arrays of shape (N-1,) in (m/s^2)^2 s and (rad/s)^2 s; 0 where
+    both ends are real samples.
+    """
+    n = time.size
+    runs = lost_runs(good)
+    q_a, q_g = np.zeros(n - 1), np.zeros(n - 1)
+    if good.all() or n < 2:
+        return q_a, q_g
+    dt = float(np.median(np.diff(time)))
+    cache = {}
+    for k in range(n - 1):
+        m = max(runs[k], runs[k + 1])
+        if not m:
+            continue
+        if m not in cache:
+            e_a = interpolation_error(acc, good, m + 1)
+            e_g = interpolation_error(gyr, good, m + 1)
+            T = (m + 1) * dt
+            cache[m] = (e_a**2 * T, e_g**2 * T)
+        q_a[k], q_g[k] = cache[m]
+    return q_a, q_g
+
+
+def imu_params(gravity: float, options: SmootherOptions, extra_acc: float = 0.0,
+               extra_gyr: float = 0.0) -> gtsam.PreintegrationCombinedParams:
+    """Continuous-time noise of the CombinedImuFactor; frame g z-up, gravity (0, 0, -g).
+
+    ``extra_acc``, ``extra_gyr``: variance densities added to the sensor's
+    (an interval bridged by interpolation, :func:`interval_inflation`).
+    """
     noise = options.noise
     p = gtsam.PreintegrationCombinedParams.MakeSharedU(float(gravity))
     eye = np.eye(3)
-    p.setGyroscopeCovariance(noise.gyr_noise_density**2 * eye)
-    p.setAccelerometerCovariance(noise.acc_noise_density**2 * eye)
+    p.setGyroscopeCovariance((noise.gyr_noise_density**2 + extra_gyr) * eye)
+    p.setAccelerometerCovariance((noise.acc_noise_density**2 + extra_acc) * eye)
     p.setIntegrationCovariance(options.integration_sigma**2 * eye)
     p.setBiasAccCovariance(noise.acc_bias_walk**2 * eye)
     p.setBiasOmegaCovariance(noise.gyr_bias_walk**2 * eye)
     return p
 
 
-def imu_params_plain(gravity: float, options: SmootherOptions) -> gtsam.PreintegrationParams:
+def imu_params_plain(gravity: float, options: SmootherOptions, extra_acc: float = 0.0,
+                     extra_gyr: float = 0.0) -> gtsam.PreintegrationParams:
     """As :func:`imu_params` for the ImuFactor (the bias walk is a between-factor of the bias blocks)."""
     noise = options.noise
     p = gtsam.PreintegrationParams.MakeSharedU(float(gravity))
     eye = np.eye(3)
-    p.setGyroscopeCovariance(noise.gyr_noise_density**2 * eye)
-    p.setAccelerometerCovariance(noise.acc_noise_density**2 * eye)
+    p.setGyroscopeCovariance((noise.gyr_noise_density**2 + extra_gyr) * eye)
+    p.setAccelerometerCovariance((noise.acc_noise_density**2 + extra_acc) * eye)
     p.setIntegrationCovariance(options.integration_sigma**2 * eye)
     return p
 
@@ -154,11 +326,17 @@ def knots_of(time: np.ndarray, spacing: float) -> np.ndarray:
     return np.floor((time - time[0]) / spacing + 1e-9).astype(int)
 
 
+def saturated_axes(mag: np.ndarray, mag_range: float | None) -> np.ndarray:
+    """(N, L, 3) bool: components at or beyond the saturation limit."""
+    if mag_range is None:
+        return np.zeros(np.shape(mag), dtype=bool)
+    return np.abs(np.nan_to_num(mag)) >= mag_range
+
+
 def valid_mag(mag: np.ndarray, mag_range: float | None) -> np.ndarray:
-    """(N, L) bool: finite readings that are not saturated."""
+    """(N, L) bool: finite readings with at least one unsaturated axis (saturated axes: :func:`saturated_axes`)."""
     ok = np.all(np.isfinite(mag), axis=-1)
-    if mag_range is not None:
-        ok &= ~np.any(np.abs(np.nan_to_num(mag)) >= mag_range, axis=-1)
+    ok &= ~np.all(saturated_axes(mag, mag_range), axis=-1)
     return ok
 
 
@@ -232,7 +410,8 @@ def time_ordering(n: int, knot: np.ndarray, bias_block: np.ndarray, values: gtsa
 
 
 def magnetometer_factors(rec, guess: InitialGuess, layout: CalibrationLayout, options: SmootherOptions,
-                         knot: np.ndarray) -> tuple[gtsam.NonlinearFactorGraph, MagnetometerBatch]:
+                         knot: np.ndarray, exclude: np.ndarray | None = None
+                         ) -> tuple[gtsam.NonlinearFactorGraph, MagnetometerBatch]:
     """One magnetometer factor per sample with a valid reading, sigma at the initial guess.
 
     With the moment, the offsets or the magnetometers calibrated, what is left of
@@ -243,22 +422,26 @@ def magnetometer_factors(rec, guess: InitialGuess, layout: CalibrationLayout, op
     unit = 1.0 if setup.mag_unit == "uT" else 1.0 / setup.earth_field_uT
     mp = MagneticParams.from_setup(setup)
     ok = valid_mag(rec.mag, setup.mag_range)
+    sat = saturated_axes(rec.mag, setup.mag_range)
+    if exclude is not None:
+        ok &= ~exclude
     y_hat = magnetometer_model(guess.p_tb, guess.R_bt, guess.R_gb, guess.earth_field, mp)
     earth = earth_field_reading(guess.R_gb, guess.earth_field, mp)
     if options.calibrated_magnet_relative is not None and (layout.scale or layout.magnet or layout.positions):
         noise = dataclasses.replace(noise, mag_magnet_relative=options.calibrated_magnet_relative)
     sigma = magnetometer_sigma(earth, y_hat - earth, noise, unit)      # (N, L)
     batch = MagnetometerBatch(mp, layout)
+    batch.sigma = sigma
     graph = gtsam.NonlinearFactorGraph()
     for k in range(rec.n):
         mags = np.flatnonzero(ok[k])
         if mags.size:
             graph.add(batch.add(k, int(knot[k]), rec.mag[k, mags], mags,
-                                magnetometer_noise(sigma[k, mags], options.huber_k)))
+                                magnetometer_noise(sigma[k, mags], options.huber_k, ~sat[k, mags])))
     return graph, batch
 
 
-def build_problem(rec, guess: InitialGuess, options: SmootherOptions) -> Problem:
+def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: np.ndarray | None = None) -> Problem:
     """Graph and initial values for the whole of ``rec`` (a recording or a window of one).
 
     Parameters
@@ -269,6 +452,8 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions) -> Problem
         One row per sample of ``rec``.
     options : SmootherOptions
         Each window of a long recording is its own problem, with its own gauge.
+    exclude : (N, L) bool array, optional
+        Magnetometer readings to leave out (e.g. locally disturbed).
 
     Returns
     -------
@@ -277,8 +462,13 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions) -> Problem
     setup = rec.setup
     n, g = rec.n, setup.gravity
     t = rec.time
-    acc_b, gyr_b = fill_missing(t, rec.base_acc), fill_missing(t, rec.base_gyr)
-    acc_t, gyr_t = fill_missing(t, rec.target_acc), fill_missing(t, rec.target_gyr)
+    real = lambda *xs: np.all(np.stack([np.all(np.isfinite(x), axis=1) for x in xs]), axis=0)
+    good_b, good_t = real(rec.base_acc, rec.base_gyr), real(rec.target_acc, rec.target_gyr)
+    (acc_b, ea_b), (gyr_b, eg_b) = bridge(t, rec.base_acc), bridge(t, rec.base_gyr)
+    (acc_t, ea_t), (gyr_t, eg_t) = bridge(t, rec.target_acc), bridge(t, rec.target_gyr)
+    # Intervals bridged by interpolation: their preintegration gets the interpolation error's covariance.
+    infl_b = interval_inflation_from(t, ea_b, eg_b, good_b)
+    infl_t = interval_inflation_from(t, ea_t, eg_t, good_t)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     counts = {}
@@ -293,23 +483,33 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions) -> Problem
 
     # --- IMU chains: CombinedImuFactor with per-sample biases, or ImuFactor within bias blocks.
     weights = interpolation_weights(options.substeps, options.interpolation)
+    make_params = imu_params if per_sample_bias else imu_params_plain
+    params = make_params(g, options)
+    counts["imu_inflated"] = int(np.count_nonzero(infl_b[0] + infl_b[1])
+                                 + np.count_nonzero(infl_t[0] + infl_t[1]))
+
+    def params_of(infl, k):
+        q_a, q_g = infl[0][k], infl[1][k]
+        return params if not (q_a or q_g) else make_params(g, options, q_a, q_g)
+
     if per_sample_bias:
-        params = imu_params(g, options)
         for k in range(n - 1):
-            for kp, kv, kb, acc, gyr, b in ((keys.trunk_pose, keys.trunk_vel, keys.trunk_bias, acc_b, gyr_b,
-                                              guess.bias_base),
-                                             (keys.hand_pose, keys.hand_vel, keys.hand_bias, acc_t, gyr_t,
-                                              guess.bias_target)):
+            for kp, kv, kb, acc, gyr, b, infl in ((keys.trunk_pose, keys.trunk_vel, keys.trunk_bias, acc_b, gyr_b,
+                                                   guess.bias_base, infl_b),
+                                                  (keys.hand_pose, keys.hand_vel, keys.hand_bias, acc_t, gyr_t,
+                                                   guess.bias_target, infl_t)):
                 graph.add(gtsam.CombinedImuFactor(kp(k), kv(k), kp(k + 1), kv(k + 1), kb(k), kb(k + 1),
-                                                  preintegrate(params, acc, gyr, t, k, b[k], weights)))
+                                                  preintegrate(params_of(infl, k), acc, gyr, t, k, b[k], weights)))
     else:
-        params = imu_params_plain(g, options)
         for k in range(n - 1):
-            for kp, kv, kb, acc, gyr, key_b in ((keys.trunk_pose, keys.trunk_vel, kb_b, acc_b, gyr_b, kb_b),
-                                                (keys.hand_pose, keys.hand_vel, kb_t, acc_t, gyr_t, kb_t)):
+            for kp, kv, kb, acc, gyr, key_b, infl in ((keys.trunk_pose, keys.trunk_vel, kb_b, acc_b, gyr_b, kb_b,
+                                                       infl_b),
+                                                      (keys.hand_pose, keys.hand_vel, kb_t, acc_t, gyr_t, kb_t,
+                                                       infl_t)):
                 b = values.atConstantBias(key_b(k)).vector()
                 graph.add(gtsam.ImuFactor(kp(k), kv(k), kp(k + 1), kv(k + 1), key_b(k),
-                                          preintegrate(params, acc, gyr, t, k, b, weights, combined=False)))
+                                          preintegrate(params_of(infl, k), acc, gyr, t, k, b, weights,
+                                                       combined=False)))
         walk = np.r_[np.full(3, noise.acc_bias_walk), np.full(3, noise.gyr_bias_walk)] * np.sqrt(options.bias_spacing)
         for j in range(1, int(bias_block[-1]) + 1):
             for kb in (keys.trunk_bias, keys.hand_bias):
@@ -348,8 +548,9 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions) -> Problem
 
 
     # --- Stillness of each unit (GLRT, centred window): inclination and zero velocity.
-    still_b = detect_still(acc_b, gyr_b - guess.bias_base[:, 3:], g, options.glrt)
-    still_t = detect_still(acc_t, gyr_t - guess.bias_target[:, 3:], g, options.glrt)
+    # Never on fabricated (interpolated) samples.
+    still_b = detect_still(acc_b, gyr_b - guess.bias_base[:, 3:], g, options.glrt) & good_b
+    still_t = detect_still(acc_t, gyr_t - guess.bias_target[:, 3:], g, options.glrt) & good_t
     counts["still_base"], counts["still_target"] = int(still_b.sum()), int(still_t.sum())
     for still, acc, kp, kb, kv in ((still_b, acc_b, keys.trunk_pose, kb_b, keys.trunk_vel),
                                    (still_t, acc_t, keys.hand_pose, kb_t, keys.hand_vel)):
@@ -360,7 +561,7 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions) -> Problem
             graph.add(inclination_factor(kp(k), kb(k), acc[k], g, options.inclination_sigma))
 
     # --- Hand at rest relative to the trunk: relative accelerometer and relative zero velocity.
-    rel = relative_gate(rec, guess, acc_b, gyr_b, acc_t, gyr_t, options)
+    rel = relative_gate(rec, guess, acc_b, gyr_b, acc_t, gyr_t, options) & good_b & good_t
     counts["relative_rest"] = int(rel.sum())
     for k in np.flatnonzero(rel)[::max(1, options.relative_stride)]:
         acc_b_corr = acc_b[k] - guess.bias_base[k, :3]
@@ -379,14 +580,14 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions) -> Problem
     # --- Magnetometers and calibration; without calibration first if staged.
     stage1 = None
     if options.staged and layout != CalibrationLayout():
-        mag1, batch1 = magnetometer_factors(rec, guess, CalibrationLayout(), options, knot)
+        mag1, batch1 = magnetometer_factors(rec, guess, CalibrationLayout(), options, knot, exclude)
         graph1 = gtsam.NonlinearFactorGraph()
         graph1.push_back(graph)
         graph1.push_back(mag1)
         values1 = gtsam.Values(values)
         stage1 = Problem(graph=graph1, values=values1, knot=knot, bias_block=bias_block, batches=[batch1],
                          ordering=time_ordering(n, knot, bias_block, values1), counts=dict(counts))
-    mag, batch = magnetometer_factors(rec, guess, layout, options, knot)
+    mag, batch = magnetometer_factors(rec, guess, layout, options, knot, exclude)
     counts["magnetometer"] = len(batch)
     graph.push_back(mag)
     insert_initial(values, setup, layout)

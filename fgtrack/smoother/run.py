@@ -79,7 +79,8 @@ def _initial_guess(rec: Recording, initial) -> InitialGuess:
 
 def _combine(rec: Recording, parts: list[tuple[tuple, StretchResult]]) -> dict:
     n = rec.n
-    fields = ("p_tb", "v_tb", "q_bt", "q_gb", "earth_field", "bias_base", "bias_target", "cov_p_tb")
+    fields = ("p_tb", "v_tb", "q_bt", "q_gb", "earth_field", "bias_base", "bias_target", "cov_p_tb",
+              "mag_disturbed")
     out = {}
     for name in fields:
         if getattr(parts[0][1], name) is None:
@@ -144,6 +145,8 @@ def run_smoother(recording: Recording, options: SmootherOptions | None = None, i
         "bias/target_acc": c["bias_target"][:, :3], "bias/target_gyr": c["bias_target"][:, 3:],
         **_calibration(parts),
     }
+    if c["mag_disturbed"] is not None:
+        extra["mag_disturbed"] = c["mag_disturbed"].astype(bool)
     infos = [res.info for _, res in parts]
     attrs = {
         "iterations": int(sum(i["iterations"] for i in infos)),
