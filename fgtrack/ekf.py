@@ -83,7 +83,7 @@ from fgtrack.models.magnetic import MagneticParams, magnetometer_model
 from fgtrack.models.noise import NoiseParameters, magnetometer_sigma
 from fgtrack.recording import setup_sigma
 from fgtrack.models.stillness import GlrtOptions, glrt_statistic
-from fgtrack.rotations import exp_so3, rot_to_quat, skew
+from fgtrack.rotations import exp_so3, exp_so3_floats, rot_to_quat, skew
 from fgtrack.types import Estimate, Recording
 
 #: Slices of the error state (the kinematic part; see :class:`StateLayout` for the rest).
@@ -1085,22 +1085,7 @@ class ErrorStateEkf:
                 P[:, sl] = P[:, sl] @ G.T
 
 
-def _exp3(x: float, y: float, z: float) -> np.ndarray:
-    """Rodrigues' formula for one rotation vector given as floats (as :func:`fgtrack.rotations.exp_so3`)."""
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-8:
-        a = 1 - th2 / 6 + th2 * th2 / 120
-        b = 0.5 - th2 / 24 + th2 * th2 / 720
-    else:
-        th = math.sqrt(th2)
-        a = math.sin(th) / th
-        b = (1 - math.cos(th)) / th2
-    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
-    return np.array([
-        1.0 + b * (x * x - th2), bxy - a * z, bxz + a * y,
-        bxy + a * z, 1.0 + b * (y * y - th2), byz - a * x,
-        bxz - a * y, byz + a * x, 1.0 + b * (z * z - th2),
-    ]).reshape(3, 3)
+
 
 
 def _rel_acc(p, v, R, ft, fb, w, wd, full):
@@ -1133,16 +1118,16 @@ def _strapdown_single(p, v, R_bt, R_gb, u0: ImuPair, u1: ImuPair, dt: float, ful
     wbm = [0.5 * (a + b) for a, b in zip(wb0, wb1)]
     wtm = [0.5 * (a + b) for a, b in zip(wt0, wt1)]
     h = 0.5 * dt
-    R_gb1 = R_gb @ _exp3(dt * wbm[0], dt * wbm[1], dt * wbm[2])
+    R_gb1 = R_gb @ exp_so3_floats(dt * wbm[0], dt * wbm[1], dt * wbm[2])
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R = R_bt.tolist()
     # relative rate w_t - R_bt^T w_b at the start, then at the midpoint with R predicted there
     x0, x1, x2 = wb0
-    R_mid = R_bt @ _exp3(h * (wt0[0] - (r00 * x0 + r10 * x1 + r20 * x2)),
+    R_mid = R_bt @ exp_so3_floats(h * (wt0[0] - (r00 * x0 + r10 * x1 + r20 * x2)),
                          h * (wt0[1] - (r01 * x0 + r11 * x1 + r21 * x2)),
                          h * (wt0[2] - (r02 * x0 + r12 * x1 + r22 * x2)))
     (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R_mid.tolist()
     x0, x1, x2 = wbm
-    R_bt1 = R_bt @ _exp3(dt * (wtm[0] - (m00 * x0 + m10 * x1 + m20 * x2)),
+    R_bt1 = R_bt @ exp_so3_floats(dt * (wtm[0] - (m00 * x0 + m10 * x1 + m20 * x2)),
                          dt * (wtm[1] - (m01 * x0 + m11 * x1 + m21 * x2)),
                          dt * (wtm[2] - (m02 * x0 + m12 * x1 + m22 * x2)))
     pl, vl = p.tolist(), v.tolist()

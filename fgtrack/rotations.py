@@ -145,7 +145,14 @@ def exp_so3(phi: np.ndarray) -> np.ndarray:
 
 def _exp_so3_single(phi: np.ndarray) -> np.ndarray:
     """:func:`exp_so3` of one (3,) vector in scalar arithmetic (4 us instead of 20 us per call)."""
-    x, y, z = phi.tolist()
+    return exp_so3_floats(*phi.tolist())
+
+
+def exp_so3_floats(x: float, y: float, z: float) -> np.ndarray:
+    """:func:`exp_so3` of one rotation vector given as three floats [rad], -> (3, 3).
+
+    Scalar arithmetic: for per-sample loops, where numpy's call overhead dominates.
+    """
     th2 = x * x + y * y + z * z
     if th2 < 1e-8:
         a = 1 - th2 / 6 + th2 * th2 / 120
