@@ -71,6 +71,7 @@ import warnings
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+from numpy.linalg import _umath_linalg
 from scipy.stats import chi2
 
 from fgtrack.errors import InputError
@@ -97,6 +98,9 @@ MAG_UNUSED, MAG_ACCEPTED, MAG_REJECTED, MAG_INFLATED = 0, 1, 2, 3
 ACC_NONE, ACC_INCLINATION, ACC_RELATIVE = 0, 1, 2
 
 _I3 = np.eye(3)
+#: numpy's inverse gufunc without np.linalg.inv's Python checks (same LAPACK routine, same result):
+#: its wrapper costs more than inverting these small matrices. Inputs are finite, square, float64.
+_inv = _umath_linalg.inv
 
 
 @dataclass
@@ -526,6 +530,8 @@ class ErrorStateEkf:
         self.gravity = rec.setup.gravity
         self.unit_per_uT = 1.0 if rec.setup.mag_unit == "uT" else 1.0 / rec.setup.earth_field_uT
         self.volume = options.volume or MeasurementVolume.around(rec.setup.mag_position, 0.8)
+        self.volume_center = np.asarray(self.volume.center, dtype=float).reshape(3).tolist()
+        self.volume_half = np.broadcast_to(np.asarray(self.volume.half_size, dtype=float), (3,)).tolist()
         self.inputs = prepare_inputs(rec, options)
         self.layout = StateLayout(self.L, options.calibrate)
         self.x = np.zeros(self.layout.n)
@@ -539,6 +545,7 @@ class ErrorStateEkf:
         self.params_earth = MagneticParams.from_setup(rec.setup)
         self.params_earth.calibration = self.params.calibration
         self.params_earth.moment_scale = 0.0
+        self.mag_const = _mag_constants(self.params)
         self._allocate()
         self._init_state(rec)
 
@@ -571,11 +578,21 @@ class ErrorStateEkf:
             self.cal_cols = (lay.cal.start + 9 * li + ci).ravel()
             li, ai, ji = np.meshgrid(np.arange(L), np.arange(3), np.arange(3), indexing="ij")
             self.cal_flat = ((3 * li + ai) * n + lay.cal.start + 9 * li + 3 * ai + ji).ravel()
+            # The same entries as an (L, 3, 3) strided view of H: [l, a, j] -> H[3l + a, cal + 9l + 3a + j].
+            st = self.H.strides[1]
+            self.H_cal = np.lib.stride_tricks.as_strided(
+                self.H[:, lay.cal.start:], shape=(L, 3, 3), strides=((3 * n + 9) * st, (n + 3) * st, st))
+            probe = np.arange(9.0 * L).reshape(L, 3, 3)
+            self.H_cal[:] = probe
+            assert np.array_equal(self.H.flat[self.cal_flat], probe.ravel())
+            self.H_cal[:] = 0.0
         # Flat indices of the mags' 3x3 diagonal blocks in an (m_s x m_s) S whose first
         # 3L rows are the mags (one table per possible m_s).
         li, a, b = np.meshgrid(np.arange(L), np.arange(3), np.arange(3), indexing="ij")
         self.block_idx_of = {ms: (3 * li + a) * ms + 3 * li + b for ms in range(3 * L, self.m + 1)}
         self.diag_idx = np.arange(self.m) * (self.m + 1)
+        self.ms_slice = lay.moment_scale
+        self.idx_of = {}                            # rows used, by (all mags, base acc, target acc, zupt)
         self.A = np.zeros((N_STATE, N_STATE))
         self.A[P_TB, V_TB] = _I3
         self.A[TH_BT, BG_T] = -_I3
@@ -605,9 +622,11 @@ class ErrorStateEkf:
         self.no_disturbed = np.zeros(L, dtype=bool)
         self.disturbed = self.no_disturbed
         self.mag_status, self.mag_nis = self.no_status, self.no_nis
-        self.u0 = ImuPair(None, None, None, None)
-        self.bias_rows = np.zeros((4, 3))           # rows of inputs.imu: f_b, w_b, f_t, w_t
-        self.u1 = ImuPair(None, None, None, None)
+        self.imu_list = self.inputs.imu.tolist()    # (N, 4, 3) nested lists: f_b, w_b, f_t, w_t
+        self.time_list = self.inputs.time.tolist()
+        nz = self.options.noise                    # magnetometer_sigma's coefficients, squared
+        self.sig_floor2 = (nz.mag_noise_uT * self.unit_per_uT) ** 2
+        self.sig_earth2, self.sig_magnet2 = nz.mag_earth_relative**2, nz.mag_magnet_relative**2
         self.gap_pending_b = self.gap_pending_t = False
         self.n_gap_resets = 0
 
@@ -650,14 +669,20 @@ class ErrorStateEkf:
     def propagate(self, k: int) -> None:
         """Time update from sample k-1 to k (state and covariance)."""
         inp, x = self.inputs, self.x
-        dt = inp.time[k] - inp.time[k - 1]
-        u0, u1 = self.u0, self.u1
-        # Both samples' four inputs, bias-corrected in one operation: (2, 4, 3).
-        bias = self.bias_rows
-        bias[1], bias[2], bias[3] = x[BG_B], x[BA_T], x[BG_T]
-        a, b = inp.imu[k - 1:k + 1] - bias
-        u0.f_b, u0.w_b, u0.f_t, u0.w_t = a
-        u1.f_b, u1.w_b, u1.f_t, u1.w_t = b
+        tl = self.time_list
+        dt = tl[k] - tl[k - 1]                     # a Python float: numpy scalars are slow in float arithmetic
+        # Both samples' four inputs, bias-corrected, on floats.
+        xl = x[0:N_STATE].tolist()
+        bgt, bat, bgb = xl[12:15], xl[15:18], xl[21:24]      # BG_T, BA_T, BG_B
+        imu = self.imu_list
+        fb0, wb0, ft0, wt0 = imu[k - 1]
+        fb1, wb1, ft1, wt1 = imu[k]
+        wb0 = [a - b for a, b in zip(wb0, bgb)]
+        wb1 = [a - b for a, b in zip(wb1, bgb)]
+        ft0 = [a - b for a, b in zip(ft0, bat)]
+        ft1 = [a - b for a, b in zip(ft1, bat)]
+        wt0 = [a - b for a, b in zip(wt0, bgt)]
+        wt1 = [a - b for a, b in zip(wt1, bgt)]
         R_bt0 = self.R_bt
         # F is re-linearised every `relinearize_every` samples: it changes little in 17 ms.
         relin = self.Phi is None or k % self.options.relinearize_every == 0
@@ -666,7 +691,8 @@ class ErrorStateEkf:
         coast_b, coast_t = age_b * dt > hold, age_t * dt > hold
         if coast_b or coast_t:
             relin = relin and not (coast_b and coast_t)
-        out = _strapdown_single(x[P_TB], x[V_TB], R_bt0, self.R_gb, u0, u1, dt, self.full, relin)
+        out = _strapdown_lists(xl[0:3], xl[3:6], R_bt0, self.R_gb, fb0, wb0, ft0, wt0, fb1, wb1, ft1, wt1,
+                               dt, self.full, relin)
         if coast_b or coast_t:
             # Held inputs no longer trusted: coast (see EkfOptions.gap_hold_s).
             x[P_TB] += x[V_TB] * dt
@@ -674,9 +700,11 @@ class ErrorStateEkf:
             if not coast_b:
                 self.R_gb = out[3]
         else:
-            x[P_TB], x[V_TB], self.R_bt, self.R_gb = out[:4]
+            x[0:6] = out[0] + out[1]              # p_tb, v_tb (lists)
+            self.R_bt, self.R_gb = out[2], out[3]
         if relin:
-            self._linearize(out[4], R_bt0, 0.5 * (u0.w_t + u1.w_t), 0.5 * (u0.w_b + u1.w_b))
+            self._linearize(out[4], R_bt0, [0.5 * (a + b) for a, b in zip(wt0, wt1)],
+                            [0.5 * (a + b) for a, b in zip(wb0, wb1)])
         qn = self.qn
         if age_b or age_t:
             qn = self._gap_noise(age_b * dt, age_t * dt, dt)
@@ -714,9 +742,9 @@ class ErrorStateEkf:
         A[V_TB, BA_T] = jac.target_acc_bias
         A[V_TB, BG_B] = jac.base_gyr_bias
         R_tb = R_bt.T
-        A[TH_BT, TH_BT] = -skew(w_t)
+        A[TH_BT, TH_BT] = _skew3(-w_t[0], -w_t[1], -w_t[2])
         A[TH_BT, BG_B] = R_tb
-        A[TH_GB, TH_GB] = -skew(w_b)
+        A[TH_GB, TH_GB] = _skew3(-w_b[0], -w_b[1], -w_b[2])
         Gn[V_TB, 0:3] = R_bt
         Gn[V_TB, 9:12] = jac.base_gyr_bias
         Gn[TH_BT, 9:12] = R_tb
@@ -736,9 +764,12 @@ class ErrorStateEkf:
         Phi, P = self.Phi, self.P
         if self.layout.calibrate:
             c = N_STATE
-            P[:c, :c] = Phi @ P[:c, :c] @ Phi.T + self.Q
-            P[:c, c:] = Phi @ P[:c, c:]
-            P[c:, :c] = P[:c, c:].T
+            T = Phi @ P[:c]                        # (24, n): the kinematic rows, then their columns
+            Pnn = T[:, :c] @ Phi.T
+            Pnn += self.Q
+            P[:c, :c] = Pnn
+            P[:c, c:] = T[:, c:]
+            P[c:, :c] = T[:, c:].T
         else:
             self.P = Phi @ P @ Phi.T + self.Q
 
@@ -764,19 +795,27 @@ class ErrorStateEkf:
         else:
             self.mag_status, self.mag_nis = self.no_status, self.no_nis
         self._fill_acc(k)
-        self.zupt_flag = inp.zupt_list[k] or not self.volume.contains(self.x[P_TB])
+        self.zupt_flag = inp.zupt_list[k] or not self._inside()
         if self.zupt_flag:
             self._fill_zupt()
-        if use_mag:
-            use[: self.m_mag] = True if inp.mag_all_list[k] else inp.mag_valid[k].ravel()
-        idx = np.flatnonzero(use)                  # the rows filled at this sample
+        m0 = self.m_mag
+        if use_mag and not inp.mag_all_list[k]:
+            use[:m0] = inp.mag_valid[k].ravel()
+            idx = np.flatnonzero(use)              # the rows filled at this sample
+        else:
+            if use_mag:
+                use[:m0] = True
+            key = (use_mag, bool(use[m0]), bool(use[m0 + 3]), bool(use[m0 + 6]))
+            idx = self.idx_of.get(key)
+            if idx is None:
+                idx = self.idx_of[key] = np.flatnonzero(use)
         if idx.size == 0:
             return
         P = self.P
         Hs = self.H.take(idx, axis=0)
         HPs = Hs @ P
         S = HPs @ Hs.T
-        S.flat[:: idx.size + 1] += self.Rv.take(idx)
+        S.reshape(-1)[:: idx.size + 1] += self.Rv.take(idx)
         r = self.r.take(idx)
         # Gates drop rows (rarely): mags first in idx, then acc and zupt rows.
         keep = None
@@ -798,29 +837,38 @@ class ErrorStateEkf:
         self.P = P
         self._inject(dx)
 
+    def _inside(self) -> bool:
+        """``self.volume.contains(p_tb)`` on floats (the same comparisons, without numpy's overhead)."""
+        for p, c, h in zip(self.x[0:3].tolist(), self.volume_center, self.volume_half):
+            if not abs(p - c) <= h:
+                return False
+        return True
+
     def _fill_mag(self, k: int) -> None:
         """MAG rows of H, r and R (model noise from :func:`magnetometer_sigma`)."""
         params = self.params_earth if self.lost else self.params
         x = self.x
-        p, B_g = x[P_TB], x[B_G]
-        y, earth, d_p, d_bt, d_gb, d_B, d_s, zl = _mag_rows(p, self.R_bt, self.R_gb, B_g, params)
-        sig = magnetometer_sigma(earth, y - earth, self.options.noise, self.unit_per_uT)
+        MW, zl = _mag_products(x[P_TB], self.R_bt, self.R_gb, x[B_G], params, self.mag_const)
+        s = params.moment_scale
         Hm, lay = self.Hm, self.layout
         if self.lost:
             # No fix: the magnet's terms are unknown, the earth field's are kept.
             Hm[:, :, P_TB] = 0.0
             Hm[:, :, TH_BT] = 0.0
+            Hm[:, :, B_G] = MW[:, :, 9:12]
         else:
-            Hm[:, :, P_TB] = d_p
-            Hm[:, :, TH_BT] = d_bt
-        Hm[:, :, B_G] = d_B
-        Hm[:, :, TH_GB] = d_gb
+            Hm[:, :, P_TB] = MW[:, :, 0:3]
+            Hm[:, :, 6:12] = MW[:, :, 6:12]       # TH_BT, B_G
+        Hm[:, :, TH_GB] = MW[:, :, 12:15]
         if lay.calibrate:
             # d y_li / d A_l[i, j] = (R_bl^T z_l)_j: the only non-zero entries of the calibration block.
-            self.H.flat[self.cal_flat] = np.repeat(zl, 3, axis=0).ravel()
-            Hm[:, :, lay.moment_scale] = 0.0 if self.lost else d_s
-        self.r_mag[:] = self.inputs.mag[k] - y
-        self.Rv_mag[:] = (sig * sig)[:, None]
+            self.H_cal[:] = zl[:, None, :]
+            Hm[:, :, self.ms_slice] = 0.0 if self.lost else MW[:, :, 15:16]
+        # magnetometer_sigma(earth, magnet)^2 from the squared norms of MW's last two columns
+        sq = MW[:, :, 15:17]
+        sq = (sq * sq).sum(axis=1)                 # (L, 2): |d_s|^2, |earth|^2
+        self.Rv_mag[:] = (sq @ [self.sig_magnet2 * s * s, self.sig_earth2] + self.sig_floor2)[:, None]
+        self.r_mag[:] = self.inputs.mag[k] - (MW[:, :, 16] + s * MW[:, :, 15])
 
     def _gate_mags(self, k: int, S: np.ndarray, idx: np.ndarray):
         """Chi-square gate per magnetometer on its valid axes.
@@ -848,13 +896,13 @@ class ErrorStateEkf:
             r = np.where(valid, self.r_mag, 0.0)
             dof = valid.sum(axis=1)
             thr = self.dof_threshold[dof]
-        d2 = (r[:, None, :] @ np.linalg.inv(blocks) @ r[..., None])[:, 0, 0]
-        ok = d2 <= thr
-        if complete and self.n_rejecting == 0 and ok.all():
+        d2 = (r[:, None, :] @ _inv(blocks, signature="d->d") @ r[..., None])[:, 0, 0]
+        if complete and self.n_rejecting == 0 and d2.max() <= thr:
             # The common case: every magnetometer present and consistent.
             self.mag_status, self.mag_nis = self.all_accepted, d2
             self.disturbed = self.no_disturbed
             return None
+        ok = d2 <= thr
         present = np.full(L, True) if complete else dof > 0
         # A magnetometer that fails while the others agree with the state is
         # itself inconsistent (a local disturbance): it stays rejected and is
@@ -1027,7 +1075,7 @@ class ErrorStateEkf:
         H, r, Rv, use = self.H, self.r, self.Rv, self.use
         self.acc_mode = ACC_NONE
         if inp.inc_b_list[k]:
-            h, H_gb, _, _ = inclination_model(self.R_gb, self.gravity, jacobians=True)
+            h, H_gb, _ = _inclination_rows(self.R_gb, self.gravity)
             H[b, TH_GB] = H_gb                     # the only non-zero block of these rows
             r[b] = inp.f_b[k] - h
             Rv[b] = inp.sigma_inc_b[k] ** 2
@@ -1042,10 +1090,10 @@ class ErrorStateEkf:
             self.acc_mode = ACC_RELATIVE
             use[t] = True
         elif inp.inc_t_list[k]:
-            h, H_gb, H_bt, H_b = inclination_model(self.R_gb, self.gravity, self.R_bt, x[BA_T], jacobians=True)
+            h, H_gb, H_bt = _inclination_rows(self.R_gb, self.gravity, self.R_bt, x[BA_T])
             H[t, TH_GB] = H_gb
             H[t, TH_BT] = H_bt
-            H[t, BA_T] = H_b
+            H[t, BA_T] = _I3                       # inclination_model's H_bias
             r[t] = inp.f_t[k] - h
             Rv[t] = inp.sigma_inc_t[k] ** 2
             self.acc_mode = ACC_INCLINATION
@@ -1070,17 +1118,18 @@ class ErrorStateEkf:
         """
         x = self.x
         x += dx                                   # vectors, biases and calibration in one go
-        d_bt, d_gb = dx[TH_BT], dx[TH_GB]
-        self.R_bt = self.R_bt @ exp_so3(d_bt)
-        self.R_gb = self.R_gb @ exp_so3(d_gb)
+        dl = dx[6:21].tolist()
+        d_bt, d_gb = dl[0:3], dl[12:15]           # TH_BT, TH_GB
+        self.R_bt = self.R_bt @ exp_so3_floats(*d_bt)
+        self.R_gb = self.R_gb @ exp_so3_floats(*d_gb)
         x[TH_BT] = 0.0
         x[TH_GB] = 0.0
         if self.layout.calibrate:
-            self.params.moment_scale = float(x[self.layout.moment_scale.start])
+            self.params.moment_scale = x.item(self.ms_slice.start)
         P = self.P
         for sl, d in ((TH_BT, d_bt), (TH_GB, d_gb)):
-            if d @ d > 1e-6:
-                G = _I3 - 0.5 * skew(d)
+            if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] > 1e-6:
+                G = _I3 - 0.5 * _skew3(*d)
                 P[sl] = G @ P[sl]
                 P[:, sl] = P[:, sl] @ G.T
 
@@ -1112,8 +1161,17 @@ def _strapdown_single(p, v, R_bt, R_gb, u0: ImuPair, u1: ImuPair, dt: float, ful
     The same integration rule; numpy's per-call overhead dominates these 3-vector
     operations, so they are done on Python floats (tested against strapdown_step).
     """
-    wb0, wb1 = u0.w_b.tolist(), u1.w_b.tolist()
-    wt0, wt1 = u0.w_t.tolist(), u1.w_t.tolist()
+    out = _strapdown_lists(p.tolist(), v.tolist(), R_bt, R_gb, u0.f_b.tolist(), u0.w_b.tolist(), u0.f_t.tolist(),
+                           u0.w_t.tolist(), u1.f_b.tolist(), u1.w_b.tolist(), u1.f_t.tolist(), u1.w_t.tolist(),
+                           dt, full, jacobians)
+    return (np.array(out[0]), np.array(out[1])) + out[2:]
+
+
+def _strapdown_lists(pl, vl, R_bt, R_gb, fb0, wb0, ft0, wt0, fb1, wb1, ft1, wt1, dt, full, jacobians):
+    """:func:`_strapdown_single` with the vectors given as lists of three floats (the filter's loop).
+
+    Returns p and v as lists too.
+    """
     wd = [(b - a) / dt for a, b in zip(wb0, wb1)]
     wbm = [0.5 * (a + b) for a, b in zip(wb0, wb1)]
     wtm = [0.5 * (a + b) for a, b in zip(wt0, wt1)]
@@ -1122,23 +1180,22 @@ def _strapdown_single(p, v, R_bt, R_gb, u0: ImuPair, u1: ImuPair, dt: float, ful
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R = R_bt.tolist()
     # relative rate w_t - R_bt^T w_b at the start, then at the midpoint with R predicted there
     x0, x1, x2 = wb0
-    R_mid = R_bt @ exp_so3_floats(h * (wt0[0] - (r00 * x0 + r10 * x1 + r20 * x2)),
-                         h * (wt0[1] - (r01 * x0 + r11 * x1 + r21 * x2)),
-                         h * (wt0[2] - (r02 * x0 + r12 * x1 + r22 * x2)))
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R_mid.tolist()
+    e = _exp_floats(h * (wt0[0] - (r00 * x0 + r10 * x1 + r20 * x2)),
+                    h * (wt0[1] - (r01 * x0 + r11 * x1 + r21 * x2)),
+                    h * (wt0[2] - (r02 * x0 + r12 * x1 + r22 * x2)))
+    # R_mid^T w_bm with R_mid = R_bt Exp(.): Exp(.)^T (R_bt^T w_bm), on floats
     x0, x1, x2 = wbm
-    R_bt1 = R_bt @ exp_so3_floats(dt * (wtm[0] - (m00 * x0 + m10 * x1 + m20 * x2)),
-                         dt * (wtm[1] - (m01 * x0 + m11 * x1 + m21 * x2)),
-                         dt * (wtm[2] - (m02 * x0 + m12 * x1 + m22 * x2)))
-    pl, vl = p.tolist(), v.tolist()
-    ft0 = u0.f_t.tolist()
-    a0 = _rel_acc(pl, vl, R, ft0, u0.f_b.tolist(), wb0, wd, full)
+    c0, c1, c2 = r00 * x0 + r10 * x1 + r20 * x2, r01 * x0 + r11 * x1 + r21 * x2, r02 * x0 + r12 * x1 + r22 * x2
+    R_bt1 = R_bt @ exp_so3_floats(dt * (wtm[0] - (e[0] * c0 + e[3] * c1 + e[6] * c2)),
+                         dt * (wtm[1] - (e[1] * c0 + e[4] * c1 + e[7] * c2)),
+                         dt * (wtm[2] - (e[2] * c0 + e[5] * c1 + e[8] * c2)))
+    a0 = _rel_acc(pl, vl, R, ft0, fb0, wb0, wd, full)
     pp = [pi + dt * vi + 0.5 * dt * dt * ai for pi, vi, ai in zip(pl, vl, a0)]
     vp = [vi + dt * ai for vi, ai in zip(vl, a0)]
-    a1 = _rel_acc(pp, vp, R_bt1.tolist(), u1.f_t.tolist(), u1.f_b.tolist(), wb1, wd, full)
+    a1 = _rel_acc(pp, vp, R_bt1.tolist(), ft1, fb1, wb1, wd, full)
     c = dt * dt / 6.0
-    p1 = np.array([pi + dt * vi + c * (2.0 * ai + bi) for pi, vi, ai, bi in zip(pl, vl, a0, a1)])
-    v1 = np.array([vi + h * (ai + bi) for vi, ai, bi in zip(vl, a0, a1)])
+    p1 = [pi + dt * vi + c * (2.0 * ai + bi) for pi, vi, ai, bi in zip(pl, vl, a0, a1)]
+    v1 = [vi + h * (ai + bi) for vi, ai, bi in zip(vl, a0, a1)]
     if not jacobians:
         return p1, v1, R_bt1, R_gb1
     d_theta = -(R_bt @ _skew3(*ft0))
@@ -1154,44 +1211,105 @@ def _strapdown_single(p, v, R_bt, R_gb, u0: ImuPair, u1: ImuPair, dt: float, ful
                                                        base_gyr_bias=d_bg)
 
 
+def _exp_floats(x: float, y: float, z: float) -> list:
+    """:func:`fgtrack.rotations.exp_so3_floats` as a row-major list of nine floats."""
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-8:
+        a = 1 - th2 / 6 + th2 * th2 / 120
+        b = 0.5 - th2 / 24 + th2 * th2 / 720
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1 - math.cos(th)) / th2
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    return [1.0 + b * (x * x - th2), bxy - a * z, bxz + a * y,
+            bxy + a * z, 1.0 + b * (y * y - th2), byz - a * x,
+            bxz - a * y, byz + a * x, 1.0 + b * (z * z - th2)]
+
+
+def _inclination_rows(R_gb, gravity: float, R_bt=None, bias=None):
+    """:func:`inclination_model` with jacobians for one sample: ``h, H_gb, H_bt`` (H_bias is I).
+
+    ``R^T (0, 0, g)`` is g times R's last row; fewer numpy calls (tested against the model).
+    """
+    g_x = gravity * (R_gb[2] if R_bt is None else R_gb[2] @ R_bt)
+    S = _skew3(*g_x.tolist())
+    if R_bt is None:
+        return g_x, S, None
+    return g_x + bias, S @ R_bt.T, S
+
+
 def _skew3(x: float, y: float, z: float) -> np.ndarray:
     return np.array([0.0, -z, y, z, 0.0, -x, -y, x, 0.0]).reshape(3, 3)
 
 
-def _mag_rows(p, R_bt, R_gb, B_g, params: MagneticParams):
+def _mag_constants(params: MagneticParams) -> tuple:
+    """The parts of :func:`_mag_rows` that do not change while the filter runs (geometry of the setup).
+
+    ``C = [m_t, pos, -[pos]x, -[m_t]x]`` (3, 8): one product ``R_bt @ C`` rotates them all;
+    ``W`` (L, 3, 17) is the work buffer of the right-hand sides that the calibration maps multiply.
+    """
+    R_bl = np.ascontiguousarray(params.mag_rotation, dtype=float)
+    m_t = params.magnet_rotation @ params.magnet_moment
+    pos = np.asarray(params.magnet_position, dtype=float)
+    C = np.concatenate([m_t[:, None], pos[:, None], -skew(pos), -skew(m_t)], axis=1)
+    W = np.zeros((len(R_bl), 3, 17))
+    return R_bl, np.ascontiguousarray(np.swapaxes(R_bl, -1, -2)), C, np.asarray(params.mag_position, dtype=float), W
+
+
+def _mag_rows(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = None):
     """:func:`magnetometer_model` for one sample with the Jacobians the filter uses only.
 
     Returns ``y`` (L, 3), its earth-field part, the Jacobians w.r.t. p_tb,
     dθ_bt, dθ_gb, B_g (L, 3, 3) each and the moment scale (L, 3, 1), and
     ``R_bl^T z_l`` (L, 3), which the calibration entries multiply.
+    ``const`` is :func:`_mag_constants` of ``params`` (computed here if None).
+    Written for few numpy calls (their overhead dominates at these sizes): every
+    output but ``zl`` is ``M_l @ (something)``, so the somethings are gathered in
+    one buffer and multiplied by ``M = A_l R_bl^T`` at once.
     """
+    MW, zl = _mag_products(p, R_bt, R_gb, B_g, params, const)
+    s = params.moment_scale
+    earth = MW[:, :, 16]
+    y = earth + s * MW[:, :, 15]
+    return y, earth, MW[:, :, 0:3], MW[:, :, 6:9], MW[:, :, 12:15], MW[:, :, 9:12], MW[:, :, 15:16], zl
+
+
+def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = None):
+    """The core of :func:`_mag_rows`: ``M_l @ [G, J, -(G [pm]x + J [m_b]x) R_bt, R_gb^T, [B_b]x, J m_t, B_b]``.
+
+    Returns that (L, 3, 17) product (columns 0:3 d/dp_tb, 6:9 d/dθ_bt, 9:12
+    d/dB_g, 12:15 d/dθ_gb, 15 d/ds, 16 the earth-field part) and ``zl`` (L, 3).
+    """
+    if const is None:
+        const = _mag_constants(params)
+    R_bl, R_blT, C, mag_pos, W = const
     k, s = params.field_scale, params.moment_scale
-    R_bl = params.mag_rotation
-    M = params.calibration @ np.swapaxes(R_bl, -1, -2)                 # (L, 3, 3)
-    m_tb = R_bt @ (params.magnet_rotation @ params.magnet_moment)
-    pm = R_bt @ params.magnet_position
-    r = (p + pm) - params.mag_position                                # (L, 3)
-    m_b = s * m_tb
+    RC = R_bt @ C
+    m_tb = RC[:, 0]
+    r = (p + RC[:, 1]) - mag_pos                                      # (L, 3)
     B_b = B_g @ R_gb
-    rho2 = (r * r).sum(axis=1)[:, None, None]
+    rc = r[:, :, None]
+    rr = rc * r[:, None, :]
+    rho2 = r[:, None, :] @ rc                                         # (L, 1, 1)
     inv5 = k * rho2**-2.5
-    rr = r[:, :, None] * r[:, None, :]
-    J = (3.0 * rr - rho2 * _I3) * inv5
-    rm = (r @ m_b)[:, None, None]
-    rmT = r[:, :, None] * m_b
-    G = inv5 * (3.0 * (rm * _I3 + rmT + rmT.transpose(0, 2, 1)) - (15.0 / rho2) * rm * rr)
+    J = np.multiply(3.0 * rr - rho2 * _I3, inv5, out=W[:, :, 3:6])
+    m_b = s * m_tb
+    rmT = rc * m_b                                                    # r m_b^T
+    rm = (r @ m_b)[:, None, None]                                     # r . m_b
+    G = np.multiply(inv5, 3.0 * (rm * _I3 + rmT + rmT.transpose(0, 2, 1)) - (15.0 / rho2) * rm * rr,
+                    out=W[:, :, 0:3])
+    # d y / d θ_bt = -M (G [pm]x + J [m_b]x) R_bt, with skew(R a) R = R skew(a)
+    np.add(G @ RC[:, 2:5], J @ (s * RC[:, 5:8]), out=W[:, :, 6:9])
+    b0, b1, b2 = B_b.tolist()
+    W[:, :, 9:12] = R_gb.T
+    W[:, :, 12:15] = _skew3(b0, b1, b2)
     Jm = J @ m_tb                                                     # (L, 3): field per unit scale
-    z = B_b + s * Jm
-    MG = M @ G
-    MJ = M @ J
-    d_s = M @ Jm[:, :, None]                                          # (L, 3, 1)
-    earth = M @ B_b
-    y = earth + s * d_s[:, :, 0]
-    d_bt = -(MG @ (skew(pm) @ R_bt) + MJ @ (skew(m_b) @ R_bt))
-    d_gb = M @ skew(B_b)
-    d_B = M @ R_gb.T
-    zl = (z[:, None, :] @ R_bl)[:, 0, :]
-    return y, earth, MG, d_bt, d_gb, d_B, d_s, zl
+    W[:, :, 15] = Jm
+    W[:, :, 16] = B_b
+    MW = (params.calibration @ R_blT) @ W                             # (L, 3, 17)
+    zl = ((B_b + s * Jm)[:, None, :] @ R_bl)[:, 0, :]
+    return MW, zl
 
 
 def _wahba(v: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -1209,7 +1327,7 @@ def _solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
     Through the explicit inverse: for these sizes (m <= 21) LAPACK's solve
     costs twice the inverse and a product, its fixed overheads dominating.
     """
-    return np.linalg.inv(S) @ B
+    return _inv(S, signature="d->d") @ B
 
 
 @dataclass(frozen=True)
@@ -1304,31 +1422,31 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate
 def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
     n, L, nx = rec.n, ekf.L, ekf.layout.n
     out_x = np.empty((n, nx))
-    out_R = np.empty((n, 2, 3, 3))
-    out_cov = np.empty((n, nx))
-    cov_p = np.empty((n, 3, 3))
-    status = np.zeros((n, L), dtype=np.int8)
-    nis = np.empty((n, L))
-    disturbed = np.zeros((n, L), dtype=np.int8)
+    out_R = []
+    # P's diagonal and its p_tb block, gathered by one take per sample
+    pick = np.concatenate([np.arange(nx) * (nx + 1), (np.arange(3)[:, None] * nx + np.arange(3)).ravel()])
+    out_P = np.empty((n, nx + 9))
+    status_l, nis_l, disturbed_l = [], [], []
     acc_mode, zupt, lost = [], [], []
     for k in range(n):
         if k:
             ekf.propagate(k)
         ekf.update(k)
-        P = ekf.P
         out_x[k] = ekf.x
-        out_R[k, 0] = ekf.R_bt
-        out_R[k, 1] = ekf.R_gb
-        cov_p[k] = P[:3, :3]
-        out_cov[k] = P.diagonal()
-        status[k] = ekf.mag_status
-        nis[k] = ekf.mag_nis
-        disturbed[k] = ekf.disturbed
+        out_R.append((ekf.R_bt, ekf.R_gb))         # fresh arrays at every change, never changed in place
+        out_P[k] = ekf.P.take(pick)
+        status_l.append(ekf.mag_status)           # fresh or constant arrays, never changed in place
+        nis_l.append(ekf.mag_nis)
+        disturbed_l.append(ekf.disturbed)
         acc_mode.append(ekf.acc_mode)
         zupt.append(ekf.zupt_flag)
         lost.append(ekf.lost)
     inp = ekf.inputs
-    nis = np.where(status == MAG_UNUSED, -1.0, nis)
+    out_R = np.array(out_R, dtype=float).reshape(n, 2, 3, 3)
+    out_cov, cov_p = out_P[:, :nx].copy(), out_P[:, nx:].reshape(n, 3, 3)
+    status = np.array(status_l, dtype=np.int8).reshape(n, L)
+    disturbed = np.array(disturbed_l, dtype=np.int8).reshape(n, L)
+    nis = np.where(status == MAG_UNUSED, -1.0, np.array(nis_l, dtype=float).reshape(n, L))
     extra = {
         "target_gyr_bias": out_x[:, BG_T], "target_acc_bias": out_x[:, BA_T], "base_gyr_bias": out_x[:, BG_B],
         "cov_diag": out_cov, "mag_status": status, "mag_nis": nis, "mag_disturbed": disturbed,

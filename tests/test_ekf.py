@@ -424,3 +424,68 @@ def test_scalar_strapdown_matches_the_model(full):
         np.testing.assert_allclose(y, x, rtol=1e-12, atol=1e-14)
     for name in ("p", "v", "theta_bt", "target_acc_bias", "base_gyr_bias"):
         np.testing.assert_allclose(getattr(b[4], name), getattr(a[4], name), rtol=1e-12, atol=1e-14)
+
+
+def test_filter_mag_rows_match_the_model():
+    # _fill_mag writes H, r and R from _mag_products: the same Jacobians as magnetometer_model,
+    # and the squared noise of magnetometer_sigma.
+    from fgtrack.models.magnetic import magnetometer_model
+    from fgtrack.models.noise import magnetometer_sigma
+    from fgtrack.simulation import SimulationOptions, simulate
+
+    rec = simulate(SimulationOptions(condition=3, seed=0, duration=2.0))
+    ekf = ErrorStateEkf(rec, EkfOptions())
+    for k in range(30):
+        if k:
+            ekf.propagate(k)
+        ekf.update(k)
+    assert not ekf.lost
+    ekf.params.moment_scale = 1.02
+    ekf.x[ekf.layout.moment_scale] = 1.02
+    k = 30
+    ekf._fill_mag(k)
+    p, B_g = ekf.x[P_TB], ekf.x[B_G]
+    y, jac = magnetometer_model(p, ekf.R_bt, ekf.R_gb, B_g, ekf.params, jacobians=True)
+    earth = jac.earth_field @ B_g
+    sig = magnetometer_sigma(earth, y - earth, ekf.options.noise, ekf.unit_per_uT)
+    L, n = ekf.L, ekf.layout.n
+    H = ekf.H[: 3 * L].reshape(L, 3, n)
+    expect = np.zeros((L, 3, n))
+    expect[:, :, 0:3] = jac.p_tb
+    expect[:, :, 6:9] = jac.theta_bt
+    expect[:, :, 9:12] = jac.earth_field
+    expect[:, :, 18:21] = jac.theta_gb
+    for l in range(L):
+        expect[l, :, 24 + 9 * l:33 + 9 * l] = jac.calibration[l]
+    expect[:, :, ekf.layout.moment_scale] = jac.moment_scale
+    np.testing.assert_allclose(H, expect, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(ekf.r[: 3 * L].reshape(L, 3), ekf.inputs.mag[k] - y, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(ekf.Rv[: 3 * L].reshape(L, 3), np.repeat(sig[:, None] ** 2, 3, axis=1),
+                               rtol=1e-12)
+
+
+def test_scalar_exp_matches_exp_so3():
+    from fgtrack.ekf import _exp_floats
+    from fgtrack.rotations import exp_so3
+
+    rng = np.random.default_rng(2)
+    for phi in list(rng.normal(0, 1, (20, 3))) + [np.array([1e-5, -2e-5, 3e-6]), np.zeros(3)]:
+        np.testing.assert_allclose(np.reshape(_exp_floats(*phi), (3, 3)), exp_so3(phi), rtol=1e-13, atol=1e-15)
+
+
+def test_inclination_rows_match_the_model():
+    from fgtrack.ekf import _inclination_rows
+    from fgtrack.models.inertial import inclination_model
+    from fgtrack.rotations import exp_so3
+
+    rng = np.random.default_rng(5)
+    R_gb, R_bt, b = exp_so3(rng.normal(0, 1, 3)), exp_so3(rng.normal(0, 1, 3)), rng.normal(0, 0.1, 3)
+    h, H_gb, _, _ = inclination_model(R_gb, 9.81, jacobians=True)
+    h2, H_gb2, _ = _inclination_rows(R_gb, 9.81)
+    np.testing.assert_allclose(h2, h, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(H_gb2, H_gb, rtol=1e-13, atol=1e-13)
+    a = inclination_model(R_gb, 9.81, R_bt, b, jacobians=True)
+    c = _inclination_rows(R_gb, 9.81, R_bt, b)
+    for x, y in zip(a[:3], c):
+        np.testing.assert_allclose(y, x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(a[3], np.eye(3))
