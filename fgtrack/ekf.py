@@ -627,6 +627,7 @@ class ErrorStateEkf:
         nz = self.options.noise                    # magnetometer_sigma's coefficients, squared
         self.sig_floor2 = (nz.mag_noise_uT * self.unit_per_uT) ** 2
         self.sig_earth2, self.sig_magnet2 = nz.mag_earth_relative**2, nz.mag_magnet_relative**2
+        self.sig_coef = np.array([0.0, self.sig_earth2])   # [c_m^2 s^2, c_e^2], the first set per sample
         self.gap_pending_b = self.gap_pending_t = False
         self.n_gap_resets = 0
 
@@ -815,7 +816,7 @@ class ErrorStateEkf:
         Hs = self.H.take(idx, axis=0)
         HPs = Hs @ P
         S = HPs @ Hs.T
-        S.reshape(-1)[:: idx.size + 1] += self.Rv.take(idx)
+        S.reshape(-1)[:: idx.size + 1] += self.Rv.take(idx)      # S is a fresh C-contiguous array: a view
         r = self.r.take(idx)
         # Gates drop rows (rarely): mags first in idx, then acc and zupt rows.
         keep = None
@@ -829,8 +830,9 @@ class ErrorStateEkf:
             if not keep.any():
                 return
         X = _solve_spd(S, HPs)                     # S^-1 H P, (m, n)
-        dx = X.T @ r
-        P = P - HPs.T @ X
+        dx = r @ X
+        D = HPs.T @ X
+        P = np.subtract(P, D, out=D)               # P - H^T S^-1 H P, in the fresh product's buffer
         self.n_updates += 1
         if self.n_updates % 8 == 0:
             P = 0.5 * (P + P.T)                   # rounding makes it drift from symmetric, slowly
@@ -867,7 +869,9 @@ class ErrorStateEkf:
         # magnetometer_sigma(earth, magnet)^2 from the squared norms of MW's last two columns
         sq = MW[:, :, 15:17]
         sq = (sq * sq).sum(axis=1)                 # (L, 2): |d_s|^2, |earth|^2
-        self.Rv_mag[:] = (sq @ [self.sig_magnet2 * s * s, self.sig_earth2] + self.sig_floor2)[:, None]
+        coef = self.sig_coef
+        coef[0] = self.sig_magnet2 * s * s
+        self.Rv_mag[:] = (sq @ coef + self.sig_floor2)[:, None]
         self.r_mag[:] = self.inputs.mag[k] - (MW[:, :, 16] + s * MW[:, :, 15])
 
     def _gate_mags(self, k: int, S: np.ndarray, idx: np.ndarray):
@@ -1180,9 +1184,9 @@ def _strapdown_lists(pl, vl, R_bt, R_gb, fb0, wb0, ft0, wt0, fb1, wb1, ft1, wt1,
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R = R_bt.tolist()
     # relative rate w_t - R_bt^T w_b at the start, then at the midpoint with R predicted there
     x0, x1, x2 = wb0
-    e = _exp_floats(h * (wt0[0] - (r00 * x0 + r10 * x1 + r20 * x2)),
-                    h * (wt0[1] - (r01 * x0 + r11 * x1 + r21 * x2)),
-                    h * (wt0[2] - (r02 * x0 + r12 * x1 + r22 * x2)))
+    e = exp_so3_floats(h * (wt0[0] - (r00 * x0 + r10 * x1 + r20 * x2)),
+                       h * (wt0[1] - (r01 * x0 + r11 * x1 + r21 * x2)),
+                       h * (wt0[2] - (r02 * x0 + r12 * x1 + r22 * x2))).ravel().tolist()
     # R_mid^T w_bm with R_mid = R_bt Exp(.): Exp(.)^T (R_bt^T w_bm), on floats
     x0, x1, x2 = wbm
     c0, c1, c2 = r00 * x0 + r10 * x1 + r20 * x2, r01 * x0 + r11 * x1 + r21 * x2, r02 * x0 + r12 * x1 + r22 * x2
@@ -1198,33 +1202,30 @@ def _strapdown_lists(pl, vl, R_bt, R_gb, fb0, wb0, ft0, wt0, fb1, wb1, ft1, wt1,
     v1 = [vi + h * (ai + bi) for vi, ai, bi in zip(vl, a0, a1)]
     if not jacobians:
         return p1, v1, R_bt1, R_gb1
-    d_theta = -(R_bt @ _skew3(*ft0))
+    # On floats, with [a]x [b]x = b a^T - (a.b) I:  d_theta = -R [f]x (columns R (e_j x f) ...)
+    f0, f1, f2 = ft0
+    d_theta = np.array([[r02 * f1 - r01 * f2, r00 * f2 - r02 * f0, r01 * f0 - r00 * f1],
+                        [r12 * f1 - r11 * f2, r10 * f2 - r12 * f0, r11 * f0 - r10 * f1],
+                        [r22 * f1 - r21 * f2, r20 * f2 - r22 * f0, r21 * f0 - r20 * f1]])
     if full:
-        W = _skew3(*wb0)
-        d_p = -(_skew3(*wd) + W @ W)
-        d_v = -2.0 * W
-        q = [wb0[1] * pl[2] - wb0[2] * pl[1], wb0[2] * pl[0] - wb0[0] * pl[2], wb0[0] * pl[1] - wb0[1] * pl[0]]
-        d_bg = -(_skew3(*[2.0 * a + b for a, b in zip(vl, q)]) + W @ _skew3(*pl))
+        w0, w1, w2 = wb0
+        d0, d1, d2 = wd
+        n2 = w0 * w0 + w1 * w1 + w2 * w2
+        d_p = np.array([[n2 - w0 * w0, d2 - w0 * w1, -d1 - w0 * w2],       # -([wd]x + w w^T - |w|^2 I)
+                        [-d2 - w1 * w0, n2 - w1 * w1, d0 - w1 * w2],
+                        [d1 - w2 * w0, -d0 - w2 * w1, n2 - w2 * w2]])
+        d_v = _skew3(-2.0 * w0, -2.0 * w1, -2.0 * w2)
+        p0, p1_, p2 = pl
+        q = [w1 * p2 - w2 * p1_, w2 * p0 - w0 * p2, w0 * p1_ - w1 * p0]
+        c0, c1, c2 = [2.0 * a + b for a, b in zip(vl, q)]
+        wp = w0 * p0 + w1 * p1_ + w2 * p2
+        d_bg = np.array([[wp - p0 * w0, c2 - p0 * w1, -c1 - p0 * w2],      # -([c]x + p w^T - (w.p) I)
+                         [-c2 - p1_ * w0, wp - p1_ * w1, c0 - p1_ * w2],
+                         [c1 - p2 * w0, -c0 - p2 * w1, wp - p2 * w2]])
     else:
         d_p = d_v = d_bg = np.zeros((3, 3))
     return p1, v1, R_bt1, R_gb1, AccelerationJacobians(p=d_p, v=d_v, theta_bt=d_theta, target_acc_bias=-R_bt,
                                                        base_gyr_bias=d_bg)
-
-
-def _exp_floats(x: float, y: float, z: float) -> list:
-    """:func:`fgtrack.rotations.exp_so3_floats` as a row-major list of nine floats."""
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-8:
-        a = 1 - th2 / 6 + th2 * th2 / 120
-        b = 0.5 - th2 / 24 + th2 * th2 / 720
-    else:
-        th = math.sqrt(th2)
-        a = math.sin(th) / th
-        b = (1 - math.cos(th)) / th2
-    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
-    return [1.0 + b * (x * x - th2), bxy - a * z, bxz + a * y,
-            bxy + a * z, 1.0 + b * (y * y - th2), byz - a * x,
-            bxz - a * y, byz + a * x, 1.0 + b * (z * z - th2)]
 
 
 def _inclination_rows(R_gb, gravity: float, R_bt=None, bias=None):

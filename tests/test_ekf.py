@@ -464,15 +464,6 @@ def test_filter_mag_rows_match_the_model():
                                rtol=1e-12)
 
 
-def test_scalar_exp_matches_exp_so3():
-    from fgtrack.ekf import _exp_floats
-    from fgtrack.rotations import exp_so3
-
-    rng = np.random.default_rng(2)
-    for phi in list(rng.normal(0, 1, (20, 3))) + [np.array([1e-5, -2e-5, 3e-6]), np.zeros(3)]:
-        np.testing.assert_allclose(np.reshape(_exp_floats(*phi), (3, 3)), exp_so3(phi), rtol=1e-13, atol=1e-15)
-
-
 def test_inclination_rows_match_the_model():
     from fgtrack.ekf import _inclination_rows
     from fgtrack.models.inertial import inclination_model
