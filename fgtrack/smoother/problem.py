@@ -232,24 +232,13 @@ def interval_inflation(time: np.ndarray, acc: np.ndarray, gyr: np.ndarray, good:
     (acc, gyr) arrays of shape (N-1,) in (m/s^2)^2 s and (rad/s)^2 s; 0 where
     both ends are real samples.
     """
-    n = time.size
     runs = lost_runs(good)
-    q_a, q_g = np.zeros(n - 1), np.zeros(n - 1)
-    if good.all() or n < 2:
-        return q_a, q_g
-    dt = float(np.median(np.diff(time)))
-    cache = {}
-    for k in range(n - 1):
-        m = max(runs[k], runs[k + 1])
-        if not m:
-            continue
-        if m not in cache:
-            e_a = interpolation_error(acc, good, m + 1)
-            e_g = interpolation_error(gyr, good, m + 1)
-            T = (m + 1) * dt
-            cache[m] = (e_a**2 * T, e_g**2 * T)
-        q_a[k], q_g[k] = cache[m]
-    return q_a, q_g
+    e_acc, e_gyr = np.zeros(time.size), np.zeros(time.size)
+    for m in np.unique(runs[runs > 0]):
+        at = runs == m
+        e_acc[at] = interpolation_error(acc, good, m + 1)
+        e_gyr[at] = interpolation_error(gyr, good, m + 1)
+    return interval_inflation_from(time, e_acc, e_gyr, good)
 
 
 def imu_params(gravity: float, options: SmootherOptions, extra_acc: float = 0.0,
