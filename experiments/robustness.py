@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fgtrack.evaluation import evaluate
+from fgtrack.evaluation import evaluate, gap_oracle_error_mm
 from fgtrack.models.constraints import MeasurementVolume
 from fgtrack.simulation import SimulationOptions, simulate
 from fgtrack.simulation.faults import FaultOptions
@@ -109,7 +109,24 @@ def run_case(sc: Scenario, estimator: str, seed: int) -> dict:
                    max_after=float(np.max(e1[after])), max_after_clean=float(np.max(e0[after])),
                    volume_excess_m=float(np.max(np.abs(p_away - volume.center) - volume.half_size)))
     out["ratio"] = out["rms_fault"] / out["rms_clean"]
+    if sc.faults.gap is not None:
+        out.update(gap_bound(faulty, t, e0, e1, sc.faults.gap))
     return out
+
+
+def gap_bound(rec, t: np.ndarray, e_clean: np.ndarray, e_fault: np.ndarray, gap) -> dict:
+    """The gap row's extra figures: RMS inside the gap, outside it and its recovery, the oracles'
+    RMS inside (:func:`fgtrack.evaluation.gap_oracle_error_mm`, offline and causal), and the
+    whole-trial ratio that the offline oracle's bridge with the clean errors elsewhere would give."""
+    start, length = gap
+    inside = (t >= start) & (t < start + length)
+    outside = (t < start) | (t >= start + length + RECOVERY_S)
+    oracle = gap_oracle_error_mm(rec.reference, t, start, length)
+    best = np.where(inside, oracle, e_clean)
+    return {"rms_in_gap": _rms(e_fault[inside]), "rms_outside_gap": _rms(e_fault[outside]),
+            "rms_outside_clean": _rms(e_clean[outside]), "rms_oracle_in_gap": _rms(oracle[inside]),
+            "rms_hold_in_gap": _rms(gap_oracle_error_mm(rec.reference, t, start, length, causal=True)[inside]),
+            "ratio_oracle": _rms(best) / _rms(e_clean)}
 
 
 def table(rows: list[dict]) -> str:
@@ -126,6 +143,13 @@ def table(rows: list[dict]) -> str:
             f"{fault:<14}{est:<10}{len(rs):>6}{np.mean([r['rms_clean'] for r in rs]):11.1f}"
             f"{np.mean([r['rms_fault'] for r in rs]):11.1f}{np.mean([r['ratio'] for r in rs]):7.2f}"
             f"{max(r['ratio'] for r in rs):7.2f}{away}{after}  {all(r['finite'] for r in rs)}")
+        if "rms_in_gap" in rs[0]:
+            m = lambda k: np.mean([r[k] for r in rs])  # noqa: E731
+            lines.append(f"{'':<24}in the gap {m('rms_in_gap'):.1f} mm (oracle bridge {m('rms_oracle_in_gap'):.1f} mm, "
+                         f"held {m('rms_hold_in_gap'):.1f} mm, "
+                         f"oracle ratio {m('ratio_oracle'):.2f}, worst {max(r['ratio_oracle'] for r in rs):.2f}); "
+                         f"outside it and {RECOVERY_S:g} s after {m('rms_outside_gap'):.1f} mm "
+                         f"(clean {m('rms_outside_clean'):.1f})")
         if "max_after" in rs[0]:
             lines.append(f"{'':<24}clean max after {max(r['max_after_clean'] for r in rs):.1f} mm; estimate at most "
                          f"{max(r['volume_excess_m'] for r in rs):.3f} m outside the measurement volume while away")

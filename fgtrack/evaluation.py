@@ -329,6 +329,52 @@ def error_series(ref: Reference, estimate: Estimate, t_min: float = -np.inf) -> 
     )
 
 
+def gap_oracle_error_mm(ref: Reference, t: np.ndarray, start: float, length: float,
+                        causal: bool = False) -> np.ndarray:
+    """Position error [mm] of an oracle's bridge over a gap without any data, at the times ``t``.
+
+    A yardstick for judging an estimator's error inside a gap, not an estimate:
+    the oracle knows the reference at the gap's edges. Offline (default): the
+    cubic Hermite between the reference positions and velocities (central
+    differences) at the last sample before ``start`` and the first at or after
+    ``start + length``, the minimum-acceleration path that a smoother without data
+    inside the gap can at best produce. Causal: the reference position at the last
+    sample before the gap, held.
+
+    Parameters
+    ----------
+    ref : Reference
+        With finite rows around the gap.
+    t : (K,) array, s
+        Query times.
+    start, length : float, s
+        The gap ``start <= t < start + length``.
+    causal : bool
+
+    Returns
+    -------
+    (K,) array, mm
+        NaN outside the gap.
+    """
+    from scipy.interpolate import CubicHermiteSpline
+
+    t = np.asarray(t, dtype=float)
+    tr, p = ref.time, ref.p_tb
+    i0 = int(np.searchsorted(tr, start)) - 1
+    i1 = int(np.searchsorted(tr, start + length))
+    if i0 < 1 or i1 >= tr.size - 1:
+        raise InputError(f"gap {start:g}+{length:g} s: the reference must extend past both of its ends")
+    inside = (t >= start) & (t < start + length)
+    if causal:
+        bridged = np.broadcast_to(p[i0], (int(inside.sum()), 3))
+    else:
+        v = [(p[i + 1] - p[i - 1]) / (tr[i + 1] - tr[i - 1]) for i in (i0, i1)]
+        bridged = CubicHermiteSpline(tr[[i0, i1]], p[[i0, i1]], np.array(v), axis=0)(t[inside])
+    out = np.full(t.shape, np.nan)
+    out[inside] = 1e3 * np.linalg.norm(bridged - interpolate_linear(tr, p, t[inside]), axis=1)
+    return out
+
+
 def magnetometers_used(estimate: Estimate, n_mag: int) -> list[int] | None:
     """The magnetometer subset an estimate says it used (attribute ``magnetometers``), or None for all.
 

@@ -331,3 +331,26 @@ def test_alignment_recovery_on_a_simulated_trial():
     assert quat_angle(np.array(r.rel_alignment_q), X) < np.radians(0.1)
     assert quat_angle(np.array(r.glob_alignment_q), Y) < np.radians(0.1)
     assert r.rel_rms_deg < 0.2 and r.glob_rms_deg < 0.2
+
+
+def test_gap_oracles_are_exact_on_the_motions_they_model():
+    from fgtrack.evaluation import gap_oracle_error_mm
+
+    t = np.arange(0.0, 4.0, 1 / 60)
+    ref = _reference_with_positions(t, np.stack([0.1 + 0.02 * t**2, 0.05 * t, np.full_like(t, -0.2)], axis=1))
+    inside = (t >= 1.0) & (t < 3.0)
+    # Quadratic motion: central differences give its exact velocity, and a cubic Hermite reproduces it.
+    e = gap_oracle_error_mm(ref, t, 1.0, 2.0)
+    assert np.all(np.isnan(e[~inside]))
+    assert np.nanmax(e) < 1e-9
+    # Holding the start: the error is the distance travelled since the last sample before the gap.
+    held = gap_oracle_error_mm(ref, t, 1.0, 2.0, causal=True)
+    i0 = np.searchsorted(t, 1.0) - 1
+    np.testing.assert_allclose(held[inside], 1e3 * np.linalg.norm(ref.p_tb[inside] - ref.p_tb[i0], axis=1))
+    with pytest.raises(InputError, match="gap"):
+        gap_oracle_error_mm(ref, t, 3.0, 2.0)
+
+
+def _reference_with_positions(t, p):
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (t.size, 1))
+    return Reference(time=t, p_tb=p, q_bt=q, q_gb=q.copy())

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fgtrack.evaluation import evaluate
+from fgtrack.evaluation import evaluate, gap_oracle_error_mm
 from fgtrack.models.constraints import MeasurementVolume
 from fgtrack.simulation import SimulationOptions, simulate
 from fgtrack.simulation.faults import FaultOptions
@@ -130,12 +130,16 @@ def check_fault(estimator: str, fault: str, seed: int) -> None:
 # went away (then delete its entry).
 
 _SYSTEMATIC = {
-    ("ekf", "gap"): "EKF recovers at once after the 2 s gap (RMS outside it unchanged, 3.0-3.3 mm; at most 5-8 mm in "
-                    "the first 2 s after it), but during the 2 s without any data the hand moves 44-132 mm and the "
-                    "coasting estimate is 37-58 mm RMS off, so the whole-trial RMS is 3.5-5.2x the clean one",
-    ("smoother", "gap"): "smoother converges across the 2 s gap and is at clean level outside it (1.8-2.2 mm), but "
-                         "inside the 2 s without any data the bridged motion is up to 40 mm off (7.6 mm RMS over "
-                         "the trial, seed 0, against 1.8 mm clean)",
+    # Not attainable by any estimator: with no data for 2 s the moving hand's path is unknown. Even an
+    # oracle that knows the true positions and velocities at both ends of the gap and bridges it by the
+    # minimum-acceleration (Hermite) path, with clean-trial errors elsewhere, gives whole-trial ratios of
+    # 1.17-4.86 (mean 2.42, seeds 0-4) against the EKF's clean errors and 1.45-5.37 against the smoother's
+    # (experiments/robustness.py --faults gap). What both estimators do hold is tested in
+    # test_gap_is_bridged_and_recovered below.
+    ("ekf", "gap"): "EKF: 3.1 -> 13.8 mm over the trial (seeds 0-4); 47.7 mm RMS inside the 2 s without data, "
+                    "as good as holding the true pre-gap position (49.7 mm); outside it unchanged (3.2 mm)",
+    ("smoother", "gap"): "smoother: 1.8 -> 8.7 mm over the trial (seeds 0-2); 29.7 mm RMS inside the gap against "
+                         "15.7 mm of the Hermite oracle and 47.5 mm of the held one; outside it 2.0 mm (clean 1.8)",
 }
 _SPORADIC = {
     ("ekf", "packet_loss", 1): "EKF: 3.2 -> 5.6 mm (ratio 1.73; cause not isolated: interpolating the lost "
@@ -162,6 +166,34 @@ CASES = (
 @pytest.mark.parametrize("estimator, fault, seed", CASES)
 def test_fault_keeps_the_position_error_bounded(estimator, fault, seed):
     check_fault(estimator, fault, seed)
+
+
+#: Inside a gap without any data, the EKF's RMS error at most this times that of holding the true
+#: position at the gap's start (the causal oracle); the smoother's at most that of holding it.
+GAP_CAUSAL_FACTOR = 1.5
+
+
+@pytest.mark.parametrize("estimator, seed", [("ekf", 0), ("smoother", 0),
+                                             *[pytest.param("ekf", s, marks=pytest.mark.slow) for s in (1, 2, 3, 4)],
+                                             *[pytest.param("smoother", s, marks=pytest.mark.slow) for s in (1, 2)]])
+def test_gap_is_bridged_and_recovered(estimator, seed):
+    # What a 2 s gap on every unit allows (the whole-trial 1.5x above does not; see _SYSTEMATIC):
+    # outside the gap and RECOVERY_S after it, the clean trial's accuracy; inside it, a bridge no
+    # worse than a causal oracle's (the smoother, which sees both ends, no worse than holding the truth).
+    start, length = FAULTS["gap"].gap
+    rec0, est0 = trial(estimator, None, seed, DURATION)
+    rec1, est1 = trial(estimator, "gap", seed, DURATION)
+    assert_finite(est1)
+    t, e0 = errors_mm(rec0, est0)
+    _, e1 = errors_mm(rec1, est1)
+    inside = (t >= start) & (t < start + length)
+    outside = (t < start) | (t >= start + length + RECOVERY_S)
+    assert rms(e1[outside]) <= RMS_FACTOR * rms(e0[outside]), (
+        f"RMS outside the gap {rms(e1[outside]):.1f} mm vs {rms(e0[outside]):.1f} mm without it")
+    held = rms(gap_oracle_error_mm(rec1.reference, t, start, length, causal=True)[inside])
+    factor = GAP_CAUSAL_FACTOR if estimator == "ekf" else 1.0
+    assert rms(e1[inside]) <= factor * held, (
+        f"RMS inside the gap {rms(e1[inside]):.1f} mm vs {held:.1f} mm holding the true position")
 
 
 @pytest.mark.parametrize("seed", [0, pytest.param(2, marks=pytest.mark.slow), pytest.param(4, marks=pytest.mark.slow)])
