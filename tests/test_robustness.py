@@ -130,18 +130,20 @@ def check_fault(estimator: str, fault: str, seed: int) -> None:
 # went away (then delete its entry).
 
 _SYSTEMATIC = {
-    # Not attainable by any estimator: with no data for 2 s the moving hand's path is unknown. Even an
-    # oracle that knows the true positions and velocities at both ends of the gap and bridges it by the
-    # minimum-acceleration (Hermite) path, with clean-trial errors elsewhere, gives whole-trial ratios of
-    # 1.17-4.86 (mean 2.42, seeds 0-4) against the EKF's clean errors and 1.45-5.37 against the smoother's
-    # (experiments/robustness.py --faults gap). What both estimators do hold is tested in
-    # test_gap_is_bridged_and_recovered below.
+    # Not attainable by a causal estimator: with no data for 2 s the moving hand's path is unknown. Even
+    # an oracle that bridges the gap by the minimum-acceleration (Hermite) path through the TRUE states at
+    # both of its ends, with clean-trial errors elsewhere, gives whole-trial ratios of 1.17-4.86 (mean 2.42,
+    # seeds 0-4) against the EKF's clean errors (experiments/robustness.py --faults gap). What the EKF does
+    # hold is tested in test_gap_is_bridged_and_recovered below.
     ("ekf", "gap"): "EKF: 3.1 -> 13.8 mm over the trial (seeds 0-4); 47.7 mm RMS inside the 2 s without data, "
                     "as good as holding the true pre-gap position (49.7 mm); outside it unchanged (3.2 mm)",
-    ("smoother", "gap"): "smoother: 1.8 -> 8.7 mm over the trial (seeds 0-2); 29.7 mm RMS inside the gap against "
-                         "15.7 mm of the Hermite oracle and 47.5 mm of the held one; outside it 2.0 mm (clean 1.8)",
 }
 _SPORADIC = {
+    # The smoother bridges a total gap at the Hermite oracle's level (5.6 / 13.4 / 26.0 mm against 7.1 /
+    # 13.8 / 26.0 mm inside the gap), which passes seed 0 (ratio 1.27); on seeds 1 and 2 the oracle
+    # itself gives 2.12 and 5.37: the hand's path in those 2 s is far from any smooth bridge.
+    ("smoother", "gap", 1): "smoother: 2.1 -> 4.3 mm (ratio 2.10; the oracle bridge's ratio 2.12)",
+    ("smoother", "gap", 2): "smoother: 1.4 -> 7.6 mm (ratio 5.42; the oracle bridge's ratio 5.37)",
     ("ekf", "packet_loss", 1): "EKF: 3.2 -> 5.6 mm (ratio 1.73; cause not isolated: interpolating the lost "
                                "IMU rows offline does not help)",
 }
@@ -168,18 +170,19 @@ def test_fault_keeps_the_position_error_bounded(estimator, fault, seed):
     check_fault(estimator, fault, seed)
 
 
-#: Inside a gap without any data, the EKF's RMS error at most this times that of holding the true
-#: position at the gap's start (the causal oracle); the smoother's at most that of holding it.
-GAP_CAUSAL_FACTOR = 1.5
+#: Inside a gap without any data, the RMS error at most this times an oracle's
+#: (:func:`fgtrack.evaluation.gap_oracle_error_mm`): for the EKF, holding the true position at the gap's
+#: start; for the smoother, the Hermite through the true states at both ends.
+GAP_ORACLE_FACTOR = 1.5
 
 
 @pytest.mark.parametrize("estimator, seed", [("ekf", 0), ("smoother", 0),
                                              *[pytest.param("ekf", s, marks=pytest.mark.slow) for s in (1, 2, 3, 4)],
                                              *[pytest.param("smoother", s, marks=pytest.mark.slow) for s in (1, 2)]])
 def test_gap_is_bridged_and_recovered(estimator, seed):
-    # What a 2 s gap on every unit allows (the whole-trial 1.5x above does not; see _SYSTEMATIC):
-    # outside the gap and RECOVERY_S after it, the clean trial's accuracy; inside it, a bridge no
-    # worse than a causal oracle's (the smoother, which sees both ends, no worse than holding the truth).
+    # What a 2 s gap on every unit allows (the whole-trial 1.5x not always; see the xfails): outside
+    # the gap and RECOVERY_S after it, the clean trial's accuracy; inside it, a bridge close to an
+    # oracle's that knows the truth at the gap's edges (causal for the EKF, both edges for the smoother).
     start, length = FAULTS["gap"].gap
     rec0, est0 = trial(estimator, None, seed, DURATION)
     rec1, est1 = trial(estimator, "gap", seed, DURATION)
@@ -190,10 +193,9 @@ def test_gap_is_bridged_and_recovered(estimator, seed):
     outside = (t < start) | (t >= start + length + RECOVERY_S)
     assert rms(e1[outside]) <= RMS_FACTOR * rms(e0[outside]), (
         f"RMS outside the gap {rms(e1[outside]):.1f} mm vs {rms(e0[outside]):.1f} mm without it")
-    held = rms(gap_oracle_error_mm(rec1.reference, t, start, length, causal=True)[inside])
-    factor = GAP_CAUSAL_FACTOR if estimator == "ekf" else 1.0
-    assert rms(e1[inside]) <= factor * held, (
-        f"RMS inside the gap {rms(e1[inside]):.1f} mm vs {held:.1f} mm holding the true position")
+    oracle = rms(gap_oracle_error_mm(rec1.reference, t, start, length, causal=estimator == "ekf")[inside])
+    assert rms(e1[inside]) <= GAP_ORACLE_FACTOR * oracle, (
+        f"RMS inside the gap {rms(e1[inside]):.1f} mm vs {oracle:.1f} mm of the oracle")
 
 
 @pytest.mark.parametrize("seed", [0, pytest.param(2, marks=pytest.mark.slow), pytest.param(4, marks=pytest.mark.slow)])

@@ -117,6 +117,12 @@ class SmootherOptions:
         overlapping windows of this length, so memory stays bounded.
     overlap : float, s
         Overlap of consecutive windows; the switch is at its middle.
+    gap_bridge : float or None, s
+        Total gaps (no unit has data) at least this long are bridged, after the
+        solve, by the cubic Hermite between the solved edge states
+        (:mod:`fgtrack.smoother.gaps`); shorter ones keep the bridged inputs,
+        which were as good or better up to 0.5 s in condition 3 and mostly worse
+        from 0.75 s on (2 s: 67-90 mm against 19-26 mm RMS inside the gap). None: off.
     verbose : bool
         Print one line per LM iteration.
     """
@@ -162,6 +168,7 @@ class SmootherOptions:
     relative_tolerance: float = 1e-5
     window: float = 90.0
     overlap: float = 10.0
+    gap_bridge: float | None = 0.75
     verbose: bool = False
 
     def summary(self) -> dict:

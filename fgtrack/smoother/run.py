@@ -10,6 +10,7 @@ import numpy as np
 from factors.calibration import calibration_extra, check_mode
 from fgtrack.errors import InputError
 from fgtrack.smoother.batch import StretchResult, smooth_stretch
+from fgtrack.smoother.gaps import bridge_total_gaps
 from fgtrack.smoother.initial import InitialGuess, from_estimate
 from fgtrack.smoother.options import SmootherOptions
 from fgtrack.types import Estimate, Recording
@@ -118,7 +119,8 @@ def run_smoother(recording: Recording, options: SmootherOptions | None = None, i
     Estimate
         Method ``"smoother"``; extra: ``bias/{base,target}_{acc,gyr}`` (N, 3) and
         ``calibration/{moment_scale, magnet_position, mag_position, mag_gain}``
-        (``mag_gain`` = the maps A_l, (L, 3, 3)); attrs: iterations, costs, timings.
+        (``mag_gain`` = the maps A_l, (L, 3, 3)), ``gap_bridged`` (N,) bool where a total
+        gap was bridged (:mod:`fgtrack.smoother.gaps`); attrs: iterations, costs, timings.
 
     Raises
     ------
@@ -140,11 +142,15 @@ def run_smoother(recording: Recording, options: SmootherOptions | None = None, i
         parts = [(w, smooth_stretch(slice_recording(rec, w[0], w[1]), guess.slice(w[0], w[1]), options))
                  for w in windows(rec.time, options.window, options.overlap)]
     c = _combine(rec, parts)
+    min_gap = np.inf if options.gap_bridge is None else options.gap_bridge
+    c["p_tb"], c["v_tb"], bridged = bridge_total_gaps(rec, c["p_tb"], c["v_tb"], min_gap)
     extra = {
         "bias/base_acc": c["bias_base"][:, :3], "bias/base_gyr": c["bias_base"][:, 3:],
         "bias/target_acc": c["bias_target"][:, :3], "bias/target_gyr": c["bias_target"][:, 3:],
         **_calibration(parts),
     }
+    if bridged.any():
+        extra["gap_bridged"] = bridged
     if c["mag_disturbed"] is not None:
         extra["mag_disturbed"] = c["mag_disturbed"].astype(bool)
     infos = [res.info for _, res in parts]
