@@ -6,6 +6,12 @@ the calibration variables of the layout (:mod:`factors.calibration`): moment
 scale s0, magnet offset m0, positions p(l), then maps a(l), for the
 magnetometers that have a valid reading at that sample.
 
+A sample between keyframes (:class:`factors.relative.SamplePrediction`) has
+no variables of its own: its trunk and hand poses are predicted from keyframe
+i's by the preintegrated IMU deltas (:func:`factors.relative.predict_state`),
+and its variables are x(i), h(i), v(i), u(i), e(j), then the calibration
+variables; the Jacobians chain through the prediction.
+
 The physics is :func:`fgtrack.models.magnetic.magnetometer_model`; this module
 only converts the two global poses into the relative state
 (:func:`factors.relative.relative_pose`) and chain-rules the Jacobians.
@@ -21,7 +27,7 @@ import numpy as np
 
 from factors import keys
 from factors.calibration import CalibrationLayout
-from factors.relative import relative_pose, relative_pose_arrays
+from factors.relative import SamplePrediction, predict_state, predicted_poses, relative_pose, relative_pose_arrays
 from fgtrack.models.magnetic import MagneticParams, magnetometer_model
 
 _EYE3 = np.eye(3)
@@ -59,9 +65,16 @@ def magnetometer_noise(sigma: np.ndarray, huber_k: float | None, axes: np.ndarra
     return gtsam.noiseModel.Robust.Create(huber, base)
 
 
-def magnetometer_keys(k: int, j: int, mags, layout: CalibrationLayout) -> list[int]:
-    """The factor's keys: x(k), h(k), e(j), then the calibration keys of ``mags``."""
-    out = [keys.trunk_pose(k), keys.hand_pose(k), keys.earth_field(j)]
+def magnetometer_keys(k: int, j: int, mags, layout: CalibrationLayout, keyframe: int | None = None) -> list[int]:
+    """The factor's keys: x(k), h(k), e(j), then the calibration keys of ``mags``.
+
+    With ``keyframe`` i (a sample predicted from keyframe i): x(i), h(i), v(i), u(i), e(j), calibration.
+    """
+    if keyframe is None:
+        out = [keys.trunk_pose(k), keys.hand_pose(k), keys.earth_field(j)]
+    else:
+        i = keyframe
+        out = [keys.trunk_pose(i), keys.hand_pose(i), keys.trunk_vel(i), keys.hand_vel(i), keys.earth_field(j)]
     if layout.scale:
         out.append(keys.MOMENT_SCALE)
     if layout.magnet:
@@ -73,16 +86,20 @@ def magnetometer_keys(k: int, j: int, mags, layout: CalibrationLayout) -> list[i
     return out
 
 
-def _direct_error(k: int, j: int, y: np.ndarray, mags, params: MagneticParams, layout: CalibrationLayout):
+def _direct_error(k: int, j: int, y: np.ndarray, mags, params: MagneticParams, layout: CalibrationLayout,
+                  pred: SamplePrediction | None = None):
     """The error function ``(values, H) -> residual`` of one sample's factor, computed on its own."""
     mags = [int(l) for l in mags]
     sub = copy.deepcopy(params.subset(mags))  # mutated in place by the callback
     y_flat = np.asarray(y, dtype=float).reshape(-1)
     n = y_flat.size
     lay = layout
-    k_trunk, k_hand, k_field = keys.trunk_pose(k), keys.hand_pose(k), keys.earth_field(j)
+    i = k if pred is None else pred.keyframe
+    k_trunk, k_hand, k_field = keys.trunk_pose(i), keys.hand_pose(i), keys.earth_field(j)
+    k_vb, k_vt = keys.trunk_vel(i), keys.hand_vel(i)
     k_pos = [keys.mag_position(l) for l in mags]
     k_map = [keys.mag_calibration(l) for l in mags]
+    first_cal = 3 if pred is None else 5
 
     def error(values, H):
         if lay.scale:
@@ -94,7 +111,13 @@ def _direct_error(k: int, j: int, y: np.ndarray, mags, params: MagneticParams, l
         if lay.maps:
             sub.calibration = _EYE3 + np.stack([values.atVector(ka).reshape(3, 3) for ka in k_map])
         want = H is not None
-        rel = relative_pose(values.atPose3(k_trunk), values.atPose3(k_hand), want)
+        if pred is None:
+            rel = relative_pose(values.atPose3(k_trunk), values.atPose3(k_hand), want)
+        else:
+            poses = predicted_poses(values, pred, k_trunk, k_hand, k_vb, k_vt, want)
+            if want:
+                poses, (D_b, D_vb, D_t, D_vt) = poses
+            rel = relative_pose_arrays(*poses, want)
         out = magnetometer_model(rel.p_tb, rel.R_bt, rel.R_gb, earth_field_3d(values.atVector(k_field)), sub,
                                  jacobians=want)
         if not want:
@@ -102,10 +125,14 @@ def _direct_error(k: int, j: int, y: np.ndarray, mags, params: MagneticParams, l
         y_hat, jac = out
         J_p = jac.p_tb.reshape(n, 3)
         J_bt = jac.theta_bt.reshape(n, 3)
-        H[0] = J_p @ rel.dp_trunk + J_bt @ rel.dbt_trunk + jac.theta_gb.reshape(n, 3) @ rel.dgb_trunk
-        H[1] = J_p @ rel.dp_hand + J_bt @ rel.dbt_hand
-        H[2] = jac.earth_field.reshape(n, 3)[:, _XZ]
-        _calibration_blocks(H, 3, lay, n, jac.moment_scale.reshape(n, 1), jac.magnet_position.reshape(n, 3),
+        H_trunk = J_p @ rel.dp_trunk + J_bt @ rel.dbt_trunk + jac.theta_gb.reshape(n, 3) @ rel.dgb_trunk
+        H_hand = J_p @ rel.dp_hand + J_bt @ rel.dbt_hand
+        if pred is None:
+            H[0], H[1] = H_trunk, H_hand
+        else:
+            H[0], H[1], H[2], H[3] = H_trunk @ D_b, H_hand @ D_t, H_trunk @ D_vb, H_hand @ D_vt
+        H[first_cal - 1] = jac.earth_field.reshape(n, 3)[:, _XZ]
+        _calibration_blocks(H, first_cal, lay, n, jac.moment_scale.reshape(n, 1), jac.magnet_position.reshape(n, 3),
                             jac.mag_position, jac.calibration)
         return y_hat.reshape(-1) - y_flat
 
@@ -131,7 +158,7 @@ def _calibration_blocks(H, i: int, lay: CalibrationLayout, n: int, J_s, J_m, J_p
 
 
 def magnetometer_factor(k: int, j: int, y: np.ndarray, mags, params: MagneticParams,
-                        layout: CalibrationLayout, noise) -> gtsam.CustomFactor:
+                        layout: CalibrationLayout, noise, pred: SamplePrediction | None = None) -> gtsam.CustomFactor:
     """Factor of the readings ``y`` of magnetometers ``mags`` at sample ``k``.
 
     Parameters
@@ -150,14 +177,17 @@ def magnetometer_factor(k: int, j: int, y: np.ndarray, mags, params: MagneticPar
         Which calibration variables exist.
     noise : gtsam.noiseModel.Base
         3*Lv-dimensional, e.g. from :func:`magnetometer_noise`.
+    pred : SamplePrediction, optional
+        Sample ``k`` is not a keyframe: its poses are predicted from keyframe ``pred.keyframe``.
 
     Returns
     -------
     gtsam.CustomFactor
         Error ``h(x) - y`` (3*Lv,).
     """
-    error = _direct_error(k, j, y, mags, params, layout)
-    return gtsam.CustomFactor(noise, magnetometer_keys(k, j, mags, layout), lambda this, v, H: error(v, H))
+    error = _direct_error(k, j, y, mags, params, layout, pred)
+    return gtsam.CustomFactor(noise, magnetometer_keys(k, j, mags, layout, None if pred is None else pred.keyframe),
+                              lambda this, v, H: error(v, H))
 
 
 class MagnetometerBatch:
@@ -184,6 +214,9 @@ class MagnetometerBatch:
         self.layout = layout
         self._k, self._j = [], []
         self._mags, self._y = [], []
+        self._i = []        # keyframe whose variables each factor uses (= k at a keyframe)
+        self._pred = []     # SamplePrediction or None per factor
+        self._stacked = None
         self._cache = None
         #: (N, L) per-magnetometer sigma the factors were built with (set by the problem builder), or None.
         self.sigma = None
@@ -191,36 +224,64 @@ class MagnetometerBatch:
     def __len__(self) -> int:
         return len(self._k)
 
-    def add(self, k: int, j: int, y: np.ndarray, mags, noise) -> gtsam.CustomFactor:
+    def add(self, k: int, j: int, y: np.ndarray, mags, noise, pred: SamplePrediction | None = None
+            ) -> gtsam.CustomFactor:
         """The factor of sample ``k`` (arguments as :func:`magnetometer_factor`), served by this batch."""
         i = len(self._k)
         mags = np.array([int(l) for l in mags])
+        kf = k if pred is None else int(pred.keyframe)
         self._k.append(k)
         self._j.append(j)
+        self._i.append(kf)
+        self._pred.append(pred)
         self._mags.append(mags)
         self._y.append(np.asarray(y, dtype=float).reshape(-1, 3))
-        direct = _direct_error(k, j, y, mags, self.params, self.layout)
+        direct = _direct_error(k, j, y, mags, self.params, self.layout, pred)
         y_flat = np.asarray(y, dtype=float).reshape(-1)
         rows = (3 * mags[:, None] + np.arange(3)).reshape(-1)
         n = rows.size
-        k_trunk, k_hand = keys.trunk_pose(k), keys.hand_pose(k)
+        k_trunk, k_hand, k_vt = keys.trunk_pose(kf), keys.hand_pose(kf), keys.hand_vel(kf)
         lay = self.layout
+        predicted = pred is not None
 
         def error(this, values, H):
             c = self._cache
             if c is None or (H is not None and "H_trunk" not in c) or not (
                     np.array_equal(values.atPose3(k_hand).translation(), c["p_t"][i])
-                    and np.array_equal(values.atPose3(k_trunk).translation(), c["p_b"][i])):
+                    and np.array_equal(values.atPose3(k_trunk).translation(), c["p_b"][i])
+                    and (not predicted or np.array_equal(values.atVector(k_vt), c["v_t"][i]))):
                 return direct(values, H)
             if H is not None:
                 H[0] = c["H_trunk"][i, rows]
                 H[1] = c["H_hand"][i, rows]
-                H[2] = c["H_B"][i, rows]
-                _calibration_blocks(H, 3, lay, n, c["J_s"][i, rows], c["J_m"][i, rows],
+                if predicted:
+                    H[2] = c["H_vb"][i, rows]
+                    H[3] = c["H_vt"][i, rows]
+                first = 5 if predicted else 3
+                H[first - 1] = c["H_B"][i, rows]
+                _calibration_blocks(H, first, lay, n, c["J_s"][i, rows], c["J_m"][i, rows],
                                     c["J_pos"][i, mags], c["J_cal"][i, mags])
             return c["y"][i, rows] - y_flat
 
-        return gtsam.CustomFactor(noise, magnetometer_keys(k, j, mags, lay), error)
+        return gtsam.CustomFactor(noise, magnetometer_keys(k, j, mags, lay, kf if predicted else None), error)
+
+    def _deltas(self):
+        """Stacked prediction deltas of all factors (identity at keyframes), computed once."""
+        if self._stacked is None or self._stacked[0].shape[0] != len(self._k):
+            N = len(self._k)
+            dt = np.zeros(N)
+            d = {u: (np.tile(_EYE3, (N, 1, 1)), np.zeros((N, 3)), np.zeros((N, 3))) for u in ("trunk", "hand")}
+            g = np.zeros(3)
+            for a, pr in enumerate(self._pred):
+                if pr is None:
+                    continue
+                dt[a] = pr.dt
+                g = pr.gravity
+                for u in ("trunk", "hand"):
+                    for arr, val in zip(d[u], getattr(pr, u)):
+                        arr[a] = val
+            self._stacked = (dt, d["trunk"], d["hand"], g)
+        return self._stacked
 
     def prepare(self, values: gtsam.Values, jacobians: bool) -> None:
         """Evaluate every factor's prediction (and Jacobians) at ``values``."""
@@ -237,27 +298,45 @@ class MagnetometerBatch:
         if lay.maps:
             p.calibration = _EYE3 + np.stack([values.atVector(keys.mag_calibration(l)).reshape(3, 3)
                                               for l in range(L)])
-        trunks = [values.atPose3(keys.trunk_pose(k)) for k in self._k]
-        hands = [values.atPose3(keys.hand_pose(k)) for k in self._k]
+        trunks = [values.atPose3(keys.trunk_pose(k)) for k in self._i]
+        hands = [values.atPose3(keys.hand_pose(k)) for k in self._i]
         p_b = np.stack([x.translation() for x in trunks])
         p_t = np.stack([x.translation() for x in hands])
         fields = {j: values.atVector(keys.earth_field(j)) for j in set(self._j)}
         B = earth_field_3d(np.stack([fields[j] for j in self._j]))
-        rel = relative_pose_arrays(np.stack([x.rotation().matrix() for x in trunks]), p_b,
-                                   np.stack([x.rotation().matrix() for x in hands]), p_t, jacobians)
+        R_gb = np.stack([x.rotation().matrix() for x in trunks])
+        R_gt = np.stack([x.rotation().matrix() for x in hands])
+        cache = dict(p_b=p_b, p_t=p_t)
+        any_pred = any(pr is not None for pr in self._pred)
+        if any_pred:
+            dt, d_b, d_t, g = self._deltas()
+            # A keyframe's own factor does not involve its velocities (dt = 0): zeros stand in.
+            zero = np.zeros(3)
+            v_b = np.stack([zero if pr is None else values.atVector(keys.trunk_vel(k))
+                            for k, pr in zip(self._i, self._pred)])
+            v_t = np.stack([zero if pr is None else values.atVector(keys.hand_vel(k))
+                            for k, pr in zip(self._i, self._pred)])
+            cache["v_t"] = v_t
+            pb = predict_state(R_gb, p_b, v_b, dt, *d_b, g, jacobians)
+            pt = predict_state(R_gt, p_t, v_t, dt, *d_t, g, jacobians)
+            rel = relative_pose_arrays(pb[0], pb[1], pt[0], pt[1], jacobians)
+        else:
+            rel = relative_pose_arrays(R_gb, p_b, R_gt, p_t, jacobians)
         out = magnetometer_model(rel.p_tb, rel.R_bt, rel.R_gb, B, p, jacobians=jacobians)
         N, n = len(self._k), 3 * L
-        cache = dict(p_b=p_b, p_t=p_t)
         if not jacobians:
             cache["y"] = out.reshape(N, n)
             self._cache = cache
             return
         y_hat, jac = out
         J_p, J_bt = jac.p_tb.reshape(N, n, 3), jac.theta_bt.reshape(N, n, 3)
+        H_trunk = J_p @ rel.dp_trunk + J_bt @ rel.dbt_trunk + jac.theta_gb.reshape(N, n, 3) @ rel.dgb_trunk
+        H_hand = J_p @ rel.dp_hand + J_bt @ rel.dbt_hand
+        if any_pred:
+            cache.update(H_vb=H_trunk @ pb[4], H_vt=H_hand @ pt[4])
+            H_trunk, H_hand = H_trunk @ pb[3], H_hand @ pt[3]
         cache.update(
-            y=y_hat.reshape(N, n),
-            H_trunk=J_p @ rel.dp_trunk + J_bt @ rel.dbt_trunk + jac.theta_gb.reshape(N, n, 3) @ rel.dgb_trunk,
-            H_hand=J_p @ rel.dp_hand + J_bt @ rel.dbt_hand,
+            y=y_hat.reshape(N, n), H_trunk=H_trunk, H_hand=H_hand,
             H_B=jac.earth_field.reshape(N, n, 3)[..., _XZ],
             J_s=jac.moment_scale.reshape(N, n, 1), J_m=jac.magnet_position.reshape(N, n, 3),
             J_pos=jac.mag_position, J_cal=jac.calibration,

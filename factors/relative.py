@@ -125,3 +125,117 @@ def relative_velocity(trunk, hand, v_b, v_t, w_b, jacobians: bool = False):
     H_trunk = np.hstack([skew(dv_b), np.zeros((3, 3))]) - W @ rel.dp_trunk
     H_hand = -W @ rel.dp_hand
     return v_tb, (H_trunk, H_hand, -rel.R_gb.T, rel.R_gb.T)
+
+
+# --------------------------------------------------------------------------- states between keyframes
+
+
+@dataclass
+class ImuDeltas:
+    """Preintegrated IMU deltas from each sample's keyframe to the sample, one unit (gtsam's convention).
+
+    Attributes
+    ----------
+    dt : (N,) array, s
+        Time from the keyframe to the sample (0 at a keyframe).
+    dR : (N, 3, 3) array
+        Rotation of the body frame at the sample w.r.t. the keyframe's, ``R_j = R_i dR``.
+    dp, dv : (N, 3) arrays, m and m/s
+        Position and velocity deltas in the keyframe's body frame, gravity excluded.
+    """
+
+    dt: np.ndarray
+    dR: np.ndarray
+    dp: np.ndarray
+    dv: np.ndarray
+
+    @classmethod
+    def identity(cls, n: int) -> "ImuDeltas":
+        """Deltas of ``n`` samples that are all keyframes."""
+        return cls(np.zeros(n), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.zeros((n, 3)))
+
+
+def predict_state(R_i, p_i, v_i, dt, dR, dp, dv, gravity, jacobians: bool = False):
+    """A unit's state at a sample predicted from its keyframe's by the preintegrated IMU delta.
+
+    ``R_j = R_i dR``, ``p_j = p_i + v_i dt + 1/2 g dt^2 + R_i dp``, ``v_j = v_i + g dt + R_i dv``
+    (gtsam's ``NavState`` prediction; the deltas are at the bias they were
+    preintegrated with, their bias Jacobian is neglected). Vectorised over
+    leading dimensions ``...``.
+
+    Parameters
+    ----------
+    R_i : (..., 3, 3) array
+    p_i, v_i : (..., 3) arrays, m and m/s (frame g)
+    dt : (...) array, s
+    dR, dp, dv : (..., 3, 3), (..., 3), (..., 3) arrays (:class:`ImuDeltas`)
+    gravity : (3,) array, m/s^2
+        Gravity in g, e.g. (0, 0, -9.81).
+    jacobians : bool
+
+    Returns
+    -------
+    R_j : (..., 3, 3) array
+    p_j, v_j : (..., 3) arrays
+    D_pose : (..., 6, 6) array
+        d [tangent of Pose3 j] / d [tangent of Pose3 i] (both ``[dtheta; drho]``, right).
+    D_vel : (..., 6, 3) array
+        d [tangent of Pose3 j] / d v_i.
+        (Only when ``jacobians``.)
+    """
+    dt = np.asarray(dt, dtype=float)
+    g = np.asarray(gravity, dtype=float)
+    R_j = R_i @ dR
+    p_j = p_i + v_i * dt[..., None] + 0.5 * g * (dt * dt)[..., None] + (R_i @ dp[..., None])[..., 0]
+    v_j = v_i + g * dt[..., None] + (R_i @ dv[..., None])[..., 0]
+    if not jacobians:
+        return R_j, p_j, v_j
+    # R_i Exp(phi): R_j -> R_j Exp(dR^T phi), p_j -> p_j - R_i [dp]x phi; p_i + R_i rho: p_j + R_i rho.
+    # Translation tangent of j: rho_j = R_j^T dp_j.
+    dRt = np.swapaxes(dR, -1, -2)
+    D_pose = np.zeros(dt.shape + (6, 6))
+    D_pose[..., :3, :3] = dRt
+    D_pose[..., 3:, :3] = -dRt @ skew(dp)
+    D_pose[..., 3:, 3:] = dRt
+    D_vel = np.zeros(dt.shape + (6, 3))
+    D_vel[..., 3:, :] = np.swapaxes(R_j, -1, -2) * dt[..., None, None]
+    return R_j, p_j, v_j, D_pose, D_vel
+
+
+@dataclass
+class SamplePrediction:
+    """How a sample between keyframes is predicted from its keyframe (both units).
+
+    Attributes
+    ----------
+    keyframe : int
+        Sample index of the preceding keyframe (the index of its variables).
+    dt : float, s
+    trunk, hand : tuple of (3, 3), (3,), (3,) arrays
+        ``(dR, dp, dv)`` of each unit's preintegration from the keyframe to the sample.
+    gravity : (3,) array, m/s^2
+        Gravity in g.
+    """
+
+    keyframe: int
+    dt: float
+    trunk: tuple
+    hand: tuple
+    gravity: np.ndarray
+
+
+def predicted_poses(values, pred: SamplePrediction, k_trunk: int, k_hand: int, k_vb: int, k_vt: int,
+                    jacobians: bool = False):
+    """Both units' predicted rotations and positions at the sample, from the keyframe variables in ``values``.
+
+    Returns ``(R_gb, p_b, R_gt, p_t)`` and, when ``jacobians``,
+    ``(D_trunk (6, 6), D_vb (6, 3), D_hand (6, 6), D_vt (6, 3))`` (:func:`predict_state`).
+    """
+    out, jac = [], []
+    for kp, kv, (dR, dp, dv) in ((k_trunk, k_vb, pred.trunk), (k_hand, k_vt, pred.hand)):
+        pose = values.atPose3(kp)
+        r = predict_state(pose.rotation().matrix(), pose.translation(), values.atVector(kv), pred.dt, dR, dp, dv,
+                          pred.gravity, jacobians)
+        out += [r[0], r[1]]
+        jac += list(r[3:])
+    return (tuple(out), tuple(jac)) if jacobians else tuple(out)

@@ -284,3 +284,91 @@ def test_magnetometer_batch_matches_single_factors(mode):
     np.testing.assert_allclose(batched[0].unwhitenedError(moved), singles[0].unwhitenedError(moved), atol=1e-12)
     batch.clear()
     _check(batched[1], values)
+
+
+# --------------------------------------------------------------------------- samples between keyframes
+
+
+def _prediction(rng, keyframe=0, gravity=9.81):
+    """A SamplePrediction from a real preintegration of random IMU samples (3 intervals, 4 sub-steps each)."""
+    from factors.relative import SamplePrediction
+
+    out = []
+    for _ in range(2):
+        params = gtsam.PreintegrationParams.MakeSharedU(gravity)
+        params.setAccelerometerCovariance(1e-4 * np.eye(3))
+        params.setGyroscopeCovariance(1e-6 * np.eye(3))
+        params.setIntegrationCovariance(1e-6 * np.eye(3))
+        pim = gtsam.PreintegratedImuMeasurements(params, gtsam.imuBias.ConstantBias())
+        for _ in range(12):
+            pim.integrateMeasurement(rng.normal(0, 3.0, 3) + [0, 0, 9.81], rng.normal(0, 2.0, 3), 1 / 240)
+        out.append((pim, (pim.deltaRij().matrix(), pim.deltaPij(), pim.deltaVij())))
+    (pim_b, d_b), (pim_t, d_t) = out
+    pred = SamplePrediction(keyframe=keyframe, dt=pim_b.deltaTij(), trunk=d_b, hand=d_t,
+                            gravity=np.array([0.0, 0.0, -gravity]))
+    return pred, pim_b, pim_t
+
+
+def test_predict_state_matches_gtsam_navstate_prediction():
+    from factors.relative import predict_state
+
+    rng = np.random.default_rng(11)
+    pred, pim, _ = _prediction(rng)
+    R, p, v = _rand_rot(rng), rng.normal(size=3), rng.normal(size=3)
+    want = pim.predict(gtsam.NavState(R, p, v), gtsam.imuBias.ConstantBias())
+    R_j, p_j, v_j = predict_state(R.matrix(), p, v, pred.dt, *pred.trunk, pred.gravity)
+    np.testing.assert_allclose(R_j, want.attitude().matrix(), atol=1e-12)
+    np.testing.assert_allclose(p_j, want.position(), atol=1e-12)
+    np.testing.assert_allclose(v_j, want.velocity(), atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["none", "full"])
+def test_predicted_magnetometer_factor_jacobians(mode):
+    """A sample between keyframes: Jacobians w.r.t. keyframe poses and velocities chain through the prediction."""
+    from factors.relative import predicted_poses
+
+    rng = np.random.default_rng(3 + len(mode))
+    setup = _setup()
+    values = gtsam.Values()
+    _state(rng, values, k=6)
+    values.insert(keys.trunk_vel(6), rng.normal(0, 0.5, 3))
+    values.insert(keys.hand_vel(6), rng.normal(0, 0.5, 3))
+    values.insert(keys.earth_field(1), np.array([0.4, -0.9]))
+    layout = CalibrationLayout.of(setup, mode)
+    insert_initial(values, setup, layout)
+    if mode == "full":
+        for l in range(4):
+            values.update(keys.mag_calibration(l), rng.normal(0, 0.004, 9))
+    pred = _prediction(rng, keyframe=6)[0]
+    params = MagneticParams.from_setup(setup)
+    mags = [0, 2, 3]
+    y = rng.normal(size=(len(mags), 3))
+    noise = magnetometer_noise(np.full(len(mags), 0.01), None)
+    factor = magnetometer_factor(8, 1, y, mags, params, layout, noise, pred)
+    assert list(factor.keys())[:5] == [keys.trunk_pose(6), keys.hand_pose(6), keys.trunk_vel(6), keys.hand_vel(6),
+                                       keys.earth_field(1)]
+    _check(factor, values)
+    # The residual is the model at the predicted poses.
+    R_gb, p_b, R_gt, p_t = predicted_poses(values, pred, keys.trunk_pose(6), keys.hand_pose(6), keys.trunk_vel(6),
+                                           keys.hand_vel(6))
+    rel = relative_pose(gtsam.Pose3(gtsam.Rot3(R_gb), p_b), gtsam.Pose3(gtsam.Rot3(R_gt), p_t))
+    p = read_params(values, setup, layout).subset(mags)
+    want = magnetometer_model(rel.p_tb, rel.R_bt, rel.R_gb, earth_field_3d(values.atVector(keys.earth_field(1))), p)
+    np.testing.assert_allclose(factor.unwhitenedError(values), (want - y).ravel(), atol=1e-12)
+    # The batched factor agrees (residual and Jacobians) with the single one, prepared or not.
+    from factors.magnetometer import MagnetometerBatch
+    batch = MagnetometerBatch(params, layout)
+    _state(rng, values, k=0)
+    f0 = batch.add(0, 1, rng.normal(size=(4, 3)), [0, 1, 2, 3], magnetometer_noise(np.full(4, 0.01), None))
+    single0 = magnetometer_factor(0, 1, batch._y[0], [0, 1, 2, 3], params, layout,
+                                  magnetometer_noise(np.full(4, 0.01), None))
+    fb = batch.add(8, 1, y, mags, noise, pred)
+    batch.prepare(values, jacobians=True)
+    try:
+        for a, b in ((fb, factor), (f0, single0)):
+            A1, b1 = b.linearize(values).jacobian()
+            A2, b2 = a.linearize(values).jacobian()
+            np.testing.assert_allclose(A2, A1, rtol=1e-10, atol=1e-10)
+            np.testing.assert_allclose(b2, b1, rtol=1e-10, atol=1e-12)
+    finally:
+        batch.clear()
