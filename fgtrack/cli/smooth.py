@@ -2,7 +2,8 @@
 
 Options map one to one onto :class:`fgtrack.smoother.SmootherOptions`:
 ``--magnetometers 0,2`` (subset), ``--lag S`` (fixed-lag mode),
-``--covariance`` (marginal covariance of p_tb), ``--calibrate none|geometry|full``.
+``--covariance`` (marginal covariance of p_tb), ``--calibrate none|geometry|full``,
+``--keyframe-spacing N`` (samples per keyframe).
 The initial guess is the EKF's (:func:`fgtrack.ekf.run_ekf`), run on the same
 magnetometers. Bad values raise InputError: one line on stderr, exit status 2.
 """
@@ -27,6 +28,9 @@ def register(subparsers) -> None:
     parser.add_argument("--calibrate", default="full", metavar="MODE",
                         help="self-calibration: none, geometry (moment scale, magnet offset, magnetometer "
                         "positions) or full (also a 3x3 map per magnetometer; default)")
+    parser.add_argument("--keyframe-spacing", type=int, default=1, metavar="N",
+                        help="samples per keyframe (default 1: every sample); every magnetometer sample is still "
+                        "used, predicted from its keyframe by the preintegrated IMU data")
     parser.add_argument("--verbose", action="store_true", help="print one line per iteration")
     parser.set_defaults(func=run)
 
@@ -49,11 +53,13 @@ def run(args) -> int:
     from fgtrack.smoother import SmootherOptions, run_smoother
 
     options = SmootherOptions(magnetometers=parse_magnetometers(args.magnetometers), lag=args.lag,
-                              covariance=args.covariance, calibrate=args.calibrate, verbose=args.verbose)
+                              covariance=args.covariance, calibrate=args.calibrate, verbose=args.verbose,
+                              keyframe_spacing=args.keyframe_spacing)
     rec = read_recording(args.recording)
     est = run_smoother(rec, options)
     write_estimate(args.output, est)
     a = est.attrs
-    print(f"{args.output}: smoother ({a['mode']}, calibrate {a['calibrate']}), {est.time.size} samples, "
+    kf = f", keyframe every {a['keyframe_spacing']} samples" if a.get("keyframe_spacing", 1) != 1 else ""
+    print(f"{args.output}: smoother ({a['mode']}, calibrate {a['calibrate']}{kf}), {est.time.size} samples, "
           f"{a['iterations']} iterations, cost {a['final_cost']:.6g}, {a['smoother_seconds']:.1f} s")
     return 0

@@ -11,7 +11,7 @@ import numpy as np
 from factors import keys
 from factors.calibration import read_params
 from factors.magnetometer import earth_field_3d
-from factors.relative import relative_pose, relative_velocity
+from factors.relative import predict_state, relative_pose, relative_velocity
 from fgtrack.rotations import rot_to_quat
 from fgtrack.smoother.covariance import p_tb_covariance
 from fgtrack.smoother.disturbance import detect_disturbed, whitened_residual
@@ -53,22 +53,40 @@ class StretchResult:
     mag_disturbed: np.ndarray | None = None
 
 
+def sample_states(values: gtsam.Values, problem: Problem, k: int):
+    """Trunk and hand Pose3 and velocities of sample ``k``: its own variables, or predicted from its keyframe."""
+    kf = problem.keyframes
+    pred = None if kf is None else kf.prediction(k)
+    if pred is None:
+        return (values.atPose3(keys.trunk_pose(k)), values.atPose3(keys.hand_pose(k)),
+                values.atVector(keys.trunk_vel(k)), values.atVector(keys.hand_vel(k)))
+    out = []
+    i = pred.keyframe
+    for kp, kv, (dR, dp, dv) in ((keys.trunk_pose, keys.trunk_vel, pred.trunk), (keys.hand_pose, keys.hand_vel,
+                                                                                 pred.hand)):
+        pose = values.atPose3(kp(i))
+        R, p, v = predict_state(pose.rotation().matrix(), pose.translation(), values.atVector(kv(i)), pred.dt,
+                                dR, dp, dv, pred.gravity)
+        out.append((gtsam.Pose3(gtsam.Rot3(R), p), v))
+    (trunk, v_b), (hand, v_t) = out
+    return trunk, hand, v_b, v_t
+
+
 def read_states(values: gtsam.Values, problem: Problem, rec, n: int) -> dict:
-    """Per-sample relative state from the global one at ``values``."""
+    """Per-sample relative state from the global one at ``values`` (samples between keyframes predicted)."""
     gyr_b = fill_missing(rec.time, rec.base_gyr)
     out = {name: np.empty((n, d)) for name, d in
            (("p_tb", 3), ("v_tb", 3), ("q_bt", 4), ("q_gb", 4), ("bias_base", 6), ("bias_target", 6))}
     R_bt = np.empty((n, 3, 3))
     R_gb = np.empty((n, 3, 3))
     for k in range(n):
-        trunk, hand = values.atPose3(keys.trunk_pose(k)), values.atPose3(keys.hand_pose(k))
+        trunk, hand, v_b, v_t = sample_states(values, problem, k)
         j = int(problem.bias_block[k])
         bb, bt = values.atConstantBias(keys.trunk_bias(j)), values.atConstantBias(keys.hand_bias(j))
         rel = relative_pose(trunk, hand)
         out["p_tb"][k] = rel.p_tb
         R_bt[k], R_gb[k] = rel.R_bt, rel.R_gb
-        out["v_tb"][k] = relative_velocity(trunk, hand, values.atVector(keys.trunk_vel(k)),
-                                           values.atVector(keys.hand_vel(k)), gyr_b[k] - bb.gyroscope())
+        out["v_tb"][k] = relative_velocity(trunk, hand, v_b, v_t, gyr_b[k] - bb.gyroscope())
         out["bias_base"][k] = bb.vector()
         out["bias_target"][k] = bt.vector()
     out["q_bt"], out["q_gb"] = rot_to_quat(R_bt), rot_to_quat(R_gb)
@@ -120,7 +138,12 @@ def smooth_stretch(rec, guess: InitialGuess, options: SmootherOptions) -> Stretc
     lm.qr_steps += qr_steps
     t_lm = time.perf_counter() - t0 - t_build
     states = read_states(lm.values, problem, rec, rec.n)
-    cov = p_tb_covariance(problem.graph, lm.values, rec.n, problem.batches, problem.ordering) if options.covariance else None
+    cov = None
+    if options.covariance:
+        # Between keyframes: the preceding keyframe's covariance (a few sample intervals of IMU prediction add little).
+        kf = problem.keyframes
+        cov = p_tb_covariance(problem.graph, lm.values, rec.n, problem.batches, problem.ordering,
+                              samples=kf.index)[np.searchsorted(kf.index, kf.anchor)]
     info = dict(iterations=lm.iterations, initial_cost=lm.initial_cost, final_cost=lm.final_cost,
                 converged=lm.converged, solver=lm.solver, qr_steps=lm.qr_steps, build_seconds=t_build, lm_seconds=t_lm,
                 n_factors=problem.graph.size(), n_variables=problem.values.size(),

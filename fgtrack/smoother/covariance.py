@@ -18,7 +18,7 @@ from fgtrack.smoother.lm import linearize
 
 
 def p_tb_covariance(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int, batches=(),
-                    ordering: gtsam.Ordering | None = None) -> np.ndarray:
+                    ordering: gtsam.Ordering | None = None, samples=None) -> np.ndarray:
     """(n, 3, 3) marginal covariance [m^2] of p_tb at each sample.
 
     Parameters
@@ -32,17 +32,20 @@ def p_tb_covariance(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: 
         Vectorised factor evaluators to prepare (see :mod:`fgtrack.smoother.lm`).
     ordering : gtsam.Ordering, optional
         Elimination order; default COLAMD.
+    samples : (K,) int array, optional
+        Only these samples (the keyframes), rows in this order: (K, 3, 3).
     """
     gfg = linearize(graph, values, batches)
     if ordering is None:
         ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
     tree = gfg.eliminateMultifrontal(ordering, gtsam.EliminateQR)
-    out = np.empty((n, 3, 3))
-    for k in range(n):
+    samples = range(n) if samples is None else samples
+    out = np.empty((len(samples), 3, 3))
+    for r, k in enumerate(samples):
         kx, kh = keys.trunk_pose(k), keys.hand_pose(k)
         joint = tree.jointMarginalCovariance([kx, kh])
         C = np.block([[joint.at(kx, kx), joint.at(kx, kh)], [joint.at(kh, kx), joint.at(kh, kh)]])
         rel = relative_pose(values.atPose3(kx), values.atPose3(kh), jacobians=True)
         J = np.hstack([rel.dp_trunk, rel.dp_hand])
-        out[k] = J @ C @ J.T
+        out[r] = J @ C @ J.T
     return out

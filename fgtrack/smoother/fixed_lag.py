@@ -10,8 +10,9 @@ future data; the last ``lag`` seconds come from the final window.
 
 Unlike the batch problem, the first trunk and hand poses get weak priors at
 the initial guess (0.2 rad, 0.1 m): early steps would otherwise be rank
-deficient. New variables start from the previous sample's estimate moved by the initial
-guess's change over one sample. Calibration variables get their timestamp
+deficient. New variables start from the previous keyframe's estimate moved by the initial
+guess's change since then. With keyframes (``keyframe_spacing`` > 1) there is
+one update per keyframe; a sample between keyframes enters with its keyframe. Calibration variables get their timestamp
 renewed every step so that they are never marginalised. QR factorisation:
 with Cholesky ISAM2 threw IndeterminateLinearSystem on these chains (gtsam-notes).
 """
@@ -92,16 +93,20 @@ def smooth_fixed_lag(rec, guess: InitialGuess, options: SmootherOptions) -> Stre
     # One incremental pass: no uncalibrated first stage (the weak start priors below keep it in its basin).
     problem = build_problem(rec, guess, dataclasses.replace(options, staged=False))
     n, t = rec.n, rec.time
+    kfi = problem.keyframes.index
+    # One update per keyframe: a sample's factors and variables enter with its keyframe (or the next one).
+    step_of = np.searchsorted(kfi, np.arange(n), side="right") - 1
     first = lambda blocks: np.array([int(np.argmax(blocks == j)) for j in range(int(blocks[-1]) + 1)])
     starts = {"e": first(problem.knot), "b": first(problem.bias_block), "c": first(problem.bias_block)}
-    step_factors = [[] for _ in range(n)]
+    n_steps = kfi.size
+    step_factors = [[] for _ in range(n_steps)]
     for i in range(problem.graph.size()):
         f = problem.graph.at(i)
-        step_factors[max(_sample_of(k, starts) for k in f.keys())].append(f)
-    step_keys = [[] for _ in range(n)]
+        step_factors[step_of[max(_sample_of(k, starts) for k in f.keys())]].append(f)
+    step_keys = [[] for _ in range(n_steps)]
     global_keys = []
     for key in problem.values.keys():
-        step_keys[_sample_of(key, starts)].append(key)
+        step_keys[step_of[_sample_of(key, starts)]].append(key)
         if chr(gtsam.Symbol(key).chr()) not in _PER_SAMPLE + _BLOCKED:
             global_keys.append(key)
 
@@ -114,19 +119,19 @@ def smooth_fixed_lag(rec, guess: InitialGuess, options: SmootherOptions) -> Stre
     recorded = gtsam.Values()
     done = 0
     estimate = problem.values  # guess for step 0
-    for k in range(n):
+    for q, k in enumerate(kfi):
         graph = gtsam.NonlinearFactorGraph()
-        for f in step_factors[k]:
+        for f in step_factors[q]:
             graph.add(f)
         new = gtsam.Values()
         stamps = {}
-        for key in step_keys[k]:
+        for key in step_keys[q]:
             s = gtsam.Symbol(key)
             c = chr(s.chr())
             if k == 0 or c not in _PER_SAMPLE + _BLOCKED:
                 value = _value(problem.values, key)
             else:
-                prev = gtsam.Symbol(c, s.index() - 1).key()
+                prev = gtsam.Symbol(c, int(kfi[q - 1]) if c in _PER_SAMPLE else s.index() - 1).key()
                 value = _extrapolate(estimate, problem.values, prev, key)
             _insert(new, key, value)
             stamps[key] = float(t[k])
@@ -138,18 +143,18 @@ def smooth_fixed_lag(rec, guess: InitialGuess, options: SmootherOptions) -> Stre
             estimate = smoother.calculateEstimate()
         except RuntimeError as exc:
             raise RuntimeError(f"fixed-lag update at sample {k}: {exc}") from None
-        # Record the samples the next update will marginalise (older than its time minus the lag).
-        t_next = t[k + 1] if k + 1 < n else np.inf
-        while done < n and t[done] <= t_next - options.lag + 1e-9:
+        # Record the keyframes the next update will marginalise (older than its time minus the lag).
+        t_next = t[kfi[q + 1]] if q + 1 < n_steps else np.inf
+        while done < n_steps and t[kfi[done]] <= t_next - options.lag + 1e-9:
             _record(recorded, estimate, done, problem)
             done += 1
-    while done < n:
+    while done < n_steps:
         _record(recorded, estimate, done, problem)
         done += 1
     for key in global_keys:
         recorded.insert(key, _value(estimate, key))
     states = read_states(recorded, problem, rec, n)
-    info = dict(iterations=n, initial_cost=float("nan"), final_cost=float("nan"), converged=True, solver="isam2-qr",
+    info = dict(iterations=n_steps, initial_cost=float("nan"), final_cost=float("nan"), converged=True, solver="isam2-qr",
                 n_factors=problem.graph.size(), n_variables=problem.values.size(),
                 **{f"factors_{k}": v for k, v in problem.counts.items()})
     return StretchResult(params=read_params(recorded, rec.setup, problem.layout), info=info, **states)
@@ -164,11 +169,15 @@ def _value(values: gtsam.Values, key: int):
     return values.atVector(key)
 
 
-def _record(out: gtsam.Values, estimate: gtsam.Values, k: int, problem) -> None:
-    """Copy sample k's states and (once) its earth-field knot and bias block into ``out``."""
+def _record(out: gtsam.Values, estimate: gtsam.Values, q: int, problem) -> None:
+    """Copy keyframe q's states and (once) the earth-field knots and bias block of its samples into ``out``."""
+    kfi = problem.keyframes.index
+    k = int(kfi[q])
     for f in (keys.trunk_pose, keys.trunk_vel, keys.hand_pose, keys.hand_vel):
         _insert(out, f(k), _value(estimate, f(k)))
     j = int(problem.bias_block[k])
-    for key in (keys.earth_field(int(problem.knot[k])), keys.trunk_bias(j), keys.hand_bias(j)):
+    end = int(kfi[q + 1]) if q + 1 < kfi.size else k + 1
+    for key in ([keys.earth_field(int(e)) for e in np.unique(problem.knot[k:end])]
+                + [keys.trunk_bias(j), keys.hand_bias(j)]):
         if not out.exists(key):
             _insert(out, key, _value(estimate, key))

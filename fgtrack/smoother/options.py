@@ -27,6 +27,16 @@ class SmootherOptions:
         Sensor noise and model-error defaults (shared with the EKF).
     glrt : GlrtOptions
         Stillness detector; centred window (offline).
+    keyframe_spacing : int
+        Samples per keyframe (default 1: every sample has its own navigation
+        variables). With N > 1 only every N-th sample (and the last) has
+        variables, the IMU factors span N sample intervals, and every
+        magnetometer sample in between is still used, its poses predicted from
+        the preceding keyframe by the preintegrated IMU deltas; stillness,
+        relative-rest and volume factors sit at keyframes only (their strides,
+        in samples, are converted to keyframes). The estimate still has one
+        row per sample (in-between samples predicted the same way; their
+        covariance is the preceding keyframe's).
     substeps : int
         Preintegration sub-steps per sample interval between linearly
         interpolated samples (>= 4: a zero-order hold biases a noise-free
@@ -127,6 +137,7 @@ class SmootherOptions:
     covariance: bool = False
     noise: NoiseParameters = field(default_factory=NoiseParameters)
     glrt: GlrtOptions = field(default_factory=GlrtOptions)
+    keyframe_spacing: int = 1
     substeps: int = 4
     bias_spacing: float = 1.0
     interpolation: str = "cubic"

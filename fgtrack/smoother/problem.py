@@ -1,18 +1,28 @@
 """Building the factor graph and its initial values for one stretch of samples.
 
-Variables per sample k (keyframe = every sample, so every magnetometer sample
-has its state): trunk and hand Pose3 in g, their velocities in g and IMU biases;
-one 2-D earth-field variable (B_x, B_z) per ``field_knot_spacing`` seconds; the
-calibration variables of the mode. Factors:
+Variables per keyframe k (every ``keyframe_spacing``-th sample and the last;
+by default every sample): trunk and hand Pose3 in g, their velocities in g;
+IMU biases per block (or per keyframe); one 2-D earth-field variable (B_x, B_z)
+per ``field_knot_spacing`` seconds; the calibration variables of the mode.
+Variables of keyframe k carry the sample index k. Factors:
 
-- CombinedImuFactor for each unit and interval, preintegrated in ``substeps``
-  sub-steps between interpolated samples (cubic by default; bias random walk included);
+- an IMU factor for each unit and pair of consecutive keyframes, preintegrated
+  over the sample intervals between them, each in ``substeps`` sub-steps
+  between interpolated samples (cubic by default);
 - one magnetometer factor per sample (all valid magnetometers, saturated axes
   left out by a huge sigma, readings detected as locally disturbed left out, Huber, per-axis
-  sigma from :func:`fgtrack.models.noise.magnetometer_sigma` at the initial guess);
-- GLRT-gated gravity inclination and zero velocity of each still unit;
-- gated relative accelerometer and relative zero velocity;
-- a soft measurement-volume bound; priors (gauge, biases, calibration).
+  sigma from :func:`fgtrack.models.noise.magnetometer_sigma` at the initial guess).
+  A sample between keyframes uses its preceding keyframe's variables, its poses
+  predicted by the preintegrated deltas from that keyframe up to the sample
+  (taken from the same preintegration as the IMU factor, at the initial-guess
+  bias; the bias Jacobian of the deltas is neglected: over at most a few
+  sample intervals a bias error moves the prediction by far less than the
+  magnetometer resolves, e.g. 0.1 m/s^2 over 50 ms: 0.1 mm);
+- GLRT-gated gravity inclination and zero velocity of each still unit,
+  gated relative accelerometer and relative zero velocity, a soft
+  measurement-volume bound: at keyframes only (strides are in samples and
+  converted to keyframes), as are the seated-trunk priors;
+- priors (gauge, biases, calibration).
 """
 
 from __future__ import annotations
@@ -29,6 +39,7 @@ from factors.calibration import CalibrationLayout, insert_initial, prior_factors
 from factors.constraints import relative_zero_velocity_factor, volume_factor, zero_velocity_factor
 from factors.inertial import inclination_factor, relative_accelerometer_factor
 from factors.magnetometer import MagnetometerBatch, magnetometer_noise
+from factors.relative import ImuDeltas, SamplePrediction
 from fgtrack.models.constraints import MeasurementVolume
 from fgtrack.models.magnetic import MagneticParams, earth_field_reading, magnetometer_model
 from fgtrack.models.noise import magnetometer_sigma
@@ -61,6 +72,8 @@ class Problem:
         (:class:`factors.magnetometer.MagnetometerBatch`).
     counts : dict
         Number of factors of each kind.
+    keyframes : Keyframes or None
+        Which samples have variables, and how the others are predicted.
     """
 
     graph: gtsam.NonlinearFactorGraph
@@ -72,6 +85,53 @@ class Problem:
     stage1: "Problem | None" = None
     batches: list = field(default_factory=list)
     counts: dict = field(default_factory=dict)
+    keyframes: "Keyframes | None" = None
+
+
+@dataclass
+class Keyframes:
+    """The samples with variables, and the preintegrated deltas that predict every other sample.
+
+    Attributes
+    ----------
+    index : (K,) int array
+        Keyframe sample indices: every ``spacing``-th sample and the last one.
+    anchor : (N,) int array
+        Each sample's preceding keyframe (itself at a keyframe).
+    trunk, hand : ImuDeltas
+        Each unit's deltas from the anchor to the sample (identity at keyframes).
+    gravity : (3,) array, m/s^2
+        Gravity in g.
+    """
+
+    index: np.ndarray
+    anchor: np.ndarray
+    trunk: ImuDeltas
+    hand: ImuDeltas
+    gravity: np.ndarray
+
+    @classmethod
+    def of(cls, n: int, spacing: int, gravity: float) -> "Keyframes":
+        """Keyframe layout of ``n`` samples, deltas at identity (filled by the problem builder)."""
+        index = np.arange(0, n, max(1, int(spacing)))
+        if index[-1] != n - 1:
+            index = np.r_[index, n - 1]
+        anchor = index[np.searchsorted(index, np.arange(n), side="right") - 1]
+        return cls(index, anchor, ImuDeltas.identity(n), ImuDeltas.identity(n), np.array([0.0, 0.0, -gravity]))
+
+    @property
+    def is_keyframe(self) -> np.ndarray:
+        """(N,) bool."""
+        return self.anchor == np.arange(self.anchor.size)
+
+    def prediction(self, k: int) -> SamplePrediction | None:
+        """How sample ``k`` is predicted from its keyframe; None at a keyframe."""
+        i = int(self.anchor[k])
+        if i == k:
+            return None
+        d = lambda u: (u.dR[k], u.dp[k], u.dv[k])
+        return SamplePrediction(keyframe=i, dt=float(self.trunk.dt[k]), trunk=d(self.trunk), hand=d(self.hand),
+                                gravity=self.gravity)
 
 
 def fill_missing(time: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -290,23 +350,28 @@ def interpolation_weights(substeps: int, scheme: str) -> np.ndarray:
 
 
 def preintegrate(params, acc: np.ndarray, gyr: np.ndarray, time: np.ndarray, k: int, bias: np.ndarray,
-                 weights: np.ndarray, combined: bool = True):
-    """Preintegrate interval k -> k+1 in sub-steps between interpolated samples.
+                 weights: np.ndarray, combined: bool = True, span: int = 1, deltas: ImuDeltas | None = None):
+    """Preintegrate intervals k -> k+1 -> ... -> k+span, each in sub-steps between interpolated samples.
 
     Each sub-step uses the interpolated input at its midpoint (``weights`` from
     :func:`interpolation_weights`): gtsam rotates a step's acceleration by the
     orientation at the step's start (zero-order hold), which on one 60 Hz step
-    per interval drifts a noise-free trajectory by millimetres.
+    per interval drifts a noise-free trajectory by millimetres. ``deltas``: the
+    deltas from k to each sample k+1 .. k+span-1 are written into its rows.
     """
     make = gtsam.PreintegratedCombinedMeasurements if combined else gtsam.PreintegratedImuMeasurements
     pim = make(params, gtsam.imuBias.ConstantBias(bias[:3], bias[3:]))
     n = acc.shape[0]
-    idx = np.clip(np.arange(k - 1, k + 3), 0, n - 1)  # ends: repeat the edge sample
-    a = weights @ acc[idx]
-    w = weights @ gyr[idx]
-    dt = (time[k + 1] - time[k]) / weights.shape[0]
-    for i in range(weights.shape[0]):
-        pim.integrateMeasurement(a[i], w[i], dt)
+    for c in range(k, k + span):
+        if deltas is not None and c > k:
+            deltas.dt[c], deltas.dR[c] = pim.deltaTij(), pim.deltaRij().matrix()
+            deltas.dp[c], deltas.dv[c] = pim.deltaPij(), pim.deltaVij()
+        idx = np.clip(np.arange(c - 1, c + 3), 0, n - 1)  # ends: repeat the edge sample
+        a = weights @ acc[idx]
+        w = weights @ gyr[idx]
+        dt = (time[c + 1] - time[c]) / weights.shape[0]
+        for i in range(weights.shape[0]):
+            pim.integrateMeasurement(a[i], w[i], dt)
     return pim
 
 
@@ -349,10 +414,14 @@ def relative_gate(rec, guess: InitialGuess, acc_b, gyr_b, acc_t, gyr_t, options:
         (mx(w_rel) < options.relative_gate_gyr)
 
 
-def insert_states(values: gtsam.Values, guess: InitialGuess, gyr_b: np.ndarray, bias_block: np.ndarray) -> None:
-    """Global navigation states of both units from the relative initial guess; biases per block (mean)."""
+def insert_states(values: gtsam.Values, guess: InitialGuess, gyr_b: np.ndarray, bias_block: np.ndarray,
+                  samples: np.ndarray | None = None) -> None:
+    """Global navigation states of both units (at ``samples``, default all) from the relative initial guess.
+
+    Biases per block (mean over the block's samples).
+    """
     n = guess.R_gb.shape[0]
-    for k in range(n):
+    for k in (range(n) if samples is None else samples):
         R_gb = guess.R_gb[k]
         w_b = gyr_b[k] - guess.bias_base[k, 3:]
         p_t = guess.p_b[k] + R_gb @ guess.p_tb[k]
@@ -367,8 +436,11 @@ def insert_states(values: gtsam.Values, guess: InitialGuess, gyr_b: np.ndarray, 
             values.insert(key, gtsam.imuBias.ConstantBias(mean[:3], mean[3:]))
 
 
-def time_ordering(n: int, knot: np.ndarray, bias_block: np.ndarray, values: gtsam.Values) -> gtsam.Ordering:
+def time_ordering(n: int, knot: np.ndarray, bias_block: np.ndarray, values: gtsam.Values,
+                  is_keyframe: np.ndarray | None = None) -> gtsam.Ordering:
     """Elimination order along time, the calibration variables last.
+
+    ``is_keyframe`` (N,) bool: the samples with navigation variables (default all).
 
     The graph is a chain in time plus a few global variables (calibration) that
     touch every magnetometer factor; eliminating sample by sample keeps every
@@ -385,8 +457,9 @@ def time_ordering(n: int, knot: np.ndarray, bias_block: np.ndarray, values: gtsa
             placed.add(key)
 
     for k in range(n):
-        for f in per_sample:
-            put(f(k))
+        if is_keyframe is None or is_keyframe[k]:
+            for f in per_sample:
+                put(f(k))
         last = k == n - 1
         if last or bias_block[k + 1] != bias_block[k]:  # a block's biases after its last sample
             put(keys.trunk_bias(int(bias_block[k])))
@@ -399,9 +472,11 @@ def time_ordering(n: int, knot: np.ndarray, bias_block: np.ndarray, values: gtsa
 
 
 def magnetometer_factors(rec, guess: InitialGuess, layout: CalibrationLayout, options: SmootherOptions,
-                         knot: np.ndarray, exclude: np.ndarray | None = None
+                         knot: np.ndarray, exclude: np.ndarray | None = None, keyframes: Keyframes | None = None
                          ) -> tuple[gtsam.NonlinearFactorGraph, MagnetometerBatch]:
     """One magnetometer factor per sample with a valid reading, sigma at the initial guess.
+
+    A sample between ``keyframes`` is predicted from its keyframe (:meth:`Keyframes.prediction`).
 
     With the moment, the offsets or the magnetometers calibrated, what is left of
     the magnet model error is mainly the dipole approximation itself, so the
@@ -425,8 +500,9 @@ def magnetometer_factors(rec, guess: InitialGuess, layout: CalibrationLayout, op
     for k in range(rec.n):
         mags = np.flatnonzero(ok[k])
         if mags.size:
+            pred = None if keyframes is None else keyframes.prediction(k)
             graph.add(batch.add(k, int(knot[k]), rec.mag[k, mags], mags,
-                                magnetometer_noise(sigma[k, mags], options.huber_k, ~sat[k, mags])))
+                                magnetometer_noise(sigma[k, mags], options.huber_k, ~sat[k, mags]), pred))
     return graph, batch
 
 
@@ -464,9 +540,19 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     noise = options.noise
     layout = CalibrationLayout.of(setup, options.calibrate)
 
+    spacing = max(1, int(options.keyframe_spacing))
+    kf = Keyframes.of(n, spacing, g)
+    kfi, is_kf = kf.index, kf.is_keyframe
+    # Keyframes per sample and per factor-stride: strides given in samples keep their density in time.
+    per_kf = lambda stride: max(1, int(round(max(1, stride) / spacing)))
     per_sample_bias = not options.bias_spacing
-    bias_block = np.arange(n) if per_sample_bias else knots_of(t, options.bias_spacing)
-    insert_states(values, guess, gyr_b, bias_block)
+    # Each sample uses the bias of its keyframe (the bias its prediction was preintegrated with).
+    kf_pos = np.searchsorted(kfi, np.arange(n), side="right") - 1
+    if per_sample_bias:
+        bias_block = kf_pos
+    else:
+        bias_block = np.unique(knots_of(t[kfi], options.bias_spacing), return_inverse=True)[1].reshape(-1)[kf_pos]
+    insert_states(values, guess, gyr_b, bias_block, kfi)
     kb_b = lambda k: keys.trunk_bias(int(bias_block[k]))
     kb_t = lambda k: keys.hand_bias(int(bias_block[k]))
 
@@ -477,34 +563,38 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     counts["imu_inflated"] = int(np.count_nonzero(infl_b[0] + infl_b[1])
                                  + np.count_nonzero(infl_t[0] + infl_t[1]))
 
-    def params_of(infl, k):
-        q_a, q_g = infl[0][k], infl[1][k]
+    def params_of(infl, k, m=1):
+        # One noise density for an IMU factor spanning m intervals: their mean keeps the integrated variance.
+        q_a, q_g = (infl[0][k], infl[1][k]) if m == 1 else (float(np.mean(infl[0][k:k + m])),
+                                                            float(np.mean(infl[1][k:k + m])))
         return params if not (q_a or q_g) else make_params(g, options, q_a, q_g)
 
     if per_sample_bias:
-        for k in range(n - 1):
-            for kp, kv, kb, acc, gyr, b, infl in ((keys.trunk_pose, keys.trunk_vel, keys.trunk_bias, acc_b, gyr_b,
-                                                   guess.bias_base, infl_b),
-                                                  (keys.hand_pose, keys.hand_vel, keys.hand_bias, acc_t, gyr_t,
-                                                   guess.bias_target, infl_t)):
-                graph.add(gtsam.CombinedImuFactor(kp(k), kv(k), kp(k + 1), kv(k + 1), kb(k), kb(k + 1),
-                                                  preintegrate(params_of(infl, k), acc, gyr, t, k, b[k], weights)))
+        for k, k2 in zip(kfi[:-1], kfi[1:]):
+            for kp, kv, kb, acc, gyr, b, infl, d in ((keys.trunk_pose, keys.trunk_vel, kb_b, acc_b, gyr_b,
+                                                      guess.bias_base, infl_b, kf.trunk),
+                                                     (keys.hand_pose, keys.hand_vel, kb_t, acc_t, gyr_t,
+                                                      guess.bias_target, infl_t, kf.hand)):
+                graph.add(gtsam.CombinedImuFactor(kp(k), kv(k), kp(k2), kv(k2), kb(k), kb(k2),
+                                                  preintegrate(params_of(infl, k, k2 - k), acc, gyr, t, k, b[k],
+                                                               weights, span=k2 - k, deltas=d)))
     else:
-        for k in range(n - 1):
-            for kp, kv, kb, acc, gyr, key_b, infl in ((keys.trunk_pose, keys.trunk_vel, kb_b, acc_b, gyr_b, kb_b,
-                                                       infl_b),
-                                                      (keys.hand_pose, keys.hand_vel, kb_t, acc_t, gyr_t, kb_t,
-                                                       infl_t)):
+        for k, k2 in zip(kfi[:-1], kfi[1:]):
+            for kp, kv, kb, acc, gyr, key_b, infl, d in ((keys.trunk_pose, keys.trunk_vel, kb_b, acc_b, gyr_b, kb_b,
+                                                          infl_b, kf.trunk),
+                                                         (keys.hand_pose, keys.hand_vel, kb_t, acc_t, gyr_t, kb_t,
+                                                          infl_t, kf.hand)):
                 b = values.atConstantBias(key_b(k)).vector()
-                graph.add(gtsam.ImuFactor(kp(k), kv(k), kp(k + 1), kv(k + 1), key_b(k),
-                                          preintegrate(params_of(infl, k), acc, gyr, t, k, b, weights,
-                                                       combined=False)))
+                graph.add(gtsam.ImuFactor(kp(k), kv(k), kp(k2), kv(k2), key_b(k),
+                                          preintegrate(params_of(infl, k, k2 - k), acc, gyr, t, k, b, weights,
+                                                       combined=False, span=k2 - k, deltas=d)))
         walk = np.r_[np.full(3, noise.acc_bias_walk), np.full(3, noise.gyr_bias_walk)] * np.sqrt(options.bias_spacing)
         for j in range(1, int(bias_block[-1]) + 1):
             for kb in (keys.trunk_bias, keys.hand_bias):
                 graph.add(gtsam.BetweenFactorConstantBias(kb(j - 1), kb(j), gtsam.imuBias.ConstantBias(),
                                                           gtsam.noiseModel.Diagonal.Sigmas(walk)))
-    counts["imu"] = 2 * (n - 1)
+    counts["imu"] = 2 * (kfi.size - 1)
+    counts["keyframes"] = int(kfi.size)
     bias_sigma = np.r_[np.full(3, noise.acc_bias_initial), np.full(3, noise.gyr_bias_initial)]
     for kb in (keys.trunk_bias(0), keys.hand_bias(0)):
         graph.add(gtsam.PriorFactorConstantBias(kb, gtsam.imuBias.ConstantBias(),
@@ -521,7 +611,7 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     stride = max(1, int(round(options.trunk_prior_spacing / rec.dt)))
     seat = gtsam.noiseModel.Isotropic.Sigma(3, options.trunk_position_sigma)
     for k in range(stride, n, stride):
-        graph.add(gtsam.PoseTranslationPrior3D(keys.trunk_pose(k), guess.p_b[0], seat))
+        graph.add(gtsam.PoseTranslationPrior3D(keys.trunk_pose(int(kf.anchor[k])), guess.p_b[0], seat))
     counts["trunk_prior"] = len(range(stride, n, stride)) + 1
 
     # --- Earth field: 2-D knots (B_x, B_z), B_y = 0 being the heading gauge, with a random walk.
@@ -538,21 +628,21 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
 
     # --- Stillness of each unit (GLRT, centred window): inclination and zero velocity.
     # Never on fabricated (interpolated) samples.
-    still_b = detect_still(acc_b, gyr_b - guess.bias_base[:, 3:], g, options.glrt) & good_b
-    still_t = detect_still(acc_t, gyr_t - guess.bias_target[:, 3:], g, options.glrt) & good_t
+    still_b = detect_still(acc_b, gyr_b - guess.bias_base[:, 3:], g, options.glrt) & good_b & is_kf
+    still_t = detect_still(acc_t, gyr_t - guess.bias_target[:, 3:], g, options.glrt) & good_t & is_kf
     counts["still_base"], counts["still_target"] = int(still_b.sum()), int(still_t.sum())
     for still, acc, kp, kb, kv in ((still_b, acc_b, keys.trunk_pose, kb_b, keys.trunk_vel),
                                    (still_t, acc_t, keys.hand_pose, kb_t, keys.hand_vel)):
         idx = np.flatnonzero(still)
         for k in idx:
             graph.add(zero_velocity_factor(kv(k), options.zupt_sigma))
-        for k in idx[::max(1, options.inclination_stride)]:
+        for k in idx[::per_kf(options.inclination_stride)]:
             graph.add(inclination_factor(kp(k), kb(k), acc[k], g, options.inclination_sigma))
 
     # --- Hand at rest relative to the trunk: relative accelerometer and relative zero velocity.
-    rel = relative_gate(rec, guess, acc_b, gyr_b, acc_t, gyr_t, options) & good_b & good_t
+    rel = relative_gate(rec, guess, acc_b, gyr_b, acc_t, gyr_t, options) & good_b & good_t & is_kf
     counts["relative_rest"] = int(rel.sum())
-    for k in np.flatnonzero(rel)[::max(1, options.relative_stride)]:
+    for k in np.flatnonzero(rel)[::per_kf(options.relative_stride)]:
         acc_b_corr = acc_b[k] - guess.bias_base[k, :3]
         graph.add(relative_accelerometer_factor(keys.trunk_pose(k), keys.hand_pose(k), kb_t(k),
                                                 acc_t[k], acc_b_corr, options.relative_sigma_acc))
@@ -564,22 +654,24 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
 
     # --- Soft measurement-volume bound.
     volume = MeasurementVolume.around(setup.mag_position, options.volume_reach)
-    for k in range(0, n, max(1, options.volume_stride)):
+    for k in kfi[::per_kf(options.volume_stride)]:
         graph.add(volume_factor(keys.trunk_pose(k), keys.hand_pose(k), volume, options.volume_sigma))
     # --- Magnetometers and calibration; without calibration first if staged.
     stage1 = None
     if options.staged and layout != CalibrationLayout():
-        mag1, batch1 = magnetometer_factors(rec, guess, CalibrationLayout(), options, knot, exclude)
+        mag1, batch1 = magnetometer_factors(rec, guess, CalibrationLayout(), options, knot, exclude, kf)
         graph1 = gtsam.NonlinearFactorGraph()
         graph1.push_back(graph)
         graph1.push_back(mag1)
         values1 = gtsam.Values(values)
         stage1 = Problem(graph=graph1, values=values1, knot=knot, bias_block=bias_block, batches=[batch1],
-                         ordering=time_ordering(n, knot, bias_block, values1), counts=dict(counts))
-    mag, batch = magnetometer_factors(rec, guess, layout, options, knot, exclude)
+                         ordering=time_ordering(n, knot, bias_block, values1, is_kf), counts=dict(counts),
+                         keyframes=kf)
+    mag, batch = magnetometer_factors(rec, guess, layout, options, knot, exclude, kf)
     counts["magnetometer"] = len(batch)
     graph.push_back(mag)
     insert_initial(values, setup, layout)
     graph.push_back(prior_factors(setup, layout))
     return Problem(graph=graph, values=values, knot=knot, layout=layout, batches=[batch], counts=counts,
-                   ordering=time_ordering(n, knot, bias_block, values), bias_block=bias_block, stage1=stage1)
+                   ordering=time_ordering(n, knot, bias_block, values, is_kf), bias_block=bias_block, stage1=stage1,
+                   keyframes=kf)

@@ -24,6 +24,9 @@ def _check_options(rec: Recording, options: SmootherOptions) -> None:
                              f"0..{rec.setup.n_mag - 1}")
     if options.lag is not None and not options.lag > 0:
         raise InputError(f"lag: {options.lag}, expected a positive number of seconds")
+    k = options.keyframe_spacing
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise InputError(f"keyframe_spacing: {k!r}, expected an integer >= 1 (samples per keyframe)")
     if options.substeps < 1:
         raise InputError(f"substeps: {options.substeps}, expected >= 1")
     if not 0 <= options.overlap < options.window:
@@ -161,10 +164,11 @@ def run_smoother(recording: Recording, options: SmootherOptions | None = None, i
         "magnetometers": ",".join(map(str, options.magnetometers)) if options.magnetometers is not None
         else "all",
         "mode": "fixed-lag" if options.lag is not None else "batch",
+        "keyframe_spacing": int(options.keyframe_spacing),
     }
     if options.lag is not None:
         attrs["lag"] = float(options.lag)
-    for key in ("factors_magnetometer", "factors_still_base", "factors_still_target", "factors_relative_rest"):
+    for key in ("factors_magnetometer", "factors_keyframes", "factors_still_base", "factors_still_target", "factors_relative_rest"):
         attrs[key] = int(sum(i.get(key, 0) for i in infos))
     return Estimate(time=np.array(rec.time), p_tb=c["p_tb"], v_tb=c["v_tb"], q_bt=c["q_bt"], q_gb=c["q_gb"],
                     method="smoother", earth_field=c["earth_field"], cov_p_tb=c["cov_p_tb"], extra=extra,
