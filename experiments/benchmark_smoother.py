@@ -3,7 +3,7 @@
 The EKF's trials (paper protocol): conditions 1-3 x seeds, 70 s, 4 magnetometers,
 the first 10 s skipped. Per trial and calibration mode: position RMS [mm],
 relative and global orientation RMS [deg], the calibration estimates against
-the simulator's truth (moment scale, magnet offset), wall time and peak RSS.
+the simulator's truth (moment scale, magnet offset), the smoother's wall and CPU time and the trial's peak RSS.
 Each trial runs in its own process (GTSAM graphs with Python factors cannot be
 pickled, and ``ru_maxrss`` is then the trial's own peak), one at a time so the
 timings are those of a 2-core machine running one job. ``--long-minutes``
@@ -14,8 +14,12 @@ EKF's; relative and global orientation <= 1.5 deg; moment scale within 1 %,
 magnet offset within 1 mm where observable (hand rotating relative to the
 trunk: conditions 1 and 3); 70 s in <= 45 s with <= 2 GB; 10 min in <= 10 x that.
 
+Keyframe spacing (``--keyframe-spacing 1 2 3``): each trial is run with every
+spacing in turn (same recording, same EKF start), and the summary adds, per
+spacing, the smoother's wall time and position RMS relative to spacing 1.
+
 Usage: ``python experiments/benchmark_smoother.py [--seeds 0 1 2 3 4]
-[--conditions 1 2 3] [--calibrate none geometry full] [--long-minutes 10]``.
+[--conditions 1 2 3] [--calibrate none geometry full] [--keyframe-spacing 1 2 3] [--long-minutes 10]``.
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ def scores(est, rec) -> dict:
     )
 
 
-def one_trial(condition: int, seed: int, calibrate: str, duration: float) -> dict:
+def one_trial(condition: int, seed: int, calibrate: str, duration: float, spacing: int = 1) -> dict:
     """Simulate, run the EKF and the smoother; everything measured in this process."""
     import resource
 
@@ -60,14 +64,14 @@ def one_trial(condition: int, seed: int, calibrate: str, duration: float) -> dic
     t0 = time.perf_counter()
     ekf = run_ekf(rec)
     t_ekf = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    est = run_smoother(rec, SmootherOptions(calibrate=calibrate), initial=ekf)
-    t_smooth = time.perf_counter() - t0
+    t0, c0 = time.perf_counter(), time.process_time()
+    est = run_smoother(rec, SmootherOptions(calibrate=calibrate, keyframe_spacing=spacing), initial=ekf)
+    t_smooth, c_smooth = time.perf_counter() - t0, time.process_time() - c0
     truth, setup = rec.reference.setup, rec.setup
     true_scale = np.linalg.norm(truth.magnet_moment) / np.linalg.norm(setup.magnet_moment)
-    out = dict(condition=condition, seed=seed, calibrate=calibrate, duration=duration,
+    out = dict(condition=condition, seed=seed, calibrate=calibrate, duration=duration, spacing=spacing,
                ekf=scores(ekf, rec), smoother=scores(est, rec),
-               ekf_s=t_ekf, smoother_s=t_smooth, total_s=t_ekf + t_smooth,
+               ekf_s=t_ekf, smoother_s=t_smooth, smoother_cpu_s=c_smooth, total_s=t_ekf + t_smooth,
                peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                cpu_s=resource.getrusage(resource.RUSAGE_SELF).ru_utime + resource.getrusage(resource.RUSAGE_SELF).ru_stime,
                qr_steps=est.attrs["qr_steps"],
@@ -86,8 +90,8 @@ def one_trial(condition: int, seed: int, calibrate: str, duration: float) -> dic
     return out
 
 
-def run_child(condition, seed, calibrate, duration) -> dict:
-    cmd = [sys.executable, __file__, "--child", str(condition), str(seed), calibrate, str(duration)]
+def run_child(condition, seed, calibrate, duration, spacing=1) -> dict:
+    cmd = [sys.executable, __file__, "--child", str(condition), str(seed), calibrate, str(duration), str(spacing)]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode:
         raise RuntimeError(f"trial {condition}/{seed}/{calibrate} failed:\n{res.stderr[-3000:]}")
@@ -100,30 +104,58 @@ def _fmt_row(r: dict) -> str:
     if "scale_err_pct" in r:
         cal = (f" {r['scale_err_pct']:+6.2f} ({r['scale_setup_err_pct']:+6.2f}) "
                f"{r['magnet_err_mm']:5.2f} ({r['magnet_setup_err_mm']:5.2f}) {r['magpos_err_mm']:5.2f}")
-    return (f"{r['condition']:>4} {r['seed']:>4} {r['calibrate']:>8} | {e['pos_mm']:7.2f} {e['rel_deg']:6.2f} "
+    return (f"{r['condition']:>4} {r['seed']:>4} {r['calibrate']:>8} {r.get('spacing', 1):>3} | {e['pos_mm']:7.2f} {e['rel_deg']:6.2f} "
             f"{e['glob_deg']:6.2f} | {s['pos_mm']:7.2f} {s['rel_deg']:6.2f} {s['glob_deg']:6.2f} | "
-            f"{r['iterations']:3d} {r['total_s']:6.1f} {r['cpu_s']:6.1f} {r['qr_steps']:2d} {r['peak_rss_mb']:6.0f}{cal}")
+            f"{r['iterations']:3d} {r['smoother_s']:6.1f} {r.get('smoother_cpu_s', r['cpu_s']):6.1f} {r['qr_steps']:2d} {r['peak_rss_mb']:6.0f}{cal}")
 
 
-HEADER = ("cond seed  calib.  |  EKF mm    rel   glob |  FG mm     rel   glob | it wall s  cpu s qr   MB"
+HEADER = ("cond seed  calib.  kf |  EKF mm    rel   glob |  FG mm     rel   glob | it wall s  cpu s qr   MB"
           "  scale% (setup)  magnet mm (setup) magpos mm")
 
 
 def summary(rows: list[dict]) -> list[str]:
     lines = ["", "summary (RMS over trials of each condition; targets: FG <= 5 mm and <= 0.5 x EKF, "
-             "<= 1.5 deg)", "cond  calib.   EKF mm   FG mm  ratio  rel deg  glob deg  worst FG mm  mean s  max MB"]
+             "<= 1.5 deg; mean s: smoother wall time)",
+             "cond  calib.  kf   EKF mm   FG mm  ratio  rel deg  glob deg  worst FG mm  mean s  max MB"]
+    spacings = sorted({r.get("spacing", 1) for r in rows})
     for cal in sorted({r["calibrate"] for r in rows}, key=["none", "geometry", "full"].index):
         for c in sorted({r["condition"] for r in rows}):
-            sel = [r for r in rows if r["condition"] == c and r["calibrate"] == cal and r["windows"] == 1]
-            if not sel:
-                continue
-            e = _rms([r["ekf"]["pos_mm"] for r in sel])
-            s = _rms([r["smoother"]["pos_mm"] for r in sel])
-            lines.append(f"{c:>4} {cal:>8} {e:8.2f} {s:7.2f} {s / e:6.2f} "
-                         f"{_rms([r['smoother']['rel_deg'] for r in sel]):8.2f} "
-                         f"{_rms([r['smoother']['glob_deg'] for r in sel]):9.2f} "
-                         f"{max(r['smoother']['pos_mm'] for r in sel):12.2f} "
-                         f"{np.mean([r['total_s'] for r in sel]):7.1f} {max(r['peak_rss_mb'] for r in sel):7.0f}")
+            for kf in spacings:
+                sel = [r for r in rows if r["condition"] == c and r["calibrate"] == cal and r["windows"] == 1
+                       and r.get("spacing", 1) == kf]
+                if not sel:
+                    continue
+                e = _rms([r["ekf"]["pos_mm"] for r in sel])
+                s = _rms([r["smoother"]["pos_mm"] for r in sel])
+                lines.append(f"{c:>4} {cal:>8} {kf:>3} {e:8.2f} {s:7.2f} {s / e:6.2f} "
+                             f"{_rms([r['smoother']['rel_deg'] for r in sel]):8.2f} "
+                             f"{_rms([r['smoother']['glob_deg'] for r in sel]):9.2f} "
+                             f"{max(r['smoother']['pos_mm'] for r in sel):12.2f} "
+                             f"{np.mean([r['smoother_s'] for r in sel]):7.1f} "
+                             f"{max(r['peak_rss_mb'] for r in sel):7.0f}")
+    if len(spacings) > 1 and 1 in spacings:
+        lines += ["", "keyframe spacing vs 1 (same trials; ratios per trial, then mean and range over trials)",
+                  "  kf  calib.  trials  wall time ratio     CPU time ratio      peak MB ratio       "
+                  "position RMS ratio   position RMS mm (kf / 1)"]
+        base = {(r["condition"], r["seed"], r["calibrate"]): r for r in rows
+                if r.get("spacing", 1) == 1 and r["windows"] == 1}
+        for cal in sorted({r["calibrate"] for r in rows}, key=["none", "geometry", "full"].index):
+            for kf in spacings:
+                if kf == 1:
+                    continue
+                pairs = [(r, base[(r["condition"], r["seed"], cal)]) for r in rows
+                         if r.get("spacing", 1) == kf and r["calibrate"] == cal and r["windows"] == 1
+                         and (r["condition"], r["seed"], cal) in base]
+                if not pairs:
+                    continue
+                ratio = lambda f: np.array([f(a) / f(b) for a, b in pairs])
+                rng = lambda x: f"{x.mean():5.2f} ({x.min():4.2f}-{x.max():4.2f})"
+                lines.append(f"{kf:>4} {cal:>8} {len(pairs):7d}  {rng(ratio(lambda r: r['smoother_s'])):>18}  "
+                             f"{rng(ratio(lambda r: r['smoother_cpu_s'])):>18}  "
+                             f"{rng(ratio(lambda r: r['peak_rss_mb'])):>18}  "
+                             f"{rng(ratio(lambda r: r['smoother']['pos_mm'])):>18}   "
+                             f"{_rms([a['smoother']['pos_mm'] for a, _ in pairs]):6.2f} / "
+                             f"{_rms([b['smoother']['pos_mm'] for _, b in pairs]):6.2f}")
     return lines
 
 
@@ -133,27 +165,31 @@ def main(argv=None) -> int:
     parser.add_argument("--conditions", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--calibrate", nargs="+", default=["full", "geometry", "none"])
     parser.add_argument("--duration", type=float, default=70.0)
+    parser.add_argument("--keyframe-spacing", type=int, nargs="+", default=[1],
+                        help="run each trial with each of these keyframe spacings (samples per keyframe)")
     parser.add_argument("--long-minutes", type=float, default=10.0,
                         help="also smooth one recording this long in windows (0: skip)")
     parser.add_argument("--json", metavar="FILE", help="write all rows as JSON")
-    parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
+    parser.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
-        c, s, cal, d = args.child
-        print(json.dumps(one_trial(int(c), int(s), cal, float(d))))
+        c, s, cal, d, kf = args.child
+        print(json.dumps(one_trial(int(c), int(s), cal, float(d), int(kf))))
         return 0
     rows = []
     print(HEADER, flush=True)
     for cal in args.calibrate:
         for c in args.conditions:
             for s in args.seeds:
-                rows.append(run_child(c, s, cal, args.duration))
-                print(_fmt_row(rows[-1]), flush=True)
+                for kf in args.keyframe_spacing:
+                    rows.append(run_child(c, s, cal, args.duration, kf))
+                    print(_fmt_row(rows[-1]), flush=True)
     print("\n".join(summary(rows)), flush=True)
     if args.long_minutes > 0:
-        r = run_child(3, 100, "full", 60.0 * args.long_minutes)
+        r = run_child(3, 100, "full", 60.0 * args.long_minutes, args.keyframe_spacing[0])
         rows.append(r)
-        short = [x["total_s"] for x in rows if x["windows"] == 1 and x["calibrate"] == "full"]
+        short = [x["total_s"] for x in rows if x["windows"] == 1 and x["calibrate"] == "full"
+                 and x.get("spacing", 1) == r["spacing"]]
         ref = max(short) if short else float("nan")
         print(f"\nlong recording: {args.long_minutes:g} min, condition 3, {r['windows']} windows, "
               f"{r['total_s']:.1f} s ({r['total_s'] / ref:.1f} x the slowest 70 s trial), "

@@ -228,3 +228,58 @@ def test_magnetometer_noise_leaves_unused_axes_out():
     noise = magnetometer_noise(np.array([2.0, 3.0]), None, axes)
     s = noise.sigmas()
     assert np.allclose(s, [2.0, 2.0 * UNUSED_AXIS_SCALE, 2.0, 3.0, 3.0, 3.0])
+
+
+# --------------------------------------------------------------------------- keyframes
+
+
+def test_keyframe_layout_and_bad_spacing(ideal_rec, ideal_ekf):
+    from fgtrack.smoother.problem import Keyframes
+
+    kf = Keyframes.of(10, 3, 9.81)
+    np.testing.assert_array_equal(kf.index, [0, 3, 6, 9])
+    np.testing.assert_array_equal(kf.anchor, [0, 0, 0, 3, 3, 3, 6, 6, 6, 9])
+    kf = Keyframes.of(9, 3, 9.81)  # the last sample is always a keyframe
+    np.testing.assert_array_equal(kf.index, [0, 3, 6, 8])
+    assert kf.prediction(3) is None and kf.prediction(7).keyframe == 6
+    np.testing.assert_array_equal(Keyframes.of(5, 1, 9.81).index, np.arange(5))
+    for bad in (0, 1.5):
+        with pytest.raises(InputError, match="keyframe_spacing"):
+            run_smoother(ideal_rec, SmootherOptions(keyframe_spacing=bad), initial=ideal_ekf)
+
+
+def test_keyframe_spacing_on_ideal_data_stays_near_truth(ideal_rec, ideal_ekf):
+    """Every third sample a keyframe: the samples between are predicted, yet the same bounds as spacing 1 hold.
+
+    Measured (condition 3, 8 s, from the EKF): 0.04 mm, 0.014 deg, 0.08 deg (spacing 1: 0.02 mm, 0.02, 0.06).
+    """
+    est = run_smoother(ideal_rec, SmootherOptions(keyframe_spacing=3, **IDEAL), initial=ideal_ekf)
+    assert est.attrs["keyframe_spacing"] == 3
+    assert est.attrs["factors_keyframes"] == len(range(0, ideal_rec.n, 3)) + ((ideal_rec.n - 1) % 3 != 0)
+    assert est.attrs["factors_magnetometer"] == ideal_rec.n  # every magnetometer sample is used
+    assert est.p_tb.shape == (ideal_rec.n, 3) and np.all(np.isfinite(est.q_gb))
+    e_p, e_rel, e_glob, _ = errors(est, ideal_rec)
+    assert e_p <= 0.5e-3
+    assert e_rel <= 0.05
+    assert e_glob <= 0.1
+    # The predicted samples are as good as the keyframes (no saw-tooth between them).
+    d = np.linalg.norm(est.p_tb - ideal_rec.reference.p_tb, axis=1)
+    on = np.arange(ideal_rec.n) % 3 == 0
+    assert np.sqrt(np.mean(d[~on] ** 2)) <= 1.5 * np.sqrt(np.mean(d[on] ** 2)) + 1e-5
+
+
+def test_keyframe_spacing_in_fixed_lag_windows_and_covariance(ideal_rec, ideal_ekf):
+    lag = run_smoother(ideal_rec, SmootherOptions(magnetometers=[0, 2], lag=1.0, keyframe_spacing=2, **IDEAL),
+                       initial=ideal_ekf)
+    assert lag.attrs["mode"] == "fixed-lag"
+    _, e_rel, _, rms = errors(lag, ideal_rec, 2.0)
+    assert rms < 2e-3 and e_rel < 1.0
+    win = run_smoother(ideal_rec, SmootherOptions(window=4.0, overlap=1.0, keyframe_spacing=3, covariance=True,
+                                                  **IDEAL), initial=ideal_ekf)
+    assert win.attrs["windows"] == 2
+    e_p, e_rel, _, _ = errors(win, ideal_rec)
+    assert e_p <= 0.5e-3 and e_rel <= 0.05
+    assert win.cov_p_tb.shape == (ideal_rec.n, 3, 3)
+    assert np.all(np.linalg.eigvalsh(win.cov_p_tb) > 0)
+    # Between keyframes (first window: keyframes at 0, 3, 6, ...) the preceding keyframe's covariance.
+    np.testing.assert_array_equal(win.cov_p_tb[4], win.cov_p_tb[3])

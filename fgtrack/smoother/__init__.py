@@ -7,8 +7,11 @@ sub-steps between interpolated samples; IMU biases per second (random-walk
 between-factors; or per sample with CombinedImuFactor, ``bias_spacing=0``); an
 earth field per second (random walk); self-calibration variables of the magnetic
 model (:mod:`factors.calibration`). Every magnetometer sample enters through
-one factor per sample (keyframe = every sample). Levenberg-Marquardt is driven
-from Python (:mod:`.lm`); the initial guess is the EKF's.
+one factor per sample (by default every sample is a keyframe; with
+``keyframe_spacing`` N only every N-th has variables and the samples between
+are predicted from their keyframe by the preintegrated IMU data,
+:mod:`.problem`). Levenberg-Marquardt is driven from Python (:mod:`.lm`); the
+initial guess is the EKF's.
 
 Gauge and observability (what fixes each direction the data leave free)
 ------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Fixed-lag mode: gtsam.IncrementalFixedLagSmoother (ISAM2, QR) fed one sample at a time.
+"""Fixed-lag mode: gtsam.IncrementalFixedLagSmoother (ISAM2, QR) fed one keyframe (by default: sample) at a time.
 
 The factors are exactly the batch problem's (:func:`fgtrack.smoother.problem.build_problem`):
 each factor enters at the step of the newest sample it involves (calibration
@@ -10,11 +10,13 @@ future data; the last ``lag`` seconds come from the final window.
 
 Unlike the batch problem, the first trunk and hand poses get weak priors at
 the initial guess (0.2 rad, 0.1 m): early steps would otherwise be rank
-deficient. New variables start from the previous keyframe's estimate moved by the initial
-guess's change since then. With keyframes (``keyframe_spacing`` > 1) there is
-one update per keyframe; a sample between keyframes enters with its keyframe. Calibration variables get their timestamp
-renewed every step so that they are never marginalised. QR factorisation:
-with Cholesky ISAM2 threw IndeterminateLinearSystem on these chains (gtsam-notes).
+deficient. New variables start from the previous keyframe's estimate moved by
+the initial guess's change since then. With ``keyframe_spacing`` > 1 there is
+one update per keyframe, and a sample between keyframes (whose factors involve
+only its keyframe's variables) enters with its keyframe. Calibration variables
+get their timestamp renewed every step so that they are never marginalised.
+QR factorisation: with Cholesky ISAM2 threw IndeterminateLinearSystem on these
+chains (gtsam-notes).
 """
 
 from __future__ import annotations
