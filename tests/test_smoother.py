@@ -185,6 +185,12 @@ def test_cli_end_to_end(tmp_path, capsys):
     assert "smoother" in capsys.readouterr().out
     assert main(["smooth", str(path), "-o", str(out), "--calibrate", "bogus"]) == 2
     assert "calibrate" in capsys.readouterr().err
+    assert main(["smooth", str(path), "-o", str(out), "--keyframe-spacing", "0"]) == 2
+    assert "keyframe_spacing" in capsys.readouterr().err
+    assert main(["smooth", str(path), "-o", str(out), "--keyframe-spacing", "2", "--calibrate", "none"]) == 0
+    assert "keyframe every 2 samples" in capsys.readouterr().out
+    est = read_estimate(out)
+    assert est.p_tb.shape == (rec.n, 3) and est.attrs["keyframe_spacing"] == 2
     assert main(["smooth", str(tmp_path / "missing.h5"), "-o", str(out)]) == 2
 
 
