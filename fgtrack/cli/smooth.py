@@ -28,8 +28,9 @@ def register(subparsers) -> None:
     parser.add_argument("--calibrate", default="full", metavar="MODE",
                         help="self-calibration: none, geometry (moment scale, magnet offset, magnetometer "
                         "positions) or full (also a 3x3 map per magnetometer; default)")
-    parser.add_argument("--keyframe-spacing", type=int, default=1, metavar="N",
-                        help="samples per keyframe (default 1: every sample); every magnetometer sample is still "
+    parser.add_argument("--keyframe-spacing", type=int, default=None, metavar="N",
+                        help="samples per keyframe (default: SmootherOptions.keyframe_spacing, 2; 1: every sample); "
+                        "every magnetometer sample is still "
                         "used, predicted from its keyframe by the preintegrated IMU data")
     parser.add_argument("--verbose", action="store_true", help="print one line per iteration")
     parser.set_defaults(func=run)
@@ -52,9 +53,10 @@ def run(args) -> int:
     from fgtrack.recording import read_recording, write_estimate
     from fgtrack.smoother import SmootherOptions, run_smoother
 
+    spacing = {} if args.keyframe_spacing is None else {"keyframe_spacing": args.keyframe_spacing}
     options = SmootherOptions(magnetometers=parse_magnetometers(args.magnetometers), lag=args.lag,
                               covariance=args.covariance, calibrate=args.calibrate, verbose=args.verbose,
-                              keyframe_spacing=args.keyframe_spacing)
+                              **spacing)
     rec = read_recording(args.recording)
     est = run_smoother(rec, options)
     write_estimate(args.output, est)
