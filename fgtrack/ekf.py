@@ -74,6 +74,7 @@ import numpy as np
 from numpy.linalg import _umath_linalg
 from scipy.stats import chi2
 
+from fgtrack import acquisition
 from fgtrack.errors import InputError
 from fgtrack.initialization import (InitOptions, PoseFit, earth_field_b, initial_state, pose_covariance,
                                    solve_pose_fit, tilt_rotation)
@@ -91,6 +92,7 @@ from fgtrack.types import Estimate, Recording
 P_TB, V_TB, TH_BT, B_G = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
 BG_T, BA_T, TH_GB, BG_B = slice(12, 15), slice(15, 18), slice(18, 21), slice(21, 24)
 N_STATE = 24
+_EZ_F = np.array([0.0, 0.0, 1.0])
 
 #: Codes of the per-magnetometer update status in ``extra["mag_status"]``.
 MAG_UNUSED, MAG_ACCEPTED, MAG_REJECTED, MAG_INFLATED = 0, 1, 2, 3
@@ -640,10 +642,19 @@ class ErrorStateEkf:
                            saturated=np.where(inp.mag_valid[:n0].any(axis=0), 0, inp.mag_sat[n0 - 1]),
                            limit=inp.mag_limit)
         self.init = st
-        # With one magnetometer a single sample cannot locate the magnet: track
-        # from the paper's zero start instead of waiting for a fix.
-        self.lost = not st.magnet_found and self.L >= 2
+        # Without a fix the magnet is located when it shows (with too few axes for
+        # one sample, over a window: fgtrack.acquisition).
+        self.lost = not st.magnet_found
         self.last_attempt = -(10**9)
+        self.bank = None
+        # While lost, a reading the visibility test passes may still hold the magnet's field:
+        # one magnetometer's test is on the norm, which a field m perpendicular to the earth's
+        # B changes by only |m|^2 / 2|B|, so |m| up to sqrt(2 snr sigma |B|) goes unseen. It is
+        # that much noise on the earth-field-only model (with more magnetometers the test
+        # compares them and bounds the field itself).
+        earth_norm = self.setup.earth_field_uT * self.unit_per_uT
+        sig = float(magnetometer_sigma(np.array([earth_norm, 0.0, 0.0]), np.zeros(3), o.noise, self.unit_per_uT))
+        self.lost_var = 2.0 * o.init.visible_snr * sig * earth_norm if self.L == 1 else 0.0
         x = self.x
         x[P_TB], x[V_TB], x[B_G] = st.p_tb, st.v_tb, st.B_g
         self.R_bt, self.R_gb = st.R_bt.copy(), st.R_gb.copy()
@@ -653,11 +664,11 @@ class ErrorStateEkf:
         P[6:9, 0:3] = st.cov_pose[3:, :3]
         P[6:9, 6:9] = st.cov_pose[3:, 3:]
         P[V_TB, V_TB] = st.sigma_velocity**2 * _I3
-        sB = o.init.sigma_earth_field * np.linalg.norm(st.B_g)
+        sB = st.sigma_earth_field * np.linalg.norm(st.B_g)
         P[9, 9] = P[11, 11] = sB**2
         P[BG_T, BG_T] = P[BG_B, BG_B] = o.noise.gyr_bias_initial**2 * _I3
         P[BA_T, BA_T] = o.noise.acc_bias_initial**2 * _I3
-        P[TH_GB, TH_GB] = o.init.sigma_angle**2 * _I3
+        P[TH_GB, TH_GB] = st.cov_gb
         if self.layout.calibrate:
             i = np.arange(self.layout.cal.start, self.layout.n)
             P[i, i] = calibration_prior(self.setup) ** 2
@@ -799,6 +810,8 @@ class ErrorStateEkf:
         self.zupt_flag = inp.zupt_list[k] or not self._inside()
         if self.zupt_flag:
             self._fill_zupt()
+        if self.bank is not None and self._step_bank(k):
+            return
         m0 = self.m_mag
         if use_mag and not inp.mag_all_list[k]:
             use[:m0] = inp.mag_valid[k].ravel()
@@ -872,6 +885,8 @@ class ErrorStateEkf:
         coef = self.sig_coef
         coef[0] = self.sig_magnet2 * s * s
         self.Rv_mag[:] = (sq @ coef + self.sig_floor2)[:, None]
+        if self.lost:
+            self.Rv_mag += self.lost_var
         self.r_mag[:] = self.inputs.mag[k] - (MW[:, :, 16] + s * MW[:, :, 15])
 
     def _gate_mags(self, k: int, S: np.ndarray, idx: np.ndarray):
@@ -921,6 +936,10 @@ class ErrorStateEkf:
         self.rejections = np.where(ok | ~present | disturbed, 0, self.rejections + 1)
         self.n_rejecting = int(np.count_nonzero(self.rejections >= self.options.mag_recover))
         inflate = present & ~ok & ~disturbed & (self.rejections >= self.options.mag_recover)
+        if self.lost:
+            # Without a fix a rejection is the magnet's field, not a wrong state: forcing the
+            # earth-field-only model onto it would corrupt the earth field and calibration.
+            inflate = inflate & False
         self.mag_status = np.where(ok & present, MAG_ACCEPTED, np.where(inflate, MAG_INFLATED,
                                    np.where(present, MAG_REJECTED, MAG_UNUSED))).astype(np.int8)
         self.mag_nis = np.where(present, d2, np.nan)
@@ -975,6 +994,14 @@ class ErrorStateEkf:
         valid = inp.mag_valid[k]
         B_b = self.R_gb.T @ self.x[B_G]
         R_gt = self.R_gb @ self.R_bt
+        if np.count_nonzero(valid) < 6:
+            # One sample cannot locate the magnet: over a window, by a bank of copies.
+            if self.bank is None:
+                fit = PoseFit(inp.mag[k], valid, self.R_gb, R_gt, self.params, o.noise, self.unit_per_uT,
+                              fit_heading=False, B_b=B_b, orientation_sigma=self._tilt_sigma(R_gt.T @ _EZ_F),
+                              **self._saturation(k))
+                self.bank = acquisition.start_bank(self, k, fit)
+            return
         fit = PoseFit(inp.mag[k], valid, self.R_gb, R_gt, self.params, o.noise, self.unit_per_uT,
                       fit_heading=np.count_nonzero(valid) >= 6, B_b=B_b,
                       orientation_sigma=self._tilt_sigma(R_gt.T @ np.array([0.0, 0.0, 1.0])), **self._saturation(k))
@@ -988,6 +1015,17 @@ class ErrorStateEkf:
                 return
         self._reset_pose(res.p_tb, res.R_bt, pose_covariance(res.cov_pose, o.init))
         self.lost = False
+
+    def _step_bank(self, k: int) -> bool:
+        """Advance the acquisition bank through sample k; True if the filter adopted a copy (k done)."""
+        res = self.bank.step(k)
+        if res is None:
+            return False
+        self.bank, self.last_attempt = None, k
+        if res is False:
+            return False
+        acquisition.adopt(self, res)
+        return True
 
     def _reset_after_gap(self, k: int) -> None:
         """Re-determine what the data at sample k can after a long IMU gap (see ``EkfOptions.gap_reset_s``).
@@ -1048,8 +1086,9 @@ class ErrorStateEkf:
         else:
             cov = np.diag([o.init.sigma_position_lost**2] * 3 + [o.init.sigma_relative_heading_lost**2] * 3)
             self._reset_pose(self.x[P_TB].copy(), self.R_bt, cov)
-            self.lost = self.L >= 2
+            self.lost = True
             self.last_attempt = -(10**9)
+            self.bank = None
 
     def _tilt_sigma(self, axis: np.ndarray) -> float:
         """1-sigma [rad] of R_bt's error angle perpendicular to ``axis`` (frame t), per axis."""

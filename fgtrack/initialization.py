@@ -84,6 +84,35 @@ class InitOptions:
         Initial velocity 1-sigma when both units start still / not.
     sigma_earth_field : float
         Initial 1-sigma of B_g's x and z components, relative to its norm.
+    sigma_earth_field_unseen : float
+        The same when the magnet was not found and fewer than three
+        magnetometers read in full: the starting readings may then hold the
+        magnet's field (one magnetometer cannot tell it from the earth's), so
+        the earth field and the trunk heading taken from them are a guess.
+    acquisition_headings : int
+        Relative headings at which :func:`pose_candidates` samples the family
+        of poses that explain one sample, when the sample alone cannot
+        locate the magnet (fewer than 6 valid axes; :mod:`fgtrack.acquisition`).
+    acquisition_starts : int
+        Grid starts refined per heading there.
+    acquisition_max_hypotheses : int
+        At most this many candidates (the best explained) are run.
+    acquisition_nis_cap : float
+        A copy's score adds each magnetometer's innovation NIS, capped at this.
+    acquisition_prune_margin : float
+        Copies scoring more than this above the best are dropped (a likelihood
+        ratio below ``exp(-margin / 2)``).
+    acquisition_window_min_s, acquisition_window_max_s : float, s
+        The best copy is adopted once every survivor agrees with it, after at
+        least the first; at the second an undecided bank is dropped.
+    acquisition_cluster_radius : float, m
+        Survivors within this of the best copy's position agree with it.
+    acquisition_snr : float
+        A bank starts only when the reading minus the filter's earth field is
+        this many times that field's 1-sigma (:func:`fgtrack.acquisition.magnet_stands_out`).
+    acquisition_nis_mean : float
+        The adopted copy's mean capped NIS per axis must not exceed this
+        (a consistent copy's is about 1).
     """
 
     n_samples: int = 3
@@ -100,6 +129,17 @@ class InitOptions:
     sigma_velocity_still: float = 0.05
     sigma_velocity_moving: float = 0.5
     sigma_earth_field: float = 0.05
+    sigma_earth_field_unseen: float = 0.3
+    acquisition_headings: int = 12
+    acquisition_starts: int = 6
+    acquisition_max_hypotheses: int = 32
+    acquisition_nis_cap: float = 25.0
+    acquisition_prune_margin: float = 30.0
+    acquisition_window_min_s: float = 1.0
+    acquisition_window_max_s: float = 8.0
+    acquisition_cluster_radius: float = 0.03
+    acquisition_nis_mean: float = 3.0
+    acquisition_snr: float = 5.0
 
 
 @dataclass
@@ -118,6 +158,10 @@ class InitialState:
     cov_pose : (6, 6) array
         Covariance of ``(p_tb [m], dtheta_bt [rad])``, correlated through the fit.
     sigma_velocity : float, m/s
+    sigma_earth_field : float
+        Initial 1-sigma of B_g's x and z components, relative to its norm.
+    cov_gb : (3, 3) array, rad^2
+        Covariance of R_gb's error angle.
     """
 
     p_tb: np.ndarray
@@ -129,6 +173,12 @@ class InitialState:
     cost: float
     cov_pose: np.ndarray
     sigma_velocity: float
+    sigma_earth_field: float = InitOptions.sigma_earth_field
+    cov_gb: np.ndarray = None
+
+    def __post_init__(self):
+        if self.cov_gb is None:
+            self.cov_gb = InitOptions.sigma_angle**2 * np.eye(3)
 
 
 def tilt_rotation(f: np.ndarray) -> np.ndarray:
@@ -580,7 +630,8 @@ def initial_state(acc_b, acc_t, mag, params: MagneticParams, noise: NoiseParamet
     if res is not None and res.found(options):
         R_gb, B_g = heading_from_field(R_tilt_b, res.B_b)
         return InitialState(res.p_tb, np.zeros(3), res.R_bt, R_gb, B_g, True, res.cost,
-                            pose_covariance(res.cov_pose, options), sigma_v)
+                            pose_covariance(res.cov_pose, options), sigma_v, options.sigma_earth_field,
+                            options.sigma_angle**2 * np.eye(3))
     # The paper's start: zero position, large covariance; hand heading aligned with the trunk.
     use = np.all(valid, axis=1)
     B_b = earth_field_b(y, params, use) if use.any() else earth_field_b_axes(np.where(valid, y, np.nan), params)
@@ -589,5 +640,117 @@ def initial_state(acc_b, acc_t, mag, params: MagneticParams, noise: NoiseParamet
         B_b = R_tilt_b.T @ np.array([1.0, 0.0, 0.0])
     R_gb, B_g = heading_from_field(R_tilt_b, B_b)
     cov = np.diag([options.sigma_position_lost**2] * 3 + [options.sigma_relative_heading_lost**2] * 3)
+    sigma_B, cov_gb = options.sigma_earth_field, options.sigma_angle**2 * np.eye(3)
+    if np.count_nonzero(use) < 3:
+        sigma_B = options.sigma_earth_field_unseen
+        # A field direction wrong by sigma_B turns the heading by about sigma_B / cos(dip).
+        up = R_gb.T @ _EZ
+        sigma_yaw = min(sigma_B * np.linalg.norm(B_g) / max(B_g[0], 1e-3 * np.linalg.norm(B_g)), np.pi)
+        cov_gb = cov_gb + (sigma_yaw**2 - options.sigma_angle**2) * np.outer(up, up)
     return InitialState(np.zeros(3), np.zeros(3), R_tilt_b.T @ R_tilt_t, R_gb, B_g, False,
-                        np.nan if res is None else res.cost, cov, sigma_v)
+                        np.nan if res is None else res.cost, cov, sigma_v, sigma_B, cov_gb)
+
+
+@dataclass
+class Candidate:
+    """One pose that explains a single sample (a hypothesis of :mod:`fgtrack.acquisition`).
+
+    Attributes
+    ----------
+    p_tb : (3,) array, m
+    R_bt : (3, 3) array
+    cost : float
+        Weighted residual sum of squares of the sample.
+    cov_pose : (6, 6) array
+        Covariance of ``(p_tb, dtheta_bt)`` given the heading's spread
+        (:func:`pose_candidates`), floors of :func:`pose_covariance` applied.
+    """
+
+    p_tb: np.ndarray
+    R_bt: np.ndarray
+    cost: float
+    cov_pose: np.ndarray
+
+
+def pose_candidates(fit: PoseFit, options: InitOptions | None = None, n_headings: int = 12,
+                    max_cost: float | None = None, inside=None, cov_B_b=None) -> list[Candidate]:
+    """All distinct poses that explain one sample when the sample alone cannot tell them apart.
+
+    With fewer readings than unknowns (one magnetometer: 3 axes for the
+    position and the relative heading) the solutions of a :class:`PoseFit`
+    form a family. It is sampled at ``n_headings`` relative headings: for each,
+    the position-only fit is solved from the best starts of the grid, and
+    every distinct local solution that explains the sample (cost below
+    ``max_cost``) is kept. Each candidate's covariance is the fit's with a
+    prior on the heading of half the spacing (the true heading lies between
+    two samples) and a weak one on the position, so that the position spreads
+    along the family as the heading does.
+
+    Parameters
+    ----------
+    fit : PoseFit
+        With ``B_b`` given (the earth field is not fitted); ``fit_heading`` is ignored.
+    options : InitOptions, optional
+        ``radii``, ``acquisition_starts`` and the covariance floors.
+    n_headings : int
+    max_cost : float, optional
+        Default: the 0.999 chi-square quantile of the number of valid axes.
+    inside : callable, optional
+        ``inside(p) -> bool``; candidates outside are dropped (the measurement volume).
+    cov_B_b : (3, 3) array, optional
+        Covariance of ``fit.B_b`` (unit of /mag squared): its error moves the
+        position that explains the reading, so it enters each candidate's
+        covariance (the fitted earth field's prior).
+
+    Returns
+    -------
+    list of Candidate, lowest cost first (empty if none explains the sample).
+    """
+    options = options or InitOptions()
+    n_obs = int(np.count_nonzero(fit.valid))
+    if fit.B_b is None or n_obs < 3:
+        return []
+    if max_cost is None:
+        max_cost = float(chi2.ppf(0.999, n_obs))
+    spacing = 2 * np.pi / n_headings
+    out = []
+    for psi in np.arange(n_headings) * spacing:
+        f = PoseFit(fit.y, fit.valid, fit.R_ref_b, rot_z(psi) @ fit.R_ref_t, fit.params, fit.noise,
+                    fit.unit_per_uT, fit_heading=False, B_b=fit.B_b, orientation_sigma=fit.orientation_sigma,
+                    saturated=fit.saturated, limit=fit.limit)
+        starts = _screen(f, options)
+        chosen = []
+        for x0 in starts:
+            if any(np.linalg.norm(x0[:3] - q) < 0.05 for q in chosen):
+                continue
+            chosen.append(x0[:3])
+            x, cost, _ = _refine(f, x0)
+            if cost <= max_cost and (inside is None or inside(x[:3])) \
+                    and not any(np.linalg.norm(x[:3] - c.p_tb) < 0.01 and np.allclose(f.R_ref_t, c_ref)
+                                for c, c_ref in out):
+                out.append((_with_heading_prior(f, x[:3], spacing / 2, options, cost, cov_B_b), f.R_ref_t))
+            if len(chosen) >= options.acquisition_starts:
+                break
+    return sorted((c for c, _ in out), key=lambda c: c.cost)
+
+
+def _with_heading_prior(f: PoseFit, p: np.ndarray, sigma_heading: float, options: InitOptions,
+                        cost: float, cov_B_b=None) -> Candidate:
+    """A :class:`Candidate` at position ``p`` of the fixed-heading fit ``f``, its covariance with the heading
+    (and, given ``cov_B_b``, the earth field) free under their priors."""
+    free_B = cov_B_b is not None
+    f4 = PoseFit(f.y, f.valid, f.R_ref_b, f.R_ref_t, f.params, f.noise, f.unit_per_uT, fit_heading=True,
+                 B_b=None if free_B else f.B_b, orientation_sigma=f.orientation_sigma)
+    x4 = np.concatenate([p, [0.0]] + ([f.B_b] if free_B else []))
+    _, _, sig = f4.predict(p, 0.0, f.B_b)
+    weights = np.broadcast_to((1.0 / sig)[:, None], f.y.shape)
+    J = -_jacobian(x4, f4, weights)
+    prior = np.zeros((x4.size, x4.size))
+    prior[:4, :4] = np.diag([1.0 / options.sigma_position_lost**2] * 3 + [1.0 / sigma_heading**2])
+    if free_B:
+        prior[4:, 4:] = np.linalg.inv(cov_B_b)
+    cov4 = np.linalg.inv(J.T @ J + prior)[:4, :4]
+    G = np.zeros((6, 4))
+    G[:3, :3] = np.eye(3)
+    G[3:, 3] = f4.heading_axis()
+    return Candidate(p.copy(), f4.relative_rotation(0.0), float(cost), pose_covariance(G @ cov4 @ G.T, options))

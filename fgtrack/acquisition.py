@@ -1,0 +1,169 @@
+"""Locating the magnet over a window of samples: a bank of filters and a sequential likelihood test.
+
+With too few magnetometer axes for the unknowns of one sample (one
+magnetometer: 3 readings for the position and the hand's heading about the
+vertical) every sample is explained by a whole family of poses
+(:func:`fgtrack.initialization.pose_candidates`). What singles out the true
+one is the motion over the following samples: the gyroscopes carry both
+orientations and the accelerometers (with the relative-acceleration
+model and the zero-velocity updates) the position, and only the true pose
+keeps predicting the magnetometer's readings as the hand moves and turns.
+
+So the filter spawns one copy of itself per candidate and runs them all on
+the samples that follow -- the windowed fit with IMU-propagated orientations
+and positions, done recursively -- and scores each by the sum of its
+magnetometer innovations' normalised squares (capped, so that one outlier
+does not decide). Copies whose score exceeds the best by ``prune_margin``
+(a likelihood ratio of ``exp(-prune_margin / 2)``) are dropped. The filter
+adopts the best copy when every survivor agrees with it on the position
+(within ``cluster_radius``) after at least ``window_min_s``, provided its
+innovations are consistent; at ``window_max_s`` an undecided bank is dropped
+and tried again later (the motion so far did not tell the candidates apart,
+e.g. a hand held still relative to the trunk). The test is causal: the copy
+adopted at sample k has seen the data up to k only.
+
+The bank works on :class:`fgtrack.ekf.ErrorStateEkf` objects through their
+``propagate``/``update`` steps and state attributes; this module does not
+import the filter.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from fgtrack.initialization import Candidate, PoseFit, pose_candidates
+from fgtrack.models.magnetic import earth_field_reading
+from fgtrack.models.noise import magnetometer_sigma
+from fgtrack.rotations import skew
+
+
+class HypothesisBank:
+    """Copies of a filter started from candidate poses at sample ``k0``, and their scores.
+
+    Parameters
+    ----------
+    main : ErrorStateEkf
+        The filter at sample ``k0`` (after its time update).
+    k0 : int
+    candidates : list of Candidate
+    keep_main : bool
+        Also run the filter's own state (unchanged) as a hypothesis.
+    """
+
+    def __init__(self, main, k0: int, candidates: list[Candidate], keep_main: bool = False):
+        self.k0 = k0
+        self.t0 = float(main.inputs.time[k0])
+        self.options = main.options.init
+        self.hyps = [spawn(main, c) for c in candidates]
+        if keep_main:
+            self.hyps.append(spawn(main, None))
+        n = len(self.hyps)
+        self.score = np.zeros(n)
+        self.n_scored = np.zeros(n, dtype=int)
+        self.alive = np.ones(n, dtype=bool)
+
+    def step(self, k: int):
+        """Run every live copy through sample k; return the copy to adopt, False to give up, or None."""
+        o = self.options
+        for i in np.flatnonzero(self.alive):
+            h = self.hyps[i]
+            if k > self.k0:
+                h.propagate(k)
+            h.update(k)
+            d2 = h.mag_nis
+            present = np.isfinite(d2)
+            if present.any():
+                self.score[i] += float(np.minimum(d2[present], o.acquisition_nis_cap).sum())
+                self.n_scored[i] += 1
+        alive = np.flatnonzero(self.alive)
+        best = alive[np.argmin(self.score[alive])]
+        self.alive &= self.score <= self.score[best] + o.acquisition_prune_margin
+        elapsed = float(self.hyps[best].inputs.time[k]) - self.t0
+        if elapsed < o.acquisition_window_min_s:
+            return None
+        p_best = self.hyps[best].x[0:3]
+        spread = max(float(np.linalg.norm(self.hyps[i].x[0:3] - p_best)) for i in np.flatnonzero(self.alive))
+        consistent = self.score[best] <= o.acquisition_nis_mean * 3 * self.hyps[best].L * max(self.n_scored[best], 1)
+        if spread <= o.acquisition_cluster_radius:
+            return self.hyps[best] if consistent else False
+        if elapsed >= o.acquisition_window_max_s:
+            return False
+        return None
+
+
+def spawn(main, candidate: Candidate | None):
+    """A copy of the filter that shares its (read-only) inputs, restarted at ``candidate``'s pose.
+
+    ``candidate`` None keeps the filter's own pose and covariance.
+    """
+    h = copy.copy(main)
+    h.x = main.x.copy()
+    h.params = copy.copy(main.params)
+    h.params_earth = copy.copy(main.params_earth)
+    if main.layout.calibrate:
+        # The model reads the calibration maps from the state (a view), as in the filter itself.
+        h.params.calibration = h.x[main.layout.cal].reshape(main.L, 3, 3)
+        h.params_earth.calibration = h.params.calibration
+    h._allocate()                      # its own work buffers and counters
+    h.P = main.P.copy()
+    h.bank = None
+    h.last_attempt = np.iinfo(np.int64).max // 2     # a copy never starts a bank or a re-acquisition
+    h.lost = False
+    if candidate is not None:
+        h._reset_pose(candidate.p_tb, candidate.R_bt, candidate.cov_pose)
+    return h
+
+
+def adopt(main, h) -> None:
+    """Make the filter continue from copy ``h`` (which has already run the current sample)."""
+    main.x[:] = h.x                    # in place: the filter's model views its calibration entries
+    main.P = h.P
+    main.R_bt, main.R_gb = h.R_bt, h.R_gb
+    main.params.moment_scale = h.params.moment_scale
+    main.rejections = h.rejections.copy()
+    main.n_rejecting = h.n_rejecting
+    main.mag_status, main.mag_nis, main.disturbed = h.mag_status, h.mag_nis, h.disturbed
+    main.acc_mode, main.zupt_flag = h.acc_mode, h.zupt_flag
+    main.Phi = None                    # re-linearise the transition at the next sample
+    main.lost = False
+
+
+def magnet_stands_out(main, fit: PoseFit) -> bool:
+    """Whether sample's reading minus the filter's earth field is clearly more than that field's uncertainty.
+
+    The candidates are the poses that explain what the reading leaves after
+    the earth field; that rest is the magnet's only if it is well above the
+    earth field's own error (``acquisition_snr`` times its 1-sigma, in the
+    reading's worst direction, with the sensor's noise). Before the filter
+    has seen the earth field alone (the magnet in reach from the start) it is not.
+    """
+    o = main.options.init
+    eye = np.eye(3)
+    earth = earth_field_reading(eye, fit.B_b, fit.params)
+    rest = np.where(fit.valid, fit.y - earth, 0.0)
+    var_B = np.linalg.eigvalsh(earth_field_cov_b(main))[-1]
+    sig = magnetometer_sigma(earth, np.zeros_like(earth), fit.noise, fit.unit_per_uT)
+    return bool(np.max(np.linalg.norm(rest, axis=-1) / np.sqrt(var_B + sig**2)) >= o.acquisition_snr)
+
+
+def earth_field_cov_b(main) -> np.ndarray:
+    """Covariance (3, 3) of the filter's earth field in frame b, ``R_gb^T B_g``: B_g's and the heading's."""
+    B_b = main.R_gb.T @ main.x[9:12]
+    S = skew(B_b)                      # d B_b / d dtheta_gb = [B_b]x (right perturbation)
+    C = main.R_gb.T @ main.P[9:12, 9:12] @ main.R_gb + S @ main.P[18:21, 18:21] @ S.T
+    return 0.5 * (C + C.T) + 1e-12 * np.eye(3)
+
+
+def start_bank(main, k: int, fit: PoseFit) -> HypothesisBank | None:
+    """A bank from the candidates of sample k's pose fit (None if nothing explains it or the earth field is unknown)."""
+    o = main.options.init
+    if not magnet_stands_out(main, fit):
+        return None
+    cands = pose_candidates(fit, o, n_headings=o.acquisition_headings,
+                            inside=lambda p: bool(np.all(main.volume.contains(p))), cov_B_b=earth_field_cov_b(main))
+    cands = cands[: o.acquisition_max_hypotheses]
+    if not cands:
+        return None
+    return HypothesisBank(main, k, cands, keep_main=not main.lost)
