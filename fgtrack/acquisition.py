@@ -108,6 +108,15 @@ def spawn(main, candidate: Candidate | None):
         h.params_earth.calibration = h.params.calibration
     h._allocate()                      # its own work buffers and counters
     h.P = main.P.copy()
+    floor = earth_field_floor(main)
+    if floor:
+        # The copies must be free to correct the earth field (and the heading it sets) they inherit.
+        B_g = main.x[9:12]
+        h.P[9, 9] = max(h.P[9, 9], floor**2)
+        h.P[11, 11] = max(h.P[11, 11], floor**2)
+        up = main.R_gb.T @ np.array([0.0, 0.0, 1.0])
+        yaw = up @ h.P[18:21, 18:21] @ up
+        h.P[18:21, 18:21] += max(0.0, (floor / max(abs(B_g[0]), floor)) ** 2 - yaw) * np.outer(up, up)
     h.bank = None
     h.last_attempt = np.iinfo(np.int64).max // 2     # a copy never starts a bank or a re-acquisition
     h.lost = False
@@ -148,12 +157,29 @@ def magnet_stands_out(main, fit: PoseFit) -> bool:
     return bool(np.max(np.linalg.norm(rest, axis=-1) / np.sqrt(var_B + sig**2)) >= o.acquisition_snr)
 
 
-def earth_field_cov_b(main) -> np.ndarray:
-    """Covariance (3, 3) of the filter's earth field in frame b, ``R_gb^T B_g``: B_g's and the heading's."""
+def earth_field_floor(main) -> float:
+    """1-sigma [unit of /mag] below which the filter's earth field is not trusted, 0 if none.
+
+    A filter without a fix on the magnet learns the earth field from the
+    readings in which the magnet does not show. With one magnetometer that
+    test is on the reading's norm, which a field perpendicular to the earth's
+    hardly changes: the magnet's weak field then leaks into the estimate as a
+    slowly varying error that averaging does not remove, so the filter's own
+    covariance (which assumes white errors) is too small.
+    """
+    if not main.lost or main.L > 1:
+        return 0.0
+    return main.options.init.acquisition_earth_floor * float(np.linalg.norm(main.x[9:12]))
+
+
+def earth_field_cov_b(main, floor: float = 0.0) -> np.ndarray:
+    """Covariance (3, 3) of the filter's earth field in frame b, ``R_gb^T B_g``: B_g's and the heading's,
+    at least ``floor`` squared in every direction."""
     B_b = main.R_gb.T @ main.x[9:12]
     S = skew(B_b)                      # d B_b / d dtheta_gb = [B_b]x (right perturbation)
     C = main.R_gb.T @ main.P[9:12, 9:12] @ main.R_gb + S @ main.P[18:21, 18:21] @ S.T
-    return 0.5 * (C + C.T) + 1e-12 * np.eye(3)
+    w, V = np.linalg.eigh(0.5 * (C + C.T))
+    return (V * np.maximum(w, floor**2 + 1e-12)) @ V.T
 
 
 def start_bank(main, k: int, fit: PoseFit) -> HypothesisBank | None:
@@ -162,7 +188,7 @@ def start_bank(main, k: int, fit: PoseFit) -> HypothesisBank | None:
     if not magnet_stands_out(main, fit):
         return None
     cands = pose_candidates(fit, o, n_headings=o.acquisition_headings,
-                            inside=lambda p: bool(np.all(main.volume.contains(p))), cov_B_b=earth_field_cov_b(main))
+                            inside=lambda p: bool(np.all(main.volume.contains(p))), cov_B_b=earth_field_cov_b(main, earth_field_floor(main)))
     cands = cands[: o.acquisition_max_hypotheses]
     if not cands:
         return None

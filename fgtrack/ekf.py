@@ -647,6 +647,7 @@ class ErrorStateEkf:
         self.lost = not st.magnet_found
         self.last_attempt = -(10**9)
         self.bank = None
+        self.p_hold = st.p_tb.copy()
         # While lost, a reading the visibility test passes may still hold the magnet's field:
         # one magnetometer's test is on the norm, which a field m perpendicular to the earth's
         # B changes by only |m|^2 / 2|B|, so |m| up to sqrt(2 snr sigma |B|) goes unseen. It is
@@ -792,6 +793,10 @@ class ErrorStateEkf:
         inp = self.inputs
         use = self.use
         use[:] = False
+        if self.lost:
+            # Without a fix nothing measures the position: hold it (the paper's zero start) rather
+            # than integrate biased accelerations for seconds, out of the volume and into its ZUPT.
+            self.x[P_TB], self.x[V_TB] = self.p_hold, 0.0
         if inp.gap_end_b_list[k] or inp.gap_end_t_list[k]:
             self.gap_pending_b |= inp.gap_end_b_list[k]
             self.gap_pending_t |= inp.gap_end_t_list[k]
@@ -1089,6 +1094,7 @@ class ErrorStateEkf:
             self.lost = True
             self.last_attempt = -(10**9)
             self.bank = None
+            self.p_hold = self.x[P_TB].copy()
 
     def _tilt_sigma(self, axis: np.ndarray) -> float:
         """1-sigma [rad] of R_bt's error angle perpendicular to ``axis`` (frame t), per axis."""

@@ -110,6 +110,10 @@ class InitOptions:
     acquisition_snr : float
         A bank starts only when the reading minus the filter's earth field is
         this many times that field's 1-sigma (:func:`fgtrack.acquisition.magnet_stands_out`).
+    acquisition_earth_floor : float
+        With one magnetometer, the earth field learned without a fix is trusted
+        to no better than this 1-sigma, relative to its norm (the magnet's
+        unseen field; :func:`fgtrack.acquisition.earth_field_floor`).
     acquisition_nis_mean : float
         The adopted copy's mean capped NIS per axis must not exceed this
         (a consistent copy's is about 1).
@@ -140,6 +144,7 @@ class InitOptions:
     acquisition_cluster_radius: float = 0.03
     acquisition_nis_mean: float = 3.0
     acquisition_snr: float = 5.0
+    acquisition_earth_floor: float = 0.05
 
 
 @dataclass
