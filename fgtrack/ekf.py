@@ -42,10 +42,14 @@ target when both units feel the same acceleration) and ZUPT (both units still,
 or the hand outside the measurement volume) -- and finally the orientation
 update: nominal rotations corrected by the error angles, which are reset.
 
-Without a fix on the magnet (it was out of reach at the start) the filter runs
-on the earth field alone and tries the multi-start pose fit of
+Without a fix on the magnet (it was out of reach at the start, or too few
+magnetometers to locate it from one sample) the filter runs on the earth field
+alone, holds the position, and tries the multi-start pose fit of
 :mod:`fgtrack.initialization` whenever the magnet shows; the same fit rescues
-it when a big error has the gates rejecting most magnetometers.
+it when a big error has the gates rejecting most magnetometers. With fewer
+than 6 valid axes (one magnetometer) one sample leaves a family of poses: the
+filter then runs a copy of itself from each and adopts the one that keeps
+explaining the readings over the following samples (:mod:`fgtrack.acquisition`).
 
 **Faults.** A short IMU loss is bridged by holding the last input with
 process noise growing with its age; beyond ``gap_hold_s`` the held input is
@@ -92,7 +96,6 @@ from fgtrack.types import Estimate, Recording
 P_TB, V_TB, TH_BT, B_G = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
 BG_T, BA_T, TH_GB, BG_B = slice(12, 15), slice(15, 18), slice(18, 21), slice(21, 24)
 N_STATE = 24
-_EZ_F = np.array([0.0, 0.0, 1.0])
 
 #: Codes of the per-magnetometer update status in ``extra["mag_status"]``.
 MAG_UNUSED, MAG_ACCEPTED, MAG_REJECTED, MAG_INFLATED = 0, 1, 2, 3
@@ -940,11 +943,9 @@ class ErrorStateEkf:
         self.disturbed = disturbed
         self.rejections = np.where(ok | ~present | disturbed, 0, self.rejections + 1)
         self.n_rejecting = int(np.count_nonzero(self.rejections >= self.options.mag_recover))
-        inflate = present & ~ok & ~disturbed & (self.rejections >= self.options.mag_recover)
-        if self.lost:
-            # Without a fix a rejection is the magnet's field, not a wrong state: forcing the
-            # earth-field-only model onto it would corrupt the earth field and calibration.
-            inflate = inflate & False
+        # Without a fix a rejection is the magnet's field, not a wrong state: forcing the
+        # earth-field-only model onto it would corrupt the earth field and calibration.
+        inflate = present & ~ok & ~disturbed & (self.rejections >= self.options.mag_recover) & (not self.lost)
         self.mag_status = np.where(ok & present, MAG_ACCEPTED, np.where(inflate, MAG_INFLATED,
                                    np.where(present, MAG_REJECTED, MAG_UNUSED))).astype(np.int8)
         self.mag_nis = np.where(present, d2, np.nan)
@@ -1003,7 +1004,7 @@ class ErrorStateEkf:
             # One sample cannot locate the magnet: over a window, by a bank of copies.
             if self.bank is None:
                 fit = PoseFit(inp.mag[k], valid, self.R_gb, R_gt, self.params, o.noise, self.unit_per_uT,
-                              fit_heading=False, B_b=B_b, orientation_sigma=self._tilt_sigma(R_gt.T @ _EZ_F),
+                              fit_heading=False, B_b=B_b, orientation_sigma=self._tilt_sigma(R_gt.T @ np.array([0.0, 0.0, 1.0])),
                               **self._saturation(k))
                 self.bank = acquisition.start_bank(self, k, fit)
             return
