@@ -1449,7 +1449,8 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate
         by the recovery rule);
         ``acc_mode`` (N,) int8 (0 none, 1 inclination, 2 relative model);
         ``zupt``, ``still_base``, ``still_target`` (N,) int8; ``lost`` (N,) int8
-        (no position fix: start out of reach, before the magnet was located);
+        (no position fix: start out of reach or with one magnetometer, before the magnet was
+        located; the position is then held);
         ``visible`` (N,) int8 (the magnet's field showed in the readings).
 
     Raises

@@ -28,6 +28,16 @@ taken from the median of the magnetometers.
 :class:`PoseFit` and :func:`solve_pose_fit` are the reusable parts: the filter
 calls them again (with its own orientations and earth field, a single sample)
 to locate the magnet when it comes into reach or after a big error.
+
+With one magnetometer a sample has 3 readings for the position and the hand's
+heading (4 unknowns even with the earth field known), so it is explained by a
+family of poses, not one: :func:`pose_candidates` samples that family (a grid
+of relative headings, every distinct position solution at each), and
+:mod:`fgtrack.acquisition` picks the true member over a window of samples,
+as the hand moves and turns, by running the filter from each. Without a fix
+the earth field is taken from the first readings with a large uncertainty
+(``sigma_earth_field_unseen``): with fewer than three magnetometers they cannot
+tell the magnet's field from the earth's.
 """
 
 from __future__ import annotations
