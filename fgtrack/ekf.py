@@ -1080,15 +1080,19 @@ class ErrorStateEkf:
             P[TH_GB, TH_GB] = (sig_b**2 + o.init.sigma_angle**2) * _I3
         B_b = self.R_gb.T @ self.x[B_G]
         res = None
-        if n_valid >= 3:
+        if n_valid >= 6:
             fit = PoseFit(y, valid, self.R_gb, R_tilt_t, self.params, o.noise, self.unit_per_uT,
-                          fit_heading=n_valid >= 6, B_b=B_b, orientation_sigma=sig_t, **self._saturation(k))
+                          B_b=B_b, orientation_sigma=sig_t, **self._saturation(k))
             res = solve_pose_fit(fit, o.init)
-        if res is not None and res.found(o.init):
+        if res is not None and res.found(o.init) and n_valid >= 6:
             cov = pose_covariance(res.cov_pose, o.init)
             cov[3:, 3:] += sig_t**2 * _I3
             self._reset_pose(res.p_tb, res.R_bt, cov)
             self.lost = False
+        elif n_valid < 6 and not self.lost:
+            # One sample leaves a family of poses (fgtrack.acquisition): the coasted pose, its
+            # covariance grown over the gap, is the better start; a bank takes over if it is wrong.
+            pass
         else:
             cov = np.diag([o.init.sigma_position_lost**2] * 3 + [o.init.sigma_relative_heading_lost**2] * 3)
             self._reset_pose(self.x[P_TB].copy(), self.R_bt, cov)
