@@ -1172,6 +1172,8 @@ class ErrorStateEkf:
         """
         x = self.x
         x += dx                                   # vectors, biases and calibration in one go
+        if self.lost:
+            x[P_TB], x[V_TB] = self.p_hold, 0.0   # held (see update): nothing measures them
         dl = dx[6:21].tolist()
         d_bt, d_gb = dl[0:3], dl[12:15]           # TH_BT, TH_GB
         self.R_bt = self.R_bt @ exp_so3_floats(*d_bt)

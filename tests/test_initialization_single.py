@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fgtrack.acquisition import HypothesisBank
-from fgtrack.ekf import EkfOptions, run_ekf
+from fgtrack.ekf import EkfOptions, ErrorStateEkf, _run, run_ekf
 from fgtrack.initialization import InitOptions, PoseFit, pose_candidates
 from fgtrack.models.magnetic import MagneticParams, earth_field_reading, magnetometer_model
 from fgtrack.models.noise import NoiseParameters, magnetometer_sigma
@@ -85,8 +85,9 @@ def test_single_magnetometer_ekf_locks_on_over_a_window(ideal_condition1):
     est = run_ekf(rec, EkfOptions(magnetometers=[0]))
     lost = est.extra["lost"].astype(bool)
     t = rec.time
-    # No single sample locates the magnet: the filter starts without a fix ...
+    # No single sample locates the magnet: the filter starts without a fix, holding the position ...
     assert lost[0]
+    assert np.all(est.p_tb[lost] == est.p_tb[0])
     # ... and gets one once the hand has come close and moved, and keeps it.
     assert not lost[t >= 15.0].any()
     err = np.linalg.norm(est.p_tb - rec.reference.p_tb, axis=1)
@@ -111,3 +112,26 @@ def test_bank_adopts_the_true_pose_among_wrong_ones(ideal_condition1, monkeypatc
     k, n_hyps, p = adopted[0]
     assert n_hyps > 1
     assert np.linalg.norm(p - rec.reference.p_tb[k]) < 0.02
+
+
+def test_single_magnetometer_tracks_once_started_at_the_truth():
+    """Tracking itself works with one magnetometer, even with the hand still relative to the trunk
+    (condition 2, where no window can locate the magnet): what fails without the truth is the start."""
+    rec = simulate(SimulationOptions(condition=2, seed=0, duration=20.0, ideal=True)).select_magnetometers([0])
+    ekf = ErrorStateEkf(rec, EkfOptions())
+    ref = rec.reference
+    ekf.x[0:3], ekf.x[3:6] = ref.p_tb[0], ref.extra["v_tb"][0]
+    ekf.R_bt, ekf.R_gb = quat_to_rot(ref.q_bt[0]), quat_to_rot(ref.q_gb[0])
+    ekf.x[9:12] = ref.extra["earth_field"][0]
+    ekf.lost = False
+    P = ekf.P
+    for sl in (slice(0, 3), slice(6, 9)):
+        P[sl, :] = 0.0
+        P[:, sl] = 0.0
+    P[0:3, 0:3] = 0.005**2 * np.eye(3)
+    P[6:9, 6:9] = np.deg2rad(2.0) ** 2 * np.eye(3)
+    est = _run(ekf, rec)
+    err = np.linalg.norm(est.p_tb - ref.p_tb, axis=1)
+    assert np.sqrt(np.mean(err**2)) < 0.015
+    # ... and the gate does not shut the single magnetometer out.
+    assert np.mean(est.extra["mag_status"][:, 0] == 1) > 0.95
