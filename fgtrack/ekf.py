@@ -72,6 +72,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from numpy.linalg import _umath_linalg
+from scipy.linalg.lapack import dpotrf as _potrf, dtrtri as _trtri
 from scipy.stats import chi2
 
 from fgtrack.errors import InputError
@@ -84,7 +85,7 @@ from fgtrack.models.magnetic import MagneticParams, magnetometer_model
 from fgtrack.models.noise import NoiseParameters, magnetometer_sigma
 from fgtrack.recording import setup_sigma
 from fgtrack.models.stillness import GlrtOptions, glrt_statistic
-from fgtrack.rotations import exp_so3, exp_so3_floats, rot_to_quat, skew
+from fgtrack.rotations import exp_so3, exp_so3_floats, exp_so3_list, rot_to_quat, skew
 from fgtrack.types import Estimate, Recording
 
 #: Slices of the error state (the kinematic part; see :class:`StateLayout` for the rest).
@@ -327,7 +328,7 @@ class _Inputs:
     mag_valid: np.ndarray     # (N, L, 3) bool
     mag_any: np.ndarray       # (N,) bool
     mag_all: np.ndarray       # (N,) bool: every axis of every magnetometer valid
-    imu: np.ndarray           # (N, 4, 3): f_b, w_b, f_t, w_t stacked (held), for one bias subtraction
+    step: np.ndarray          # (N, 15): f_b, w_b, f_t, w_t (held), time, age_b, age_t: one row per time update
     age_b: np.ndarray         # (N,) int: samples since the base IMU's last valid sample
     age_t: np.ndarray         # (N,) int: the same for the target IMU
     visible: np.ndarray       # (N,) bool: the magnet's field shows in the readings
@@ -430,7 +431,7 @@ def prepare_inputs(rec: Recording, options: EkfOptions) -> _Inputs:
         time=time, f_b=f_b, w_b=w_b, f_t=f_t, w_t=w_t, visible=visible,
         gap_end_b=_gap_ends(age_b, time, options.gap_reset_s), gap_end_t=_gap_ends(age_t, time, options.gap_reset_s),
         acc_b_ok=acc_b_ok, acc_t_ok=acc_t_ok, still_b=still_b, still_t=still_t,
-        imu=np.stack([f_b, w_b, f_t, w_t], axis=1),
+        step=np.concatenate([f_b, w_b, f_t, w_t, time[:, None], age_b[:, None], age_t[:, None]], axis=1),
         age_b=age_b, age_t=age_t, mag_sat=mag_sat, mag_limit=limit,
         sigma_inc_b=_inclination_sigma(level_b, acc_b_ok, options),
         sigma_inc_t=_inclination_sigma(level_t, acc_t_ok, options),
@@ -593,11 +594,21 @@ class ErrorStateEkf:
         self.diag_idx = np.arange(self.m) * (self.m + 1)
         self.ms_slice = lay.moment_scale
         self.idx_of = {}                            # rows used, by (all mags, base acc, target acc, zupt)
-        self.A = np.zeros((N_STATE, N_STATE))
+        # A (24 x 24) and the noise input map Gn (24 x 12) side by side: see _linearize.
+        self.AG = np.zeros((N_STATE, N_STATE + 12))
+        self.A, self.Gn = self.AG[:, :N_STATE], self.AG[:, N_STATE:]
+
+        def block(r, c):                           # flat indices of a 3 x 3 block of AG, row-major
+            return ((np.arange(3)[:, None] + r) * (N_STATE + 12) + c + np.arange(3)).ravel()
+
+        g = N_STATE
+        self.lin_idx = np.concatenate([block(3, c) for c in (0, 3, 6, 15, 21)]
+                                      + [block(6, 6), block(6, 21), block(18, 18)]
+                                      + [block(3, g + 0), block(3, g + 9), block(6, g + 9)])
         self.A[P_TB, V_TB] = _I3
         self.A[TH_BT, BG_T] = -_I3
         self.A[TH_GB, BG_B] = -_I3
-        self.Gn = np.zeros((N_STATE, 12))          # noise inputs: acc_t, acc_b, gyr_t, gyr_b
+        # noise inputs of Gn: acc_t, acc_b, gyr_t, gyr_b
         self.Gn[V_TB, 3:6] = -_I3
         self.Gn[TH_BT, 6:9] = -_I3
         self.Gn[TH_GB, 9:12] = -_I3
@@ -622,8 +633,8 @@ class ErrorStateEkf:
         self.no_disturbed = np.zeros(L, dtype=bool)
         self.disturbed = self.no_disturbed
         self.mag_status, self.mag_nis = self.no_status, self.no_nis
-        self.imu_list = self.inputs.imu.tolist()    # (N, 4, 3) nested lists: f_b, w_b, f_t, w_t
-        self.time_list = self.inputs.time.tolist()
+        # x's entries subtracted from the columns of inputs.step: the biases, else an angle slot (always 0)
+        self.step_bias = np.array([6] * 3 + list(range(21, 24)) + list(range(15, 18)) + list(range(12, 15)) + [6] * 3)
         nz = self.options.noise                    # magnetometer_sigma's coefficients, squared
         self.sig_floor2 = (nz.mag_noise_uT * self.unit_per_uT) ** 2
         self.sig_earth2, self.sig_magnet2 = nz.mag_earth_relative**2, nz.mag_magnet_relative**2
@@ -669,31 +680,21 @@ class ErrorStateEkf:
 
     def propagate(self, k: int) -> None:
         """Time update from sample k-1 to k (state and covariance)."""
-        inp, x = self.inputs, self.x
-        tl = self.time_list
-        dt = tl[k] - tl[k - 1]                     # a Python float: numpy scalars are slow in float arithmetic
-        # Both samples' four inputs, bias-corrected, on floats.
-        xl = x[0:N_STATE].tolist()
-        bgt, bat, bgb = xl[12:15], xl[15:18], xl[21:24]      # BG_T, BA_T, BG_B
-        imu = self.imu_list
-        fb0, wb0, ft0, wt0 = imu[k - 1]
-        fb1, wb1, ft1, wt1 = imu[k]
-        wb0 = [a - b for a, b in zip(wb0, bgb)]
-        wb1 = [a - b for a, b in zip(wb1, bgb)]
-        ft0 = [a - b for a, b in zip(ft0, bat)]
-        ft1 = [a - b for a, b in zip(ft1, bat)]
-        wt0 = [a - b for a, b in zip(wt0, bgt)]
-        wt1 = [a - b for a, b in zip(wt1, bgt)]
+        x = self.x
+        # Both samples' inputs, bias-corrected, their times and gap ages, as floats: one
+        # subtraction (x's angle slots are zero: the columns without a bias take one).
+        u0, u1 = (self.inputs.step[k - 1:k + 1] - x.take(self.step_bias)).tolist()
+        dt = u1[12] - u0[12]                      # a Python float: numpy scalars are slow in float arithmetic
+        pv = x[0:6].tolist()
         R_bt0 = self.R_bt
         # F is re-linearised every `relinearize_every` samples: it changes little in 17 ms.
         relin = self.Phi is None or k % self.options.relinearize_every == 0
-        age_b, age_t = max(inp.age_b_list[k - 1], inp.age_b_list[k]), max(inp.age_t_list[k - 1], inp.age_t_list[k])
+        age_b, age_t = max(u0[13], u1[13]), max(u0[14], u1[14])
         hold = self.options.gap_hold_s
         coast_b, coast_t = age_b * dt > hold, age_t * dt > hold
         if coast_b or coast_t:
             relin = relin and not (coast_b and coast_t)
-        out = _strapdown_lists(xl[0:3], xl[3:6], R_bt0, self.R_gb, fb0, wb0, ft0, wt0, fb1, wb1, ft1, wt1,
-                               dt, self.full, relin)
+        out = _strapdown_core(pv[0:3], pv[3:6], R_bt0, self.R_gb, u0, u1, dt, self.full, relin)
         if coast_b or coast_t:
             # Held inputs no longer trusted: coast (see EkfOptions.gap_hold_s).
             x[P_TB] += x[V_TB] * dt
@@ -704,8 +705,7 @@ class ErrorStateEkf:
             x[0:6] = out[0] + out[1]              # p_tb, v_tb (lists)
             self.R_bt, self.R_gb = out[2], out[3]
         if relin:
-            self._linearize(out[4], R_bt0, [0.5 * (a + b) for a, b in zip(wt0, wt1)],
-                            [0.5 * (a + b) for a, b in zip(wb0, wb1)])
+            self._linearize(out[4], out[5], out[6], out[7])
         qn = self.qn
         if age_b or age_t:
             qn = self._gap_noise(age_b * dt, age_t * dt, dt)
@@ -725,30 +725,28 @@ class ErrorStateEkf:
         q[6:9] += (o.gap_angular_acc * age_t) ** 2 * dt
         return q
 
-    def _linearize(self, jac, R_bt, w_t, w_b) -> None:
+    def _linearize(self, jac, Rf, w_t, w_b) -> None:
         """Fill the error dynamics A (24 x 24) and the noise input map G (24 x 12).
 
-        A holds the relative acceleration's Jacobians and the error-angle
-        dynamics of :func:`fgtrack.models.kinematics.relative_angular_velocity`:
+        A holds the relative acceleration's Jacobians ``jac`` (row-major lists
+        from :func:`_strapdown_core`: w.r.t. p, v, θ_bt, b_gb; w.r.t. b_at it is
+        ``-R_bt``, ``Rf`` being R_bt row-major) and the error-angle dynamics of
+        :func:`fgtrack.models.kinematics.relative_angular_velocity`:
         ``dθ_bt' = -[w_t]x dθ_bt - db_gt + R_bt^T db_gb``, ``dθ_gb' = -[w_b]x dθ_gb - db_gb``.
         Gyroscope noise enters like the bias errors, accelerometer noise through
         R_bt (target) and -I (base). (The noise of the differenced base rates in
         the angular-acceleration term is left out: it is anti-correlated from
-        sample to sample and does not accumulate.)
+        sample to sample and does not accumulate.) A and G are views of one
+        buffer, so every entry that changes is written by one ``put``.
         """
-        A, Gn = self.A, self.Gn
-        A[V_TB, P_TB] = jac.p
-        A[V_TB, V_TB] = jac.v
-        A[V_TB, TH_BT] = jac.theta_bt
-        A[V_TB, BA_T] = jac.target_acc_bias
-        A[V_TB, BG_B] = jac.base_gyr_bias
-        R_tb = R_bt.T
-        A[TH_BT, TH_BT] = _skew3(-w_t[0], -w_t[1], -w_t[2])
-        A[TH_BT, BG_B] = R_tb
-        A[TH_GB, TH_GB] = _skew3(-w_b[0], -w_b[1], -w_b[2])
-        Gn[V_TB, 0:3] = R_bt
-        Gn[V_TB, 9:12] = jac.base_gyr_bias
-        Gn[TH_BT, 9:12] = R_tb
+        d_p, d_v, d_th, d_bg = jac
+        R_tb = Rf[0::3] + Rf[1::3] + Rf[2::3]
+        t0, t1, t2 = w_t
+        b0, b1, b2 = w_b
+        self.AG.put(self.lin_idx, d_p + d_v + d_th + [-r for r in Rf] + d_bg
+                    + [0.0, t2, -t1, -t2, 0.0, t0, t1, -t0, 0.0] + R_tb          # [-w_t]x, R_bt^T
+                    + [0.0, b2, -b1, -b2, 0.0, b0, b1, -b0, 0.0]                 # [-w_b]x
+                    + Rf + d_bg + R_tb)                                          # G
 
     def _propagate_covariance(self, dt: float, qn: np.ndarray, fresh: bool) -> None:
         """P <- Phi P Phi^T + Q with Phi = I + A dt + (A dt)^2 / 2 on the 24 kinematic states.
@@ -765,12 +763,12 @@ class ErrorStateEkf:
         Phi, P = self.Phi, self.P
         if self.layout.calibrate:
             c = N_STATE
-            T = Phi @ P[:c]                        # (24, n): the kinematic rows, then their columns
-            Pnn = T[:, :c] @ Phi.T
+            Pk = P[:c]
+            np.matmul(Phi, Pk, out=Pk)            # the kinematic rows (numpy buffers the overlap) ...
+            Pnn = Pk[:, :c] @ Phi.T               # ... then their columns
             Pnn += self.Q
-            P[:c, :c] = Pnn
-            P[:c, c:] = T[:, c:]
-            P[c:, :c] = T[:, c:].T
+            Pk[:, :c] = Pnn
+            P[c:, :c] = Pk[:, c:].T
         else:
             self.P = Phi @ P @ Phi.T + self.Q
 
@@ -849,30 +847,24 @@ class ErrorStateEkf:
     def _fill_mag(self, k: int) -> None:
         """MAG rows of H, r and R (model noise from :func:`magnetometer_sigma`)."""
         params = self.params_earth if self.lost else self.params
-        x = self.x
-        MW, zl = _mag_products(x[P_TB], self.R_bt, self.R_gb, x[B_G], params, self.mag_const)
+        MW, zl = _mag_products(self.x[P_TB], self.R_bt, self.R_gb, self.x[B_G], params, self.mag_const)
         s = params.moment_scale
         Hm, lay = self.Hm, self.layout
+        Hm[:, :, :N_STATE] = MW[:, :, :N_STATE]    # MW's first columns are laid out like the state
         if self.lost:
             # No fix: the magnet's terms are unknown, the earth field's are kept.
             Hm[:, :, P_TB] = 0.0
             Hm[:, :, TH_BT] = 0.0
-            Hm[:, :, B_G] = MW[:, :, 9:12]
-        else:
-            Hm[:, :, P_TB] = MW[:, :, 0:3]
-            Hm[:, :, 6:12] = MW[:, :, 6:12]       # TH_BT, B_G
-        Hm[:, :, TH_GB] = MW[:, :, 12:15]
         if lay.calibrate:
             # d y_li / d A_l[i, j] = (R_bl^T z_l)_j: the only non-zero entries of the calibration block.
             self.H_cal[:] = zl[:, None, :]
-            Hm[:, :, self.ms_slice] = 0.0 if self.lost else MW[:, :, 15:16]
+            Hm[:, :, self.ms_slice] = 0.0 if self.lost else MW[:, :, _W_DS:_W_DS + 1]
         # magnetometer_sigma(earth, magnet)^2 from the squared norms of MW's last two columns
-        sq = MW[:, :, 15:17]
-        sq = (sq * sq).sum(axis=1)                 # (L, 2): |d_s|^2, |earth|^2
+        sq = MW[:, :, _W_DS:]
         coef = self.sig_coef
         coef[0] = self.sig_magnet2 * s * s
-        self.Rv_mag[:] = (sq @ coef + self.sig_floor2)[:, None]
-        self.r_mag[:] = self.inputs.mag[k] - (MW[:, :, 16] + s * MW[:, :, 15])
+        np.add(((sq * sq).sum(axis=1) @ coef)[:, None], self.sig_floor2, out=self.Rv_mag)
+        np.subtract(self.inputs.mag[k], sq @ [s, 1.0], out=self.r_mag)
 
     def _gate_mags(self, k: int, S: np.ndarray, idx: np.ndarray):
         """Chi-square gate per magnetometer on its valid axes.
@@ -1142,8 +1134,8 @@ class ErrorStateEkf:
 
 
 def _rel_acc(p, v, R, ft, fb, w, wd, full):
-    """:func:`fgtrack.models.kinematics.relative_acceleration` on floats (lists), one sample."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    """:func:`fgtrack.models.kinematics.relative_acceleration` on floats (lists; R row-major), one sample."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
     a0 = r00 * ft[0] + r01 * ft[1] + r02 * ft[2] - fb[0]
     a1 = r10 * ft[0] + r11 * ft[1] + r12 * ft[2] - fb[1]
     a2 = r20 * ft[0] + r21 * ft[1] + r22 * ft[2] - fb[2]
@@ -1172,60 +1164,81 @@ def _strapdown_single(p, v, R_bt, R_gb, u0: ImuPair, u1: ImuPair, dt: float, ful
 
 
 def _strapdown_lists(pl, vl, R_bt, R_gb, fb0, wb0, ft0, wt0, fb1, wb1, ft1, wt1, dt, full, jacobians):
-    """:func:`_strapdown_single` with the vectors given as lists of three floats (the filter's loop).
+    """:func:`_strapdown_single` with the vectors given as lists of three floats.
 
-    Returns p and v as lists too.
+    Returns p and v as lists too, the Jacobians as :class:`AccelerationJacobians`.
     """
+    out = _strapdown_core(pl, vl, R_bt, R_gb, fb0 + wb0 + ft0 + wt0, fb1 + wb1 + ft1 + wt1, dt, full, jacobians)
+    if not jacobians:
+        return out[:4]
+    d_p, d_v, d_theta, d_bg = (np.array(j).reshape(3, 3) for j in out[4])
+    return out[:4] + (AccelerationJacobians(p=d_p, v=d_v, theta_bt=d_theta, target_acc_bias=-R_bt,
+                                            base_gyr_bias=d_bg),)
+
+
+_ZERO9 = [0.0] * 9
+
+
+def _strapdown_core(pl, vl, R_bt, R_gb, u0, u1, dt, full, jacobians):
+    """The filter's strapdown step on floats: ``u0``, ``u1`` are the bias-corrected inputs of both samples.
+
+    ``u`` lists ``f_b, w_b, f_t, w_t`` (12 floats, more are ignored). Returns
+    ``p1, v1`` (lists), ``R_bt1, R_gb1`` (arrays), and with ``jacobians`` the
+    relative acceleration's Jacobians w.r.t. p, v, θ_bt and b_gb as row-major
+    lists of 9 floats (w.r.t. b_at it is ``-R_bt``), R_bt the same way and the
+    mean rates w_t, w_b over the interval (bias-corrected).
+    """
+    fb0, wb0, ft0, wt0 = u0[0:3], u0[3:6], u0[6:9], u0[9:12]
+    fb1, wb1, ft1, wt1 = u1[0:3], u1[3:6], u1[6:9], u1[9:12]
     wd = [(b - a) / dt for a, b in zip(wb0, wb1)]
     wbm = [0.5 * (a + b) for a, b in zip(wb0, wb1)]
     wtm = [0.5 * (a + b) for a, b in zip(wt0, wt1)]
     h = 0.5 * dt
     R_gb1 = R_gb @ exp_so3_floats(dt * wbm[0], dt * wbm[1], dt * wbm[2])
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R = R_bt.tolist()
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R = R_bt.ravel().tolist()
     # relative rate w_t - R_bt^T w_b at the start, then at the midpoint with R predicted there
     x0, x1, x2 = wb0
-    e = exp_so3_floats(h * (wt0[0] - (r00 * x0 + r10 * x1 + r20 * x2)),
-                       h * (wt0[1] - (r01 * x0 + r11 * x1 + r21 * x2)),
-                       h * (wt0[2] - (r02 * x0 + r12 * x1 + r22 * x2))).ravel().tolist()
+    e = exp_so3_list(h * (wt0[0] - (r00 * x0 + r10 * x1 + r20 * x2)),
+                     h * (wt0[1] - (r01 * x0 + r11 * x1 + r21 * x2)),
+                     h * (wt0[2] - (r02 * x0 + r12 * x1 + r22 * x2)))
     # R_mid^T w_bm with R_mid = R_bt Exp(.): Exp(.)^T (R_bt^T w_bm), on floats
     x0, x1, x2 = wbm
     c0, c1, c2 = r00 * x0 + r10 * x1 + r20 * x2, r01 * x0 + r11 * x1 + r21 * x2, r02 * x0 + r12 * x1 + r22 * x2
     R_bt1 = R_bt @ exp_so3_floats(dt * (wtm[0] - (e[0] * c0 + e[3] * c1 + e[6] * c2)),
-                         dt * (wtm[1] - (e[1] * c0 + e[4] * c1 + e[7] * c2)),
-                         dt * (wtm[2] - (e[2] * c0 + e[5] * c1 + e[8] * c2)))
+                                  dt * (wtm[1] - (e[1] * c0 + e[4] * c1 + e[7] * c2)),
+                                  dt * (wtm[2] - (e[2] * c0 + e[5] * c1 + e[8] * c2)))
     a0 = _rel_acc(pl, vl, R, ft0, fb0, wb0, wd, full)
     pp = [pi + dt * vi + 0.5 * dt * dt * ai for pi, vi, ai in zip(pl, vl, a0)]
     vp = [vi + dt * ai for vi, ai in zip(vl, a0)]
-    a1 = _rel_acc(pp, vp, R_bt1.tolist(), ft1, fb1, wb1, wd, full)
+    a1 = _rel_acc(pp, vp, R_bt1.ravel().tolist(), ft1, fb1, wb1, wd, full)
     c = dt * dt / 6.0
     p1 = [pi + dt * vi + c * (2.0 * ai + bi) for pi, vi, ai, bi in zip(pl, vl, a0, a1)]
     v1 = [vi + h * (ai + bi) for vi, ai, bi in zip(vl, a0, a1)]
     if not jacobians:
         return p1, v1, R_bt1, R_gb1
-    # On floats, with [a]x [b]x = b a^T - (a.b) I:  d_theta = -R [f]x (columns R (e_j x f) ...)
+    # With [a]x [b]x = b a^T - (a.b) I:  d_theta = -R [f]x (columns R (e_j x f) ...)
     f0, f1, f2 = ft0
-    d_theta = np.array([[r02 * f1 - r01 * f2, r00 * f2 - r02 * f0, r01 * f0 - r00 * f1],
-                        [r12 * f1 - r11 * f2, r10 * f2 - r12 * f0, r11 * f0 - r10 * f1],
-                        [r22 * f1 - r21 * f2, r20 * f2 - r22 * f0, r21 * f0 - r20 * f1]])
+    d_theta = [r02 * f1 - r01 * f2, r00 * f2 - r02 * f0, r01 * f0 - r00 * f1,
+               r12 * f1 - r11 * f2, r10 * f2 - r12 * f0, r11 * f0 - r10 * f1,
+               r22 * f1 - r21 * f2, r20 * f2 - r22 * f0, r21 * f0 - r20 * f1]
     if full:
         w0, w1, w2 = wb0
         d0, d1, d2 = wd
         n2 = w0 * w0 + w1 * w1 + w2 * w2
-        d_p = np.array([[n2 - w0 * w0, d2 - w0 * w1, -d1 - w0 * w2],       # -([wd]x + w w^T - |w|^2 I)
-                        [-d2 - w1 * w0, n2 - w1 * w1, d0 - w1 * w2],
-                        [d1 - w2 * w0, -d0 - w2 * w1, n2 - w2 * w2]])
-        d_v = _skew3(-2.0 * w0, -2.0 * w1, -2.0 * w2)
+        d_p = [n2 - w0 * w0, d2 - w0 * w1, -d1 - w0 * w2,       # -([wd]x + w w^T - |w|^2 I)
+               -d2 - w1 * w0, n2 - w1 * w1, d0 - w1 * w2,
+               d1 - w2 * w0, -d0 - w2 * w1, n2 - w2 * w2]
+        d_v = [0.0, 2.0 * w2, -2.0 * w1, -2.0 * w2, 0.0, 2.0 * w0, 2.0 * w1, -2.0 * w0, 0.0]   # [-2w]x
         p0, p1_, p2 = pl
         q = [w1 * p2 - w2 * p1_, w2 * p0 - w0 * p2, w0 * p1_ - w1 * p0]
         c0, c1, c2 = [2.0 * a + b for a, b in zip(vl, q)]
         wp = w0 * p0 + w1 * p1_ + w2 * p2
-        d_bg = np.array([[wp - p0 * w0, c2 - p0 * w1, -c1 - p0 * w2],      # -([c]x + p w^T - (w.p) I)
-                         [-c2 - p1_ * w0, wp - p1_ * w1, c0 - p1_ * w2],
-                         [c1 - p2 * w0, -c0 - p2 * w1, wp - p2 * w2]])
+        d_bg = [wp - p0 * w0, c2 - p0 * w1, -c1 - p0 * w2,      # -([c]x + p w^T - (w.p) I)
+                -c2 - p1_ * w0, wp - p1_ * w1, c0 - p1_ * w2,
+                c1 - p2 * w0, -c0 - p2 * w1, wp - p2 * w2]
     else:
-        d_p = d_v = d_bg = np.zeros((3, 3))
-    return p1, v1, R_bt1, R_gb1, AccelerationJacobians(p=d_p, v=d_v, theta_bt=d_theta, target_acc_bias=-R_bt,
-                                                       base_gyr_bias=d_bg)
+        d_p = d_v = d_bg = _ZERO9
+    return p1, v1, R_bt1, R_gb1, (d_p, d_v, d_theta, d_bg), R, wtm, wbm
 
 
 def _inclination_rows(R_gb, gravity: float, R_bt=None, bias=None):
@@ -1244,17 +1257,24 @@ def _skew3(x: float, y: float, z: float) -> np.ndarray:
     return np.array([0.0, -z, y, z, 0.0, -x, -y, x, 0.0]).reshape(3, 3)
 
 
+#: Columns of :func:`_mag_products`' work buffer ``W`` and of its product ``MW``: the first 24 are
+#: laid out like the kinematic error state (so they are H's magnetometer rows as they stand), then
+#: the dipole's field gradient J, the field per unit moment scale and the earth-field part.
+_W_J, _W_DS, _W_EARTH, _W_COLS = slice(24, 27), 27, 28, 29
+
+
 def _mag_constants(params: MagneticParams) -> tuple:
-    """The parts of :func:`_mag_rows` that do not change while the filter runs (geometry of the setup).
+    """The parts of :func:`_mag_products` that do not change while the filter runs (geometry of the setup).
 
     ``C = [m_t, pos, -[pos]x, -[m_t]x]`` (3, 8): one product ``R_bt @ C`` rotates them all;
-    ``W`` (L, 3, 17) is the work buffer of the right-hand sides that the calibration maps multiply.
+    ``W`` (L, 3, 29) is the work buffer of the right-hand sides that the calibration maps multiply
+    (its columns of states the field does not depend on stay zero).
     """
     R_bl = np.ascontiguousarray(params.mag_rotation, dtype=float)
     m_t = params.magnet_rotation @ params.magnet_moment
     pos = np.asarray(params.magnet_position, dtype=float)
     C = np.concatenate([m_t[:, None], pos[:, None], -skew(pos), -skew(m_t)], axis=1)
-    W = np.zeros((len(R_bl), 3, 17))
+    W = np.zeros((len(R_bl), 3, _W_COLS))
     return R_bl, np.ascontiguousarray(np.swapaxes(R_bl, -1, -2)), C, np.asarray(params.mag_position, dtype=float), W
 
 
@@ -1265,22 +1285,24 @@ def _mag_rows(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = 
     dθ_bt, dθ_gb, B_g (L, 3, 3) each and the moment scale (L, 3, 1), and
     ``R_bl^T z_l`` (L, 3), which the calibration entries multiply.
     ``const`` is :func:`_mag_constants` of ``params`` (computed here if None).
-    Written for few numpy calls (their overhead dominates at these sizes): every
-    output but ``zl`` is ``M_l @ (something)``, so the somethings are gathered in
-    one buffer and multiplied by ``M = A_l R_bl^T`` at once.
     """
     MW, zl = _mag_products(p, R_bt, R_gb, B_g, params, const)
     s = params.moment_scale
-    earth = MW[:, :, 16]
-    y = earth + s * MW[:, :, 15]
-    return y, earth, MW[:, :, 0:3], MW[:, :, 6:9], MW[:, :, 12:15], MW[:, :, 9:12], MW[:, :, 15:16], zl
+    earth = MW[:, :, _W_EARTH]
+    y = earth + s * MW[:, :, _W_DS]
+    return (y, earth, MW[:, :, P_TB], MW[:, :, TH_BT], MW[:, :, TH_GB], MW[:, :, B_G],
+            MW[:, :, _W_DS:_W_DS + 1], zl)
 
 
 def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = None):
-    """The core of :func:`_mag_rows`: ``M_l @ [G, J, -(G [pm]x + J [m_b]x) R_bt, R_gb^T, [B_b]x, J m_t, B_b]``.
+    """The core of :func:`_mag_rows`: ``M_l @ W_l`` with ``M_l = A_l R_bl^T``, for every magnetometer.
 
-    Returns that (L, 3, 17) product (columns 0:3 d/dp_tb, 6:9 d/dθ_bt, 9:12
-    d/dB_g, 12:15 d/dθ_gb, 15 d/ds, 16 the earth-field part) and ``zl`` (L, 3).
+    ``W_l`` has, in the columns of the error state, ``G`` (d/dp_tb),
+    ``-(G [pm]x + J [m_b]x)`` rotated (d/dθ_bt), ``R_gb^T`` (d/dB_g) and
+    ``[B_b]x`` (d/dθ_gb), zeros elsewhere, then ``J``, ``J m_t`` (d/ds) and
+    ``B_b`` (columns ``_W_J``, ``_W_DS``, ``_W_EARTH``). Returns that
+    (L, 3, 29) product and ``zl = R_bl^T z_l`` (L, 3). Written for few numpy
+    calls: their overhead, not the arithmetic, is the cost at these sizes.
     """
     if const is None:
         const = _mag_constants(params)
@@ -1294,22 +1316,22 @@ def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | Non
     rr = rc * r[:, None, :]
     rho2 = r[:, None, :] @ rc                                         # (L, 1, 1)
     inv5 = k * rho2**-2.5
-    J = np.multiply(3.0 * rr - rho2 * _I3, inv5, out=W[:, :, 3:6])
+    J = np.multiply(3.0 * rr - rho2 * _I3, inv5, out=W[:, :, _W_J])
     m_b = s * m_tb
     rmT = rc * m_b                                                    # r m_b^T
     rm = (r @ m_b)[:, None, None]                                     # r . m_b
     G = np.multiply(inv5, 3.0 * (rm * _I3 + rmT + rmT.transpose(0, 2, 1)) - (15.0 / rho2) * rm * rr,
-                    out=W[:, :, 0:3])
+                    out=W[:, :, P_TB])
     # d y / d θ_bt = -M (G [pm]x + J [m_b]x) R_bt, with skew(R a) R = R skew(a)
-    np.add(G @ RC[:, 2:5], J @ (s * RC[:, 5:8]), out=W[:, :, 6:9])
+    np.add(G @ RC[:, 2:5], J @ (s * RC[:, 5:8]), out=W[:, :, TH_BT])
     b0, b1, b2 = B_b.tolist()
-    W[:, :, 9:12] = R_gb.T
-    W[:, :, 12:15] = _skew3(b0, b1, b2)
-    Jm = J @ m_tb                                                     # (L, 3): field per unit scale
-    W[:, :, 15] = Jm
-    W[:, :, 16] = B_b
-    MW = (params.calibration @ R_blT) @ W                             # (L, 3, 17)
-    zl = ((B_b + s * Jm)[:, None, :] @ R_bl)[:, 0, :]
+    W[:, :, B_G] = R_gb.T
+    W[:, :, TH_GB] = [[0.0, -b2, b1], [b2, 0.0, -b0], [-b1, b0, 0.0]]          # [B_b]x
+    np.matmul(J, m_tb, out=W[:, :, _W_DS])                            # field per unit scale
+    W[:, :, _W_EARTH] = B_b
+    RW = R_blT @ W
+    MW = params.calibration @ RW                                      # (L, 3, 29)
+    zl = RW[:, :, _W_DS:] @ [s, 1.0]                                  # R_bl^T (B_b + s J m_t)
     return MW, zl
 
 
@@ -1325,9 +1347,16 @@ def _wahba(v: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
 def _solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
     """``S^-1 B`` for the (symmetric positive definite, well scaled) innovation covariance.
 
-    Through the explicit inverse: for these sizes (m <= 21) LAPACK's solve
-    costs twice the inverse and a product, its fixed overheads dominating.
+    Through the explicit inverse from the Cholesky factor, ``S^-1 = U^-1 U^-T``:
+    for these sizes (m <= 21) LAPACK's solvers cost several times that and a
+    product, their fixed overheads dominating (and the LU inverse twice the
+    Cholesky one). If S is not numerically positive definite, the LU inverse.
     """
+    U, info = _potrf(S, lower=0, clean=1)         # S is symmetric: its C order is the Fortran order of S^T = S
+    if info == 0:
+        Ui, info = _trtri(U, lower=0)
+        if info == 0:
+            return (Ui @ Ui.T) @ B
     return _inv(S, signature="d->d") @ B
 
 

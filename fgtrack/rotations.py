@@ -153,6 +153,14 @@ def exp_so3_floats(x: float, y: float, z: float) -> np.ndarray:
 
     Scalar arithmetic: for per-sample loops, where numpy's call overhead dominates.
     """
+    return np.array(exp_so3_list(x, y, z)).reshape(3, 3)
+
+
+def exp_so3_list(x: float, y: float, z: float) -> list:
+    """:func:`exp_so3_floats` as a row-major list of nine floats (no numpy call at all).
+
+    For loops that go on computing with the entries as Python floats.
+    """
     th2 = x * x + y * y + z * z
     if th2 < 1e-8:
         a = 1 - th2 / 6 + th2 * th2 / 120
@@ -163,11 +171,11 @@ def exp_so3_floats(x: float, y: float, z: float) -> np.ndarray:
         b = (1 - math.cos(th)) / th2
     # I + a K + b K^2 with K^2 = phi phi^T - |phi|^2 I.
     bxy, bxz, byz = b * x * y, b * x * z, b * y * z
-    return np.array([
+    return [
         1.0 + b * (x * x - th2), bxy - a * z, bxz + a * y,
         bxy + a * z, 1.0 + b * (y * y - th2), byz - a * x,
         bxz - a * y, byz + a * x, 1.0 + b * (z * z - th2),
-    ]).reshape(3, 3)
+    ]
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:
