@@ -347,7 +347,7 @@ class _Inputs:
         for name in ("gap_end_b", "gap_end_t"):
             if getattr(self, name) is None:
                 setattr(self, name, np.zeros(n, dtype=bool))
-        for name in ("acc_b_ok", "acc_t_ok", "relative", "zupt", "mag_any", "mag_all", "visible", "age_b", "age_t",
+        for name in ("acc_b_ok", "acc_t_ok", "relative", "zupt", "mag_any", "mag_all", "visible",
                      "gap_end_b", "gap_end_t"):
             setattr(self, name + "_list", getattr(self, name).tolist())
         self.inc_b_list = np.isfinite(self.sigma_inc_b).tolist()
@@ -593,6 +593,14 @@ class ErrorStateEkf:
         self.block_idx_of = {ms: (3 * li + a) * ms + 3 * li + b for ms in range(3 * L, self.m + 1)}
         self.diag_idx = np.arange(self.m) * (self.m + 1)
         self.ms_slice = lay.moment_scale
+        self.zupt_rows = slice(self.m_mag + 6, self.m_mag + 9)
+        _, H_v = zero_velocity_model(np.zeros(3), jacobians=True)
+        self.H[self.zupt_rows, V_TB] = H_v         # the only non-zero block of these rows
+        self.Rv[self.zupt_rows] = self.options.zupt_sigma**2
+        # x += dx * inject_mask: the state's angle slots stay zero (the orientations take the error angles)
+        self.inject_mask = np.ones(n)
+        self.inject_mask[TH_BT] = self.inject_mask[TH_GB] = 0.0
+        self.s1 = np.array([1.0, 1.0])             # [moment scale, 1]: MW's last two columns' weights
         self.idx_of = {}                            # rows used, by (all mags, base acc, target acc, zupt)
         # A (24 x 24) and the noise input map Gn (24 x 12) side by side: see _linearize.
         self.AG = np.zeros((N_STATE, N_STATE + 12))
@@ -861,10 +869,11 @@ class ErrorStateEkf:
             Hm[:, :, self.ms_slice] = 0.0 if self.lost else MW[:, :, _W_DS:_W_DS + 1]
         # magnetometer_sigma(earth, magnet)^2 from the squared norms of MW's last two columns
         sq = MW[:, :, _W_DS:]
-        coef = self.sig_coef
+        coef, s1 = self.sig_coef, self.s1
         coef[0] = self.sig_magnet2 * s * s
+        s1[0] = s
         np.add(((sq * sq).sum(axis=1) @ coef)[:, None], self.sig_floor2, out=self.Rv_mag)
-        np.subtract(self.inputs.mag[k], sq @ [s, 1.0], out=self.r_mag)
+        np.subtract(self.inputs.mag[k], sq @ s1, out=self.r_mag)
 
     def _gate_mags(self, k: int, S: np.ndarray, idx: np.ndarray):
         """Chi-square gate per magnetometer on its valid axes.
@@ -1096,12 +1105,9 @@ class ErrorStateEkf:
             use[t] = True
 
     def _fill_zupt(self) -> None:
-        """ZUPT rows: v_tb = 0."""
-        i = slice(self.m_mag + 6, self.m_mag + 9)
-        h, H_v = zero_velocity_model(self.x[V_TB], jacobians=True)
-        self.H[i, V_TB] = H_v                      # the only non-zero block of these rows
-        self.r[i] = -h
-        self.Rv[i] = self.options.zupt_sigma**2
+        """ZUPT rows: v_tb = 0 (their H and R are constant, written by _allocate)."""
+        i = self.zupt_rows
+        np.negative(zero_velocity_model(self.x[V_TB]), out=self.r[i])
         self.use[i] = True
 
     def _inject(self, dx: np.ndarray) -> None:
@@ -1113,13 +1119,11 @@ class ErrorStateEkf:
         less than its rounding over a few samples).
         """
         x = self.x
-        x += dx                                   # vectors, biases and calibration in one go
+        x += dx * self.inject_mask                # vectors, biases and calibration in one go
         dl = dx[6:21].tolist()
         d_bt, d_gb = dl[0:3], dl[12:15]           # TH_BT, TH_GB
         self.R_bt = self.R_bt @ exp_so3_floats(*d_bt)
         self.R_gb = self.R_gb @ exp_so3_floats(*d_gb)
-        x[TH_BT] = 0.0
-        x[TH_GB] = 0.0
         if self.layout.calibrate:
             self.params.moment_scale = x.item(self.ms_slice.start)
         P = self.P
@@ -1449,39 +1453,55 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate
     return _run(ekf, rec)
 
 
+#: Samples between copies of the per-sample diagnostics from a short list into the output arrays.
+_CHUNK = 1024
+
+
 def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
+    """The loop over the samples. Memory: the output arrays, preallocated, plus a constant."""
     n, L, nx = rec.n, ekf.L, ekf.layout.n
     out_x = np.empty((n, nx))
-    out_R = []
+    out_R = np.empty((n, 2, 3, 3))
     # P's diagonal and its p_tb block, gathered by one take per sample
     pick = np.concatenate([np.arange(nx) * (nx + 1), (np.arange(3)[:, None] * nx + np.arange(3)).ravel()])
     out_P = np.empty((n, nx + 9))
-    status_l, nis_l, disturbed_l = [], [], []
-    acc_mode, zupt, lost = [], [], []
+    status, disturbed = np.empty((n, L), dtype=np.int8), np.empty((n, L), dtype=np.int8)
+    nis = np.empty((n, L))
+    acc_mode, zupt, lost = (np.empty(n, dtype=np.int8) for _ in range(3))
+    # Appending references is cheaper per sample than writing small arrays into rows; the list
+    # is emptied into the arrays every _CHUNK samples, so it does not grow with the recording.
+    chunk, k0 = [], 0
+
+    def flush():
+        sl = slice(k0, k0 + len(chunk))
+        R_bt, R_gb, st, ni, di, am, zu, lo = zip(*chunk)
+        out_R[sl, 0], out_R[sl, 1] = R_bt, R_gb
+        status[sl], nis[sl], disturbed[sl] = st, ni, di
+        acc_mode[sl], zupt[sl], lost[sl] = am, zu, lo
+        chunk.clear()
+        return sl.stop
+
     for k in range(n):
         if k:
             ekf.propagate(k)
         ekf.update(k)
         out_x[k] = ekf.x
-        out_R.append((ekf.R_bt, ekf.R_gb))         # fresh arrays at every change, never changed in place
-        out_P[k] = ekf.P.take(pick)
-        status_l.append(ekf.mag_status)           # fresh or constant arrays, never changed in place
-        nis_l.append(ekf.mag_nis)
-        disturbed_l.append(ekf.disturbed)
-        acc_mode.append(ekf.acc_mode)
-        zupt.append(ekf.zupt_flag)
-        lost.append(ekf.lost)
+        ekf.P.take(pick, out=out_P[k])
+        # the arrays referenced are fresh or constant, never changed in place
+        chunk.append((ekf.R_bt, ekf.R_gb, ekf.mag_status, ekf.mag_nis, ekf.disturbed, ekf.acc_mode,
+                      ekf.zupt_flag, ekf.lost))
+        if len(chunk) == _CHUNK:
+            k0 = flush()
+    if chunk:
+        flush()
     inp = ekf.inputs
-    out_R = np.array(out_R, dtype=float).reshape(n, 2, 3, 3)
-    out_cov, cov_p = out_P[:, :nx].copy(), out_P[:, nx:].reshape(n, 3, 3)
-    status = np.array(status_l, dtype=np.int8).reshape(n, L)
-    disturbed = np.array(disturbed_l, dtype=np.int8).reshape(n, L)
-    nis = np.where(status == MAG_UNUSED, -1.0, np.array(nis_l, dtype=float).reshape(n, L))
+    nis[status == MAG_UNUSED] = -1.0
+    # views of one buffer: no copies of the largest outputs
+    out_cov, cov_p = out_P[:, :nx], out_P[:, nx:].reshape(n, 3, 3)
     extra = {
         "target_gyr_bias": out_x[:, BG_T], "target_acc_bias": out_x[:, BA_T], "base_gyr_bias": out_x[:, BG_B],
         "cov_diag": out_cov, "mag_status": status, "mag_nis": nis, "mag_disturbed": disturbed,
-        "acc_mode": np.array(acc_mode, dtype=np.int8), "zupt": np.array(zupt, dtype=np.int8),
-        "lost": np.array(lost, dtype=np.int8),
+        "acc_mode": acc_mode, "zupt": zupt, "lost": lost,
         "visible": inp.visible.astype(np.int8),
         "still_base": inp.still_b.astype(np.int8), "still_target": inp.still_t.astype(np.int8),
     }
