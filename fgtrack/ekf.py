@@ -646,7 +646,7 @@ class ErrorStateEkf:
         nz = self.options.noise                    # magnetometer_sigma's coefficients, squared
         self.sig_floor2 = (nz.mag_noise_uT * self.unit_per_uT) ** 2
         self.sig_earth2, self.sig_magnet2 = nz.mag_earth_relative**2, nz.mag_magnet_relative**2
-        self.sig_coef = np.array([0.0, self.sig_earth2])   # [c_m^2 s^2, c_e^2], the first set per sample
+        self.sig_coef = np.array([[0.0], [self.sig_earth2]])   # [c_m^2 s^2, c_e^2], the first set per sample
         self.gap_pending_b = self.gap_pending_t = False
         self.n_gap_resets = 0
 
@@ -870,9 +870,9 @@ class ErrorStateEkf:
         # magnetometer_sigma(earth, magnet)^2 from the squared norms of MW's last two columns
         sq = MW[:, :, _W_DS:]
         coef, s1 = self.sig_coef, self.s1
-        coef[0] = self.sig_magnet2 * s * s
+        coef[0, 0] = self.sig_magnet2 * s * s
         s1[0] = s
-        np.add(((sq * sq).sum(axis=1) @ coef)[:, None], self.sig_floor2, out=self.Rv_mag)
+        np.add((sq * sq).sum(axis=1) @ coef, self.sig_floor2, out=self.Rv_mag)
         np.subtract(self.inputs.mag[k], sq @ s1, out=self.r_mag)
 
     def _gate_mags(self, k: int, S: np.ndarray, idx: np.ndarray):
@@ -1279,7 +1279,9 @@ def _mag_constants(params: MagneticParams) -> tuple:
     pos = np.asarray(params.magnet_position, dtype=float)
     C = np.concatenate([m_t[:, None], pos[:, None], -skew(pos), -skew(m_t)], axis=1)
     W = np.zeros((len(R_bl), 3, _W_COLS))
-    return R_bl, np.ascontiguousarray(np.swapaxes(R_bl, -1, -2)), C, np.asarray(params.mag_position, dtype=float), W
+    views = tuple(W[:, :, c] for c in (_W_J, P_TB, TH_BT, B_G, TH_GB, _W_DS, _W_EARTH, slice(_W_DS, None)))
+    return (R_bl, np.ascontiguousarray(np.swapaxes(R_bl, -1, -2)), C, np.asarray(params.mag_position, dtype=float), W,
+            views)
 
 
 def _mag_rows(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = None):
@@ -1310,7 +1312,7 @@ def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | Non
     """
     if const is None:
         const = _mag_constants(params)
-    R_bl, R_blT, C, mag_pos, W = const
+    R_bl, R_blT, C, mag_pos, W, (W_J, W_p, W_bt, W_B, W_gb, W_ds, W_earth, W_tail) = const
     k, s = params.field_scale, params.moment_scale
     RC = R_bt @ C
     m_tb = RC[:, 0]
@@ -1320,22 +1322,22 @@ def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | Non
     rr = rc * r[:, None, :]
     rho2 = r[:, None, :] @ rc                                         # (L, 1, 1)
     inv5 = k * rho2**-2.5
-    J = np.multiply(3.0 * rr - rho2 * _I3, inv5, out=W[:, :, _W_J])
+    J = np.multiply(3.0 * rr - rho2 * _I3, inv5, out=W_J)
     m_b = s * m_tb
     rmT = rc * m_b                                                    # r m_b^T
     rm = (r @ m_b)[:, None, None]                                     # r . m_b
     G = np.multiply(inv5, 3.0 * (rm * _I3 + rmT + rmT.transpose(0, 2, 1)) - (15.0 / rho2) * rm * rr,
-                    out=W[:, :, P_TB])
+                    out=W_p)
     # d y / d θ_bt = -M (G [pm]x + J [m_b]x) R_bt, with skew(R a) R = R skew(a)
-    np.add(G @ RC[:, 2:5], J @ (s * RC[:, 5:8]), out=W[:, :, TH_BT])
+    np.add(G @ RC[:, 2:5], J @ (s * RC[:, 5:8]), out=W_bt)
     b0, b1, b2 = B_b.tolist()
-    W[:, :, B_G] = R_gb.T
-    W[:, :, TH_GB] = [[0.0, -b2, b1], [b2, 0.0, -b0], [-b1, b0, 0.0]]          # [B_b]x
-    np.matmul(J, m_tb, out=W[:, :, _W_DS])                            # field per unit scale
-    W[:, :, _W_EARTH] = B_b
+    W_B[:] = R_gb.T
+    W_gb[:] = [[0.0, -b2, b1], [b2, 0.0, -b0], [-b1, b0, 0.0]]        # [B_b]x
+    np.matmul(J, m_tb, out=W_ds)                                      # field per unit scale
+    W_earth[:] = B_b
     RW = R_blT @ W
     MW = params.calibration @ RW                                      # (L, 3, 29)
-    zl = RW[:, :, _W_DS:] @ [s, 1.0]                                  # R_bl^T (B_b + s J m_t)
+    zl = RW[:, :, _W_DS:] @ (s, 1.0)                                  # R_bl^T (B_b + s J m_t)
     return MW, zl
 
 
