@@ -765,15 +765,15 @@ class ErrorStateEkf:
         """
         if fresh or dt != self.dt_lin or qn is not self.qn_lin:
             Ad = self.A * dt
-            self.Phi = self.eye + Ad + 0.5 * (Ad @ Ad)
-            self.Q = ((self.Gn * qn) @ self.Gn.T + self.q_walk) * dt
+            self.Phi = self.eye + Ad + 0.5 * Ad.dot(Ad)
+            self.Q = ((self.Gn * qn).dot(self.Gn.T) + self.q_walk) * dt
             self.dt_lin, self.qn_lin = dt, qn
         Phi, P = self.Phi, self.P
         if self.layout.calibrate:
             c = N_STATE
             Pk = P[:c]
             np.matmul(Phi, Pk, out=Pk)            # the kinematic rows (numpy buffers the overlap) ...
-            Pnn = Pk[:, :c] @ Phi.T               # ... then their columns
+            Pnn = Pk[:, :c].dot(Phi.T)            # ... then their columns
             Pnn += self.Q
             Pk[:, :c] = Pnn
             P[c:, :c] = Pk[:, c:].T
@@ -820,8 +820,8 @@ class ErrorStateEkf:
             return
         P = self.P
         Hs = self.H.take(idx, axis=0)
-        HPs = Hs @ P
-        S = HPs @ Hs.T
+        HPs = Hs.dot(P)
+        S = HPs.dot(Hs.T)
         S.reshape(-1)[:: idx.size + 1] += self.Rv.take(idx)      # S is a fresh C-contiguous array: a view
         r = self.r.take(idx)
         # Gates drop rows (rarely): mags first in idx, then acc and zupt rows.
@@ -836,8 +836,8 @@ class ErrorStateEkf:
             if not keep.any():
                 return
         X = _solve_spd(S, HPs)                     # S^-1 H P, (m, n)
-        dx = r @ X
-        D = HPs.T @ X
+        dx = r.dot(X)
+        D = HPs.T.dot(X)
         P = np.subtract(P, D, out=D)               # P - H^T S^-1 H P, in the fresh product's buffer
         self.n_updates += 1
         if self.n_updates % 8 == 0:
@@ -872,7 +872,7 @@ class ErrorStateEkf:
         coef, s1 = self.sig_coef, self.s1
         coef[0, 0] = self.sig_magnet2 * s * s
         s1[0] = s
-        np.add((sq * sq).sum(axis=1) @ coef, self.sig_floor2, out=self.Rv_mag)
+        np.add((sq * sq).sum(axis=1).dot(coef), self.sig_floor2, out=self.Rv_mag)
         np.subtract(self.inputs.mag[k], sq @ s1, out=self.r_mag)
 
     def _gate_mags(self, k: int, S: np.ndarray, idx: np.ndarray):
@@ -1122,8 +1122,8 @@ class ErrorStateEkf:
         x += dx * self.inject_mask                # vectors, biases and calibration in one go
         dl = dx[6:21].tolist()
         d_bt, d_gb = dl[0:3], dl[12:15]           # TH_BT, TH_GB
-        self.R_bt = self.R_bt @ exp_so3_floats(*d_bt)
-        self.R_gb = self.R_gb @ exp_so3_floats(*d_gb)
+        self.R_bt = self.R_bt.dot(exp_so3_floats(*d_bt))
+        self.R_gb = self.R_gb.dot(exp_so3_floats(*d_gb))
         if self.layout.calibrate:
             self.params.moment_scale = x.item(self.ms_slice.start)
         P = self.P
@@ -1194,11 +1194,14 @@ def _strapdown_core(pl, vl, R_bt, R_gb, u0, u1, dt, full, jacobians):
     """
     fb0, wb0, ft0, wt0 = u0[0:3], u0[3:6], u0[6:9], u0[9:12]
     fb1, wb1, ft1, wt1 = u1[0:3], u1[3:6], u1[6:9], u1[9:12]
-    wd = [(b - a) / dt for a, b in zip(wb0, wb1)]
-    wbm = [0.5 * (a + b) for a, b in zip(wb0, wb1)]
-    wtm = [0.5 * (a + b) for a, b in zip(wt0, wt1)]
+    # unrolled: list comprehensions cost more than the arithmetic here
+    a0_, a1_, a2_ = wb0
+    b0_, b1_, b2_ = wb1
+    wd = [(b0_ - a0_) / dt, (b1_ - a1_) / dt, (b2_ - a2_) / dt]
+    wbm = [0.5 * (a0_ + b0_), 0.5 * (a1_ + b1_), 0.5 * (a2_ + b2_)]
+    wtm = [0.5 * (wt0[0] + wt1[0]), 0.5 * (wt0[1] + wt1[1]), 0.5 * (wt0[2] + wt1[2])]
     h = 0.5 * dt
-    R_gb1 = R_gb @ exp_so3_floats(dt * wbm[0], dt * wbm[1], dt * wbm[2])
+    R_gb1 = R_gb.dot(exp_so3_floats(dt * wbm[0], dt * wbm[1], dt * wbm[2]))
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = R = R_bt.ravel().tolist()
     # relative rate w_t - R_bt^T w_b at the start, then at the midpoint with R predicted there
     x0, x1, x2 = wb0
@@ -1208,16 +1211,20 @@ def _strapdown_core(pl, vl, R_bt, R_gb, u0, u1, dt, full, jacobians):
     # R_mid^T w_bm with R_mid = R_bt Exp(.): Exp(.)^T (R_bt^T w_bm), on floats
     x0, x1, x2 = wbm
     c0, c1, c2 = r00 * x0 + r10 * x1 + r20 * x2, r01 * x0 + r11 * x1 + r21 * x2, r02 * x0 + r12 * x1 + r22 * x2
-    R_bt1 = R_bt @ exp_so3_floats(dt * (wtm[0] - (e[0] * c0 + e[3] * c1 + e[6] * c2)),
-                                  dt * (wtm[1] - (e[1] * c0 + e[4] * c1 + e[7] * c2)),
-                                  dt * (wtm[2] - (e[2] * c0 + e[5] * c1 + e[8] * c2)))
-    a0 = _rel_acc(pl, vl, R, ft0, fb0, wb0, wd, full)
-    pp = [pi + dt * vi + 0.5 * dt * dt * ai for pi, vi, ai in zip(pl, vl, a0)]
-    vp = [vi + dt * ai for vi, ai in zip(vl, a0)]
-    a1 = _rel_acc(pp, vp, R_bt1.ravel().tolist(), ft1, fb1, wb1, wd, full)
+    R_bt1 = R_bt.dot(exp_so3_floats(dt * (wtm[0] - (e[0] * c0 + e[3] * c1 + e[6] * c2)),
+                                    dt * (wtm[1] - (e[1] * c0 + e[4] * c1 + e[7] * c2)),
+                                    dt * (wtm[2] - (e[2] * c0 + e[5] * c1 + e[8] * c2))))
+    a0 = a00, a01, a02 = _rel_acc(pl, vl, R, ft0, fb0, wb0, wd, full)
+    p0_, p1_, p2_ = pl
+    v0_, v1_, v2_ = vl
+    hdt2 = 0.5 * dt * dt
+    pp = [p0_ + dt * v0_ + hdt2 * a00, p1_ + dt * v1_ + hdt2 * a01, p2_ + dt * v2_ + hdt2 * a02]
+    vp = [v0_ + dt * a00, v1_ + dt * a01, v2_ + dt * a02]
+    a10, a11, a12 = _rel_acc(pp, vp, R_bt1.ravel().tolist(), ft1, fb1, wb1, wd, full)
     c = dt * dt / 6.0
-    p1 = [pi + dt * vi + c * (2.0 * ai + bi) for pi, vi, ai, bi in zip(pl, vl, a0, a1)]
-    v1 = [vi + h * (ai + bi) for vi, ai, bi in zip(vl, a0, a1)]
+    p1 = [p0_ + dt * v0_ + c * (2.0 * a00 + a10), p1_ + dt * v1_ + c * (2.0 * a01 + a11),
+          p2_ + dt * v2_ + c * (2.0 * a02 + a12)]
+    v1 = [v0_ + h * (a00 + a10), v1_ + h * (a01 + a11), v2_ + h * (a02 + a12)]
     if not jacobians:
         return p1, v1, R_bt1, R_gb1
     # With [a]x [b]x = b a^T - (a.b) I:  d_theta = -R [f]x (columns R (e_j x f) ...)
@@ -1250,11 +1257,11 @@ def _inclination_rows(R_gb, gravity: float, R_bt=None, bias=None):
 
     ``R^T (0, 0, g)`` is g times R's last row; fewer numpy calls (tested against the model).
     """
-    g_x = gravity * (R_gb[2] if R_bt is None else R_gb[2] @ R_bt)
+    g_x = gravity * (R_gb[2] if R_bt is None else R_gb[2].dot(R_bt))
     S = _skew3(*g_x.tolist())
     if R_bt is None:
         return g_x, S, None
-    return g_x + bias, S @ R_bt.T, S
+    return g_x + bias, S.dot(R_bt.T), S
 
 
 def _skew3(x: float, y: float, z: float) -> np.ndarray:
@@ -1303,6 +1310,8 @@ def _mag_rows(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = 
 def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = None):
     """The core of :func:`_mag_rows`: ``M_l @ W_l`` with ``M_l = A_l R_bl^T``, for every magnetometer.
 
+    (2-D products use ``ndarray.dot``: the same BLAS call as ``@`` at half its call overhead.)
+
     ``W_l`` has, in the columns of the error state, ``G`` (d/dp_tb),
     ``-(G [pm]x + J [m_b]x)`` rotated (d/dθ_bt), ``R_gb^T`` (d/dB_g) and
     ``[B_b]x`` (d/dθ_gb), zeros elsewhere, then ``J``, ``J m_t`` (d/ds) and
@@ -1314,10 +1323,10 @@ def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | Non
         const = _mag_constants(params)
     R_bl, R_blT, C, mag_pos, W, (W_J, W_p, W_bt, W_B, W_gb, W_ds, W_earth, W_tail) = const
     k, s = params.field_scale, params.moment_scale
-    RC = R_bt @ C
+    RC = R_bt.dot(C)
     m_tb = RC[:, 0]
     r = (p + RC[:, 1]) - mag_pos                                      # (L, 3)
-    B_b = B_g @ R_gb
+    B_b = B_g.dot(R_gb)
     rc = r[:, :, None]
     rr = rc * r[:, None, :]
     rho2 = r[:, None, :] @ rc                                         # (L, 1, 1)
@@ -1325,7 +1334,7 @@ def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | Non
     J = np.multiply(3.0 * rr - rho2 * _I3, inv5, out=W_J)
     m_b = s * m_tb
     rmT = rc * m_b                                                    # r m_b^T
-    rm = (r @ m_b)[:, None, None]                                     # r . m_b
+    rm = r.dot(m_b)[:, None, None]                                    # r . m_b
     G = np.multiply(inv5, 3.0 * (rm * _I3 + rmT + rmT.transpose(0, 2, 1)) - (15.0 / rho2) * rm * rr,
                     out=W_p)
     # d y / d θ_bt = -M (G [pm]x + J [m_b]x) R_bt, with skew(R a) R = R skew(a)
@@ -1362,8 +1371,8 @@ def _solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
     if info == 0:
         Ui, info = _trtri(U, lower=0)
         if info == 0:
-            return (Ui @ Ui.T) @ B
-    return _inv(S, signature="d->d") @ B
+            return Ui.dot(Ui.T).dot(B)
+    return _inv(S, signature="d->d").dot(B)
 
 
 @dataclass(frozen=True)
