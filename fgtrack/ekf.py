@@ -99,9 +99,10 @@ MAG_UNUSED, MAG_ACCEPTED, MAG_REJECTED, MAG_INFLATED = 0, 1, 2, 3
 ACC_NONE, ACC_INCLINATION, ACC_RELATIVE = 0, 1, 2
 
 _I3 = np.eye(3)
-#: numpy's inverse gufunc without np.linalg.inv's Python checks (same LAPACK routine, same result):
-#: its wrapper costs more than inverting these small matrices. Inputs are finite, square, float64.
+#: numpy's inverse and solve gufuncs without np.linalg's Python checks (same LAPACK routine, same result):
+#: their wrappers cost more than inverting these small matrices. Inputs are finite, square, float64.
 _inv = _umath_linalg.inv
+_solve1 = _umath_linalg.solve1
 
 
 @dataclass
@@ -571,6 +572,7 @@ class ErrorStateEkf:
         self.use = np.zeros(self.m, dtype=bool)
         self.Hm = self.H[: self.m_mag].reshape(L, 3, n)     # views: fill the mag rows
         self.r_mag = self.r[: self.m_mag].reshape(L, 3)
+        self.Hm_state = self.Hm[:, :, :N_STATE]
         self.Rv_mag = self.Rv[: self.m_mag].reshape(L, 3)
         if lay.calibrate:
             # Magnetometer l's reading depends on its own 9 calibration entries only.
@@ -593,6 +595,7 @@ class ErrorStateEkf:
         self.block_idx_of = {ms: (3 * li + a) * ms + 3 * li + b for ms in range(3 * L, self.m + 1)}
         self.diag_idx = np.arange(self.m) * (self.m + 1)
         self.ms_slice = lay.moment_scale
+        self.Hm_ms = self.Hm[:, :, self.ms_slice]
         self.zupt_rows = slice(self.m_mag + 6, self.m_mag + 9)
         _, H_v = zero_velocity_model(np.zeros(3), jacobians=True)
         self.H[self.zupt_rows, V_TB] = H_v         # the only non-zero block of these rows
@@ -855,10 +858,12 @@ class ErrorStateEkf:
     def _fill_mag(self, k: int) -> None:
         """MAG rows of H, r and R (model noise from :func:`magnetometer_sigma`)."""
         params = self.params_earth if self.lost else self.params
-        MW, zl = _mag_products(self.x[P_TB], self.R_bt, self.R_gb, self.x[B_G], params, self.mag_const)
         s = params.moment_scale
+        s1 = self.s1
+        s1[0] = s
+        MW, zl = _mag_products(self.x[P_TB], self.R_bt, self.R_gb, self.x[B_G], params, self.mag_const, s1)
         Hm, lay = self.Hm, self.layout
-        Hm[:, :, :N_STATE] = MW[:, :, :N_STATE]    # MW's first columns are laid out like the state
+        self.Hm_state[:] = MW[:, :, :N_STATE]       # MW's first columns are laid out like the state
         if self.lost:
             # No fix: the magnet's terms are unknown, the earth field's are kept.
             Hm[:, :, P_TB] = 0.0
@@ -866,12 +871,11 @@ class ErrorStateEkf:
         if lay.calibrate:
             # d y_li / d A_l[i, j] = (R_bl^T z_l)_j: the only non-zero entries of the calibration block.
             self.H_cal[:] = zl[:, None, :]
-            Hm[:, :, self.ms_slice] = 0.0 if self.lost else MW[:, :, _W_DS:_W_DS + 1]
+            self.Hm_ms[:] = 0.0 if self.lost else MW[:, :, _W_DS:_W_DS + 1]
         # magnetometer_sigma(earth, magnet)^2 from the squared norms of MW's last two columns
         sq = MW[:, :, _W_DS:]
-        coef, s1 = self.sig_coef, self.s1
+        coef = self.sig_coef
         coef[0, 0] = self.sig_magnet2 * s * s
-        s1[0] = s
         np.add((sq * sq).sum(axis=1).dot(coef), self.sig_floor2, out=self.Rv_mag)
         np.subtract(self.inputs.mag[k], sq @ s1, out=self.r_mag)
 
@@ -901,7 +905,7 @@ class ErrorStateEkf:
             r = np.where(valid, self.r_mag, 0.0)
             dof = valid.sum(axis=1)
             thr = self.dof_threshold[dof]
-        d2 = (r[:, None, :] @ _inv(blocks, signature="d->d") @ r[..., None])[:, 0, 0]
+        d2 = (_solve1(blocks, r, signature="dd->d") * r).sum(axis=1)      # r^T B^-1 r per magnetometer
         if complete and self.n_rejecting == 0 and d2.max() <= thr:
             # The common case: every magnetometer present and consistent.
             self.mag_status, self.mag_nis = self.all_accepted, d2
@@ -1307,7 +1311,7 @@ def _mag_rows(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = 
             MW[:, :, _W_DS:_W_DS + 1], zl)
 
 
-def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = None):
+def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = None, s1=None):
     """The core of :func:`_mag_rows`: ``M_l @ W_l`` with ``M_l = A_l R_bl^T``, for every magnetometer.
 
     (2-D products use ``ndarray.dot``: the same BLAS call as ``@`` at half its call overhead.)
@@ -1318,6 +1322,7 @@ def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | Non
     ``B_b`` (columns ``_W_J``, ``_W_DS``, ``_W_EARTH``). Returns that
     (L, 3, 29) product and ``zl = R_bl^T z_l`` (L, 3). Written for few numpy
     calls: their overhead, not the arithmetic, is the cost at these sizes.
+    ``s1`` is ``[moment_scale, 1]`` if the caller has it as an array.
     """
     if const is None:
         const = _mag_constants(params)
@@ -1346,7 +1351,7 @@ def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | Non
     W_earth[:] = B_b
     RW = R_blT @ W
     MW = params.calibration @ RW                                      # (L, 3, 29)
-    zl = RW[:, :, _W_DS:] @ (s, 1.0)                                  # R_bl^T (B_b + s J m_t)
+    zl = RW[:, :, _W_DS:] @ ((s, 1.0) if s1 is None else s1)          # R_bl^T (B_b + s J m_t)
     return MW, zl
 
 
