@@ -769,16 +769,15 @@ class ErrorStateEkf:
         if fresh or dt != self.dt_lin or qn is not self.qn_lin:
             Ad = self.A * dt
             self.Phi = self.eye + Ad + 0.5 * Ad.dot(Ad)
+            self.PhiT = self.Phi.T.copy()
             self.Q = ((self.Gn * qn).dot(self.Gn.T) + self.q_walk) * dt
             self.dt_lin, self.qn_lin = dt, qn
         Phi, P = self.Phi, self.P
         if self.layout.calibrate:
             c = N_STATE
             Pk = P[:c]
-            np.matmul(Phi, Pk, out=Pk)            # the kinematic rows (numpy buffers the overlap) ...
-            Pnn = Pk[:, :c].dot(Phi.T)            # ... then their columns
-            Pnn += self.Q
-            Pk[:, :c] = Pnn
+            Pk[:] = Phi.dot(Pk)                   # the kinematic rows ...
+            np.add(Pk[:, :c].dot(self.PhiT), self.Q, out=Pk[:, :c])     # ... then their columns
             P[c:, :c] = Pk[:, c:].T
         else:
             self.P = Phi @ P @ Phi.T + self.Q
