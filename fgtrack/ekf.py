@@ -1277,6 +1277,25 @@ def _skew3(x: float, y: float, z: float) -> np.ndarray:
 _W_J, _W_DS, _W_EARTH, _W_COLS = slice(24, 27), 27, 28, 29
 
 
+def _mag_linear_map() -> np.ndarray:
+    """(18, 20): from the entries of ``r [r, m]^T`` (row-major, (3, 6)) to those of
+    ``3 r r^T - (r.r) I`` (9), ``r.r``, ``r m^T + m r^T + (r.m) I`` (9) and ``r.m``."""
+    T = np.zeros((3, 6, 20))
+    for i in range(3):
+        for j in range(3):
+            T[i, j, 3 * i + j] += 3.0                  # 3 r_i r_j
+            T[i, 3 + j, 10 + 3 * i + j] += 1.0         # r_i m_j
+            T[j, 3 + i, 10 + 3 * i + j] += 1.0         # m_i r_j
+        T[i, i, 9] = T[i, 3 + i, 19] = 1.0            # traces
+        for a in range(3):
+            T[i, i, 4 * a] -= 1.0                      # - (r.r) delta_ab
+            T[i, 3 + i, 10 + 4 * a] += 1.0             # + (r.m) delta_ab
+    return T.reshape(18, 20)
+
+
+_MAG_T = _mag_linear_map()
+
+
 def _mag_constants(params: MagneticParams) -> tuple:
     """The parts of :func:`_mag_products` that do not change while the filter runs (geometry of the setup).
 
@@ -1291,7 +1310,7 @@ def _mag_constants(params: MagneticParams) -> tuple:
     W = np.zeros((len(R_bl), 3, _W_COLS))
     views = tuple(W[:, :, c] for c in (_W_J, P_TB, TH_BT, B_G, TH_GB, _W_DS, _W_EARTH, slice(_W_DS, None)))
     return (R_bl, np.ascontiguousarray(np.swapaxes(R_bl, -1, -2)), C, np.asarray(params.mag_position, dtype=float), W,
-            views)
+            views, np.zeros((len(R_bl), 6)))
 
 
 def _mag_rows(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = None):
@@ -1325,22 +1344,24 @@ def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | Non
     """
     if const is None:
         const = _mag_constants(params)
-    R_bl, R_blT, C, mag_pos, W, (W_J, W_p, W_bt, W_B, W_gb, W_ds, W_earth, W_tail) = const
+    R_bl, R_blT, C, mag_pos, W, (W_J, W_p, W_bt, W_B, W_gb, W_ds, W_earth, W_tail), V = const
     k, s = params.field_scale, params.moment_scale
     RC = R_bt.dot(C)
     m_tb = RC[:, 0]
     r = (p + RC[:, 1]) - mag_pos                                      # (L, 3)
     B_b = B_g.dot(R_gb)
-    rc = r[:, :, None]
-    rr = rc * r[:, None, :]
-    rho2 = r[:, None, :] @ rc                                         # (L, 1, 1)
-    inv5 = k * rho2**-2.5
-    J = np.multiply(3.0 * rr - rho2 * _I3, inv5, out=W_J)
-    m_b = s * m_tb
-    rmT = rc * m_b                                                    # r m_b^T
-    rm = r.dot(m_b)[:, None, None]                                    # r . m_b
-    G = np.multiply(inv5, 3.0 * (rm * _I3 + rmT + rmT.transpose(0, 2, 1)) - (15.0 / rho2) * rm * rr,
-                    out=W_p)
+    # J = k/rho^5 (3 r r^T - rho^2 I), G = dJm/dr = 3k/rho^5 (r.m I + r m^T + m r^T - 5 r.m/rho^2 r r^T):
+    # both are linear in the entries of r [r, m_b]^T but for scalar factors, so one product with the
+    # constant _MAG_T gives 3 r r^T - rho^2 I, rho^2, r m^T + m r^T + r.m I and r.m at once.
+    V[:, 3:] = s * m_tb                                              # m_b, in every row
+    V[:, :3] = r
+    O = r[:, :, None] * V[:, None, :]                                 # (L, 3, 6): r r^T | r m_b^T
+    T = O.reshape(-1, 18).dot(_MAG_T)                                 # (L, 20)
+    rho2, rm = T[:, 9:10], T[:, 19:20]
+    inv5 = k * rho2**-2.5                                             # (L, 1)
+    J = np.multiply(T[:, 0:9].reshape(-1, 3, 3), inv5[:, :, None], out=W_J)
+    G = T[:, 10:19].reshape(-1, 3, 3) + ((-5.0 * rm) / rho2)[:, :, None] * O[:, :, 0:3]
+    G = np.multiply(G, (3.0 * inv5)[:, :, None], out=W_p)
     # d y / d θ_bt = -M (G [pm]x + J [m_b]x) R_bt, with skew(R a) R = R skew(a)
     np.add(G @ RC[:, 2:5], J @ (s * RC[:, 5:8]), out=W_bt)
     b0, b1, b2 = B_b.tolist()
