@@ -7,7 +7,8 @@ relative orientation RMS [deg] and global orientation RMS [deg], beside the
 same figures with magnetometer 0 alone (the paper's single-magnetometer case),
 and the mean NEES of p_tb (3 for a consistent filter). Speed as a ratio to
 real time on a 70 s trial and on a 10-minute recording (best of a few runs,
-one process: the timings of a 2-core machine running one job).
+one process: the timings of a 2-core machine running one job), with the CPU
+time of the same runs and the load average (other jobs inflate the wall time).
 
 The filter runs with its documented defaults on the recording's own /setup
 (with its measurement errors) -- nothing from the simulator's truth but the
@@ -17,13 +18,14 @@ Targets (issue #3): mean position RMS <= 20 mm in every condition, relative
 orientation <= 3 deg, global <= 5 deg; >= 100 x real time.
 
 Usage: ``python experiments/benchmark_ekf.py [--trials 5] [--duration 70]
-[--conditions 1 2 3] [--long-minutes 10] [--no-single]``; ``--trials 1
---duration 15 --long-minutes 0`` is a quick smoke run.
+[--conditions 1 2 3] [--long-minutes 10] [--no-single] [--repeats 3] [--speed-only]``;
+``--trials 1 --duration 15 --long-minutes 0`` is a quick smoke run.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -104,18 +106,24 @@ def print_table(results: dict, conditions, single: bool) -> bool:
     return ok
 
 
-def speed(duration: float, repeats: int = 3) -> tuple[float, float]:
-    """Best wall time [s] of the EKF on one realistic recording of ``duration`` s, and its ratio to real time."""
+def speed(duration: float, repeats: int = 3) -> tuple[float, float, float]:
+    """Best wall time [s] of the EKF on one realistic recording of ``duration`` s, its ratio to real
+    time, and the best CPU time of this process over the same runs [s].
+
+    The CPU time is printed beside the wall time because on a shared machine the wall time also
+    counts the time other jobs held the core (the EKF itself is single-threaded Python).
+    """
     from fgtrack.ekf import run_ekf
     from fgtrack.simulation import SimulationOptions, simulate
 
     rec = simulate(SimulationOptions(condition=3, seed=100, duration=duration, n_mag=4))
-    best = np.inf
+    best = best_cpu = np.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         run_ekf(rec)
         best = min(best, time.perf_counter() - t0)
-    return best, duration / best
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    return best, duration / best, best_cpu
 
 
 def main(argv=None) -> int:
@@ -126,19 +134,24 @@ def main(argv=None) -> int:
     parser.add_argument("--long-minutes", type=float, default=10.0,
                         help="length of the long recording timed for speed (0: skip; default 10)")
     parser.add_argument("--no-single", action="store_true", help="skip the single-magnetometer runs")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs of the short trial, best kept (default 3)")
+    parser.add_argument("--speed-only", action="store_true", help="only the speed figures (no accuracy table)")
     args = parser.parse_args(argv)
 
     print(f"EKF benchmark: {args.trials} trials x conditions {args.conditions}, {args.duration:g} s, "
           f"4 magnetometers, first {min(SKIP_S, 0.5 * args.duration):g} s skipped")
-    results = run_trials(args.conditions, args.trials, args.duration, not args.no_single)
-    print_table(results, args.conditions, not args.no_single)
+    if not args.speed_only:
+        results = run_trials(args.conditions, args.trials, args.duration, not args.no_single)
+        print_table(results, args.conditions, not args.no_single)
 
     print()
-    t, ratio = speed(args.duration)
-    print(f"speed: {args.duration:g} s trial in {t:.2f} s = {ratio:.0f} x real time (target >= 100 x)")
+    t, ratio, cpu = speed(args.duration, repeats=args.repeats)
+    print(f"speed: {args.duration:g} s trial in {t:.2f} s = {ratio:.0f} x real time (target >= 100 x); "
+          f"CPU {cpu:.2f} s = {args.duration / cpu:.0f} x; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     if args.long_minutes > 0:
-        t, ratio = speed(60.0 * args.long_minutes, repeats=1)
-        print(f"speed: {args.long_minutes:g}-minute recording in {t:.1f} s = {ratio:.0f} x real time")
+        t, ratio, cpu = speed(60.0 * args.long_minutes, repeats=1)
+        print(f"speed: {args.long_minutes:g}-minute recording in {t:.1f} s = {ratio:.0f} x real time; "
+              f"CPU {cpu:.1f} s = {60.0 * args.long_minutes / cpu:.0f} x")
     return 0
 
 

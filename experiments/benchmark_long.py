@@ -9,7 +9,8 @@ its estimate is the smoother's initial guess) and then
 :func:`fgtrack.smoother.run_smoother` with its defaults (overlapping windows
 of ``SmootherOptions.window`` s, so its memory should not grow with length).
 
-Printed per run: wall time, time per minute of recording, its ratio to the
+Printed per run: wall time (and, for the EKF, its CPU time: on a shared
+machine the wall time also counts other jobs), time per minute of recording, its ratio to the
 shortest run's time per minute (about 1 = linear cost), peak RSS of the whole
 process, peak RSS of the estimator's own phase (Linux: VmHWM after resetting it
 through /proc/self/clear_refs once the simulation is done; it still counts the
@@ -126,7 +127,13 @@ def child(estimator: str, minutes: float, condition: int, seed: int) -> dict:
     gc.collect()
     out["rss_after_sim_mb"] = _status_mb("VmRSS")
 
-    ekf, out["ekf_seconds"], out["ekf_peak_mb"] = _phase(lambda: run_ekf(rec))
+    def timed_ekf():
+        c0 = time.process_time()
+        est = run_ekf(rec)
+        out["ekf_cpu_seconds"] = time.process_time() - c0
+        return est
+
+    ekf, out["ekf_seconds"], out["ekf_peak_mb"] = _phase(timed_ekf)
     out["ekf_pos_mm"] = _pos_rms_mm(ekf, rec)
     out["ekf_result_mb"] = _nbytes(ekf)
     if estimator == "smoother":
@@ -236,7 +243,8 @@ def main(argv=None) -> int:
                 print(f"{est} {m:g} min: FAILED {r['error']}", flush=True)
             else:
                 sec = r["smoother_seconds"] if est == "smoother" else r["ekf_seconds"]
-                print(f"{est} {m:g} min: {sec:.1f} s, peak {r['process_peak_mb']:.0f} MB "
+                cpu = f" (EKF CPU {r['ekf_cpu_seconds']:.1f} s)" if est == "ekf" else ""
+                print(f"{est} {m:g} min: {sec:.1f} s{cpu}, peak {r['process_peak_mb']:.0f} MB "
                       f"(simulation {r['sim_seconds']:.1f} s, {r['sim_peak_mb']:.0f} MB)", flush=True)
     print_table(results)
     return 0 if all("error" not in r for r in results) else 1

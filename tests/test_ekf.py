@@ -480,3 +480,57 @@ def test_inclination_rows_match_the_model():
     for x, y in zip(a[:3], c):
         np.testing.assert_allclose(y, x, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(a[3], np.eye(3))
+
+
+def test_transition_matrix_blocks_match_the_model():
+    # _linearize writes A and G with one put of precomputed indices: every block where the
+    # documented error dynamics put it, the relative acceleration's Jacobians from strapdown_step.
+    from fgtrack.ekf import BA_T, BG_B, BG_T, TH_BT, TH_GB, V_TB
+    from fgtrack.models.kinematics import ImuPair, strapdown_step
+    from fgtrack.rotations import skew
+
+    rec = simulate(SimulationOptions(condition=3, seed=2, duration=2.0))
+    ekf = ErrorStateEkf(rec, EkfOptions())
+    for k in range(20):
+        if k:
+            ekf.propagate(k)
+        ekf.update(k)
+    ekf.x[BG_T], ekf.x[BA_T], ekf.x[BG_B] = [0.01, -0.02, 0.005], [0.05, 0.0, -0.03], [-0.004, 0.003, 0.01]
+    k = 20                                              # relinearised: k % relinearize_every == 0
+    p, v, R_bt, R_gb = ekf.x[P_TB].copy(), ekf.x[3:6].copy(), ekf.R_bt.copy(), ekf.R_gb.copy()
+    bias = np.concatenate([np.zeros(3), ekf.x[BG_B], ekf.x[BA_T], ekf.x[BG_T]])
+    u0, u1 = (ImuPair(*(ekf.inputs.step[i, :12] - bias).reshape(4, 3)) for i in (k - 1, k))
+    dt = rec.time[k] - rec.time[k - 1]
+    jac = strapdown_step(p, v, R_bt, R_gb, u0, u1, dt, True, jacobians=True)[4]
+    ekf.propagate(k)
+    A, G = ekf.A, ekf.Gn
+    expect_A = np.zeros((24, 24))
+    expect_A[P_TB, V_TB] = np.eye(3)
+    expect_A[V_TB, P_TB], expect_A[V_TB, V_TB], expect_A[V_TB, TH_BT] = jac.p, jac.v, jac.theta_bt
+    expect_A[V_TB, BA_T], expect_A[V_TB, BG_B] = jac.target_acc_bias, jac.base_gyr_bias
+    expect_A[TH_BT, TH_BT] = -skew(0.5 * (u0.w_t + u1.w_t))
+    expect_A[TH_BT, BG_T], expect_A[TH_BT, BG_B] = -np.eye(3), R_bt.T
+    expect_A[TH_GB, TH_GB], expect_A[TH_GB, BG_B] = -skew(0.5 * (u0.w_b + u1.w_b)), -np.eye(3)
+    np.testing.assert_allclose(A, expect_A, rtol=1e-12, atol=1e-12)
+    expect_G = np.zeros((24, 12))
+    expect_G[V_TB, 0:3], expect_G[V_TB, 3:6], expect_G[V_TB, 9:12] = R_bt, -np.eye(3), jac.base_gyr_bias
+    expect_G[TH_BT, 6:9], expect_G[TH_BT, 9:12], expect_G[TH_GB, 9:12] = -np.eye(3), R_bt.T, -np.eye(3)
+    np.testing.assert_allclose(G, expect_G, rtol=1e-12, atol=1e-12)
+
+
+def test_diagnostics_do_not_depend_on_the_output_chunking(monkeypatch):
+    # _run copies the per-sample diagnostics into preallocated arrays every _CHUNK samples:
+    # chunk boundaries must not show (a short chunk against one chunk for the whole run).
+    import fgtrack.ekf as ekf_module
+    from fgtrack.simulation.faults import FaultOptions
+
+    rec = simulate(SimulationOptions(condition=3, seed=1, duration=6.0, faults=FaultOptions(packet_loss=0.1)))
+    whole = run_ekf(rec)
+    monkeypatch.setattr(ekf_module, "_CHUNK", 7)
+    chunked = run_ekf(rec)
+    for a, b in ((whole.q_bt, chunked.q_bt), (whole.q_gb, chunked.q_gb), (whole.cov_p_tb, chunked.cov_p_tb)):
+        np.testing.assert_array_equal(a, b)
+    for name in ("mag_status", "mag_nis", "mag_disturbed", "acc_mode", "zupt", "lost", "cov_diag"):
+        np.testing.assert_array_equal(whole.extra[name], chunked.extra[name])
+    assert np.any(whole.extra["mag_status"] == MAG_UNUSED)      # packet loss: unused rows are -1 in mag_nis
+    assert np.all(whole.extra["mag_nis"][whole.extra["mag_status"] == MAG_UNUSED] == -1.0)
