@@ -428,11 +428,14 @@ def prepare_inputs(rec: Recording, options: EkfOptions) -> _Inputs:
     age_b = samples_since_valid(acc_b_ok & np.all(np.isfinite(rec.base_gyr), axis=1))
     age_t = samples_since_valid(acc_t_ok & np.all(np.isfinite(rec.target_gyr), axis=1))
     time = np.asarray(rec.time, dtype=float)
+    # one row per time update; the held inputs are views of it
+    step = np.concatenate([f_b, w_b, f_t, w_t, time[:, None], age_b[:, None], age_t[:, None]], axis=1)
+    del f_b, w_b, f_t, w_t
     return _Inputs(
-        time=time, f_b=f_b, w_b=w_b, f_t=f_t, w_t=w_t, visible=visible,
+        time=time, f_b=step[:, 0:3], w_b=step[:, 3:6], f_t=step[:, 6:9], w_t=step[:, 9:12], visible=visible,
         gap_end_b=_gap_ends(age_b, time, options.gap_reset_s), gap_end_t=_gap_ends(age_t, time, options.gap_reset_s),
         acc_b_ok=acc_b_ok, acc_t_ok=acc_t_ok, still_b=still_b, still_t=still_t,
-        step=np.concatenate([f_b, w_b, f_t, w_t, time[:, None], age_b[:, None], age_t[:, None]], axis=1),
+        step=step,
         age_b=age_b, age_t=age_t, mag_sat=mag_sat, mag_limit=limit,
         sigma_inc_b=_inclination_sigma(level_b, acc_b_ok, options),
         sigma_inc_t=_inclination_sigma(level_t, acc_t_ok, options),
@@ -1496,7 +1499,9 @@ _CHUNK = 1024
 def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
     """The loop over the samples. Memory: the output arrays, preallocated, plus a constant."""
     n, L, nx = rec.n, ekf.L, ekf.layout.n
-    out_x = np.empty((n, nx))
+    # the state entries written out per sample: p, v, B_g, the three biases (and the moment scale)
+    cols = np.r_[0:6, B_G.start:BA_T.stop, BG_B, ekf.layout.moment_scale if ekf.layout.calibrate else slice(0, 0)]
+    out_x = np.empty((n, len(cols)))
     out_R = np.empty((n, 2, 3, 3))
     # P's diagonal and its p_tb block, gathered by one take per sample
     pick = np.concatenate([np.arange(nx) * (nx + 1), (np.arange(3)[:, None] * nx + np.arange(3)).ravel()])
@@ -1521,7 +1526,7 @@ def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
         if k:
             ekf.propagate(k)
         ekf.update(k)
-        out_x[k] = ekf.x
+        ekf.x.take(cols, out=out_x[k])
         ekf.P.take(pick, out=out_P[k])
         # the arrays referenced are fresh or constant, never changed in place
         chunk.append((ekf.R_bt, ekf.R_gb, ekf.mag_status, ekf.mag_nis, ekf.disturbed, ekf.acc_mode,
@@ -1535,19 +1540,19 @@ def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
     # views of one buffer: no copies of the largest outputs
     out_cov, cov_p = out_P[:, :nx], out_P[:, nx:].reshape(n, 3, 3)
     extra = {
-        "target_gyr_bias": out_x[:, BG_T], "target_acc_bias": out_x[:, BA_T], "base_gyr_bias": out_x[:, BG_B],
+        "target_gyr_bias": out_x[:, 9:12], "target_acc_bias": out_x[:, 12:15], "base_gyr_bias": out_x[:, 15:18],
         "cov_diag": out_cov, "mag_status": status, "mag_nis": nis, "mag_disturbed": disturbed,
         "acc_mode": acc_mode, "zupt": zupt, "lost": lost,
         "visible": inp.visible.astype(np.int8),
         "still_base": inp.still_b.astype(np.int8), "still_target": inp.still_t.astype(np.int8),
     }
     if ekf.layout.calibrate:
-        extra["mag_calibration"] = out_x[-1, ekf.layout.cal].reshape(L, 3, 3)
-        extra["moment_scale"] = out_x[:, ekf.layout.moment_scale.start]
+        extra["mag_calibration"] = ekf.x[ekf.layout.cal].reshape(L, 3, 3).copy()     # at the last sample
+        extra["moment_scale"] = out_x[:, 18]
     return Estimate(
-        time=np.asarray(rec.time, dtype=float), p_tb=out_x[:, P_TB].copy(), v_tb=out_x[:, V_TB].copy(),
+        time=np.asarray(rec.time, dtype=float), p_tb=out_x[:, 0:3].copy(), v_tb=out_x[:, 3:6].copy(),
         q_bt=rot_to_quat(out_R[:, 0]), q_gb=rot_to_quat(out_R[:, 1]), method="ekf",
-        earth_field=out_x[:, B_G].copy(), cov_p_tb=cov_p, extra=extra,
+        earth_field=out_x[:, 6:9].copy(), cov_p_tb=cov_p, extra=extra,
         attrs={"kinematics": ekf.options.kinematics, "magnet_found_at_start": int(ekf.init.magnet_found),
                "magnetometers": ",".join(str(m) for m in (ekf.options.magnetometers or range(rec.setup.n_mag)))},
     )
