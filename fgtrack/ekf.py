@@ -600,6 +600,8 @@ class ErrorStateEkf:
         self.ms_slice = lay.moment_scale
         self.Hm_ms = self.Hm[:, :, self.ms_slice]
         self.zupt_rows = slice(self.m_mag + 6, self.m_mag + 9)
+        b = slice(self.m_mag, self.m_mag + 3)
+        self.acc_b_views = (self.H[b, TH_GB], self.r[b], self.Rv[b], self.use[b])
         _, H_v = zero_velocity_model(np.zeros(3), jacobians=True)
         self.H[self.zupt_rows, V_TB] = H_v         # the only non-zero block of these rows
         self.Rv[self.zupt_rows] = self.options.zupt_sigma**2
@@ -817,7 +819,7 @@ class ErrorStateEkf:
         else:
             if use_mag:
                 use[:m0] = True
-            key = (use_mag, bool(use[m0]), bool(use[m0 + 3]), bool(use[m0 + 6]))
+            key = (use_mag, self.acc_b_used, self.acc_mode != ACC_NONE, self.zupt_flag)
             idx = self.idx_of.get(key)
             if idx is None:
                 idx = self.idx_of[key] = np.flatnonzero(use)
@@ -908,7 +910,7 @@ class ErrorStateEkf:
             dof = valid.sum(axis=1)
             thr = self.dof_threshold[dof]
         d2 = (_solve1(blocks, r, signature="dd->d") * r).sum(axis=1)      # r^T B^-1 r per magnetometer
-        if complete and self.n_rejecting == 0 and d2.max() <= thr:
+        if complete and self.n_rejecting == 0 and max(d2.tolist()) <= thr:
             # The common case: every magnetometer present and consistent.
             self.mag_status, self.mag_nis = self.all_accepted, d2
             self.disturbed = self.no_disturbed
@@ -1081,16 +1083,17 @@ class ErrorStateEkf:
     def _fill_acc(self, k: int) -> None:
         """ACC rows: base inclination; target inclination or the relative model."""
         inp, x = self.inputs, self.x
-        b = slice(self.m_mag, self.m_mag + 3)
         t = slice(self.m_mag + 3, self.m_mag + 6)
         H, r, Rv, use = self.H, self.r, self.Rv, self.use
         self.acc_mode = ACC_NONE
-        if inp.inc_b_list[k]:
+        self.acc_b_used = inp.inc_b_list[k]
+        if self.acc_b_used:
             h, H_gb, _ = _inclination_rows(self.R_gb, self.gravity)
-            H[b, TH_GB] = H_gb                     # the only non-zero block of these rows
-            r[b] = inp.f_b[k] - h
-            Rv[b] = inp.sigma_inc_b[k] ** 2
-            use[b] = True
+            Hb, rb, Rvb, useb = self.acc_b_views
+            Hb[:] = H_gb                           # the only non-zero block of these rows
+            np.subtract(inp.f_b[k], h, out=rb)
+            Rvb[:] = inp.sigma_inc_b[k] ** 2
+            useb[:] = True
         if inp.relative_list[k]:
             h, H_bt, H_b = relative_accelerometer_model(self.R_bt, inp.f_b[k], x[BA_T], jacobians=True)
             H[t, TH_GB] = 0.0
@@ -1136,11 +1139,8 @@ class ErrorStateEkf:
         for sl, d in ((TH_BT, d_bt), (TH_GB, d_gb)):
             if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] > 1e-6:
                 G = _I3 - 0.5 * _skew3(*d)
-                P[sl] = G @ P[sl]
-                P[:, sl] = P[:, sl] @ G.T
-
-
-
+                P[sl] = G.dot(P[sl])
+                P[:, sl] = P[:, sl].dot(G.T)
 
 
 def _rel_acc(p, v, R, ft, fb, w, wd, full):
