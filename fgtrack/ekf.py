@@ -1310,10 +1310,17 @@ def _mag_constants(params: MagneticParams) -> tuple:
     m_t = params.magnet_rotation @ params.magnet_moment
     pos = np.asarray(params.magnet_position, dtype=float)
     C = np.concatenate([m_t[:, None], pos[:, None], -skew(pos), -skew(m_t)], axis=1)
-    W = np.zeros((len(R_bl), 3, _W_COLS))
+    L = len(R_bl)
+    W = np.zeros((L, 3, _W_COLS))
     views = tuple(W[:, :, c] for c in (_W_J, P_TB, TH_BT, B_G, TH_GB, _W_DS, _W_EARTH, slice(_W_DS, None)))
-    return (R_bl, np.ascontiguousarray(np.swapaxes(R_bl, -1, -2)), C, np.asarray(params.mag_position, dtype=float), W,
-            views, np.zeros((len(R_bl), 6)))
+    # (3 L, .) views of the blocks that multiply one matrix shared by all magnetometers (2-D products)
+    flat = tuple(v.reshape(3 * L, -1) for v in (views[0], views[1], views[2], views[5]))
+    R_blT = np.ascontiguousarray(np.swapaxes(R_bl, -1, -2))
+    R_blT_diag = np.zeros((3 * L, 3 * L))          # block diagonal: all R_bl^T W_l in one 2-D product
+    for l in range(L):
+        R_blT_diag[3 * l:3 * l + 3, 3 * l:3 * l + 3] = R_blT[l]
+    return (R_bl, R_blT, C, np.asarray(params.mag_position, dtype=float), W, views, np.zeros((L, 6)), flat,
+            R_blT_diag)
 
 
 def _mag_rows(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = None):
@@ -1347,7 +1354,9 @@ def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | Non
     """
     if const is None:
         const = _mag_constants(params)
-    R_bl, R_blT, C, mag_pos, W, (W_J, W_p, W_bt, W_B, W_gb, W_ds, W_earth, W_tail), V = const
+    R_bl, R_blT, C, mag_pos, W, (W_J, W_p, W_bt, W_B, W_gb, W_ds, W_earth, W_tail), V, flat, R_blT_diag = const
+    J2, G2, W_bt2, W_ds2 = flat
+    L = len(mag_pos)
     k, s = params.field_scale, params.moment_scale
     RC = R_bt.dot(C)
     m_tb = RC[:, 0]
@@ -1366,15 +1375,15 @@ def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | Non
     G = T[:, 10:19].reshape(-1, 3, 3) + ((-5.0 * rm) / rho2)[:, :, None] * O[:, :, 0:3]
     G = np.multiply(G, (3.0 * inv5)[:, :, None], out=W_p)
     # d y / d θ_bt = -M (G [pm]x + J [m_b]x) R_bt, with skew(R a) R = R skew(a)
-    np.add(G @ RC[:, 2:5], J @ (s * RC[:, 5:8]), out=W_bt)
+    np.add(G2.dot(RC[:, 2:5]), J2.dot(s * RC[:, 5:8]), out=W_bt2)
     b0, b1, b2 = B_b.tolist()
     W_B[:] = R_gb.T
     W_gb[:] = [[0.0, -b2, b1], [b2, 0.0, -b0], [-b1, b0, 0.0]]        # [B_b]x
-    np.matmul(J, m_tb, out=W_ds)                                      # field per unit scale
+    W_ds2[:, 0] = J2.dot(m_tb)                                        # field per unit scale
     W_earth[:] = B_b
-    RW = R_blT @ W
-    MW = params.calibration @ RW                                      # (L, 3, 29)
-    zl = RW[:, :, _W_DS:] @ ((s, 1.0) if s1 is None else s1)          # R_bl^T (B_b + s J m_t)
+    RW = R_blT_diag.dot(W.reshape(3 * L, _W_COLS))                    # (3 L, 29)
+    MW = params.calibration @ RW.reshape(L, 3, _W_COLS)               # (L, 3, 29)
+    zl = RW[:, _W_DS:].dot((s, 1.0) if s1 is None else s1).reshape(L, 3)   # R_bl^T (B_b + s J m_t)
     return MW, zl
 
 
