@@ -1475,8 +1475,9 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate
         ``method="ekf"``; one finite row per sample: ``p_tb``, ``v_tb`` (N, 3),
         ``q_bt``, ``q_gb`` (N, 4), ``earth_field`` (N, 3), ``cov_p_tb``
         (N, 3, 3). ``extra``: ``target_gyr_bias``, ``target_acc_bias``,
-        ``base_gyr_bias`` (N, 3); ``cov_diag`` (N, 24) the error-state
-        variances; ``mag_status`` (N, L) int8 (0 unused, 1 accepted,
+        ``base_gyr_bias`` (N, 3); ``cov_diag`` (N, n) the error-state
+        variances (n = 24, plus 9 L + 1 with ``calibrate``; it and
+        ``cov_p_tb`` are views of one buffer); ``mag_status`` (N, L) int8 (0 unused, 1 accepted,
         2 rejected, 3 inflated), ``mag_nis`` (N, L) the normalised innovation
         squared of each magnetometer (-1 where unused); ``mag_disturbed``
         (N, L) int8: 1 where that magnetometer failed its gate while the others
