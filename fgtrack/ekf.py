@@ -602,6 +602,8 @@ class ErrorStateEkf:
         self.zupt_rows = slice(self.m_mag + 6, self.m_mag + 9)
         b = slice(self.m_mag, self.m_mag + 3)
         self.acc_b_views = (self.H[b, TH_GB], self.r[b], self.Rv[b], self.use[b])
+        t = slice(self.m_mag + 3, self.m_mag + 6)
+        self.acc_t_views = (self.H[t, TH_GB], self.H[t, TH_BT], self.H[t, BA_T], self.r[t], self.Rv[t], self.use[t])
         _, H_v = zero_velocity_model(np.zeros(3), jacobians=True)
         self.H[self.zupt_rows, V_TB] = H_v         # the only non-zero block of these rows
         self.Rv[self.zupt_rows] = self.options.zupt_sigma**2
@@ -1105,13 +1107,14 @@ class ErrorStateEkf:
             use[t] = True
         elif inp.inc_t_list[k]:
             h, H_gb, H_bt = _inclination_rows(self.R_gb, self.gravity, self.R_bt, x[BA_T])
-            H[t, TH_GB] = H_gb
-            H[t, TH_BT] = H_bt
-            H[t, BA_T] = _I3                       # inclination_model's H_bias
-            r[t] = inp.f_t[k] - h
-            Rv[t] = inp.sigma_inc_t[k] ** 2
+            Ht_gb, Ht_bt, Ht_ba, rt, Rvt, uset = self.acc_t_views
+            Ht_gb[:] = H_gb
+            Ht_bt[:] = H_bt
+            Ht_ba[:] = _I3                         # inclination_model's H_bias
+            np.subtract(inp.f_t[k], h, out=rt)
+            Rvt[:] = inp.sigma_inc_t[k] ** 2
             self.acc_mode = ACC_INCLINATION
-            use[t] = True
+            uset[:] = True
 
     def _fill_zupt(self) -> None:
         """ZUPT rows: v_tb = 0 (their H and R are constant, written by _allocate)."""
