@@ -761,10 +761,11 @@ class ErrorStateEkf:
         R_tb = Rf[0::3] + Rf[1::3] + Rf[2::3]
         t0, t1, t2 = w_t
         b0, b1, b2 = w_b
-        self.AG.put(self.lin_idx, d_p + d_v + d_th + [-r for r in Rf] + d_bg
-                    + [0.0, t2, -t1, -t2, 0.0, t0, t1, -t0, 0.0] + R_tb          # [-w_t]x, R_bt^T
-                    + [0.0, b2, -b1, -b2, 0.0, b0, b1, -b0, 0.0]                 # [-w_b]x
-                    + Rf + d_bg + R_tb)                                          # G
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = Rf
+        self.AG.put(self.lin_idx, [*d_p, *d_v, *d_th, -r0, -r1, -r2, -r3, -r4, -r5, -r6, -r7, -r8, *d_bg,
+                                   0.0, t2, -t1, -t2, 0.0, t0, t1, -t0, 0.0, *R_tb,          # [-w_t]x, R_bt^T
+                                   0.0, b2, -b1, -b2, 0.0, b0, b1, -b0, 0.0,                 # [-w_b]x
+                                   *Rf, *d_bg, *R_tb])                                       # G
 
     def _propagate_covariance(self, dt: float, qn: np.ndarray, fresh: bool) -> None:
         """P <- Phi P Phi^T + Q with Phi = I + A dt + (A dt)^2 / 2 on the 24 kinematic states.
