@@ -76,6 +76,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from numpy.linalg import _umath_linalg
+from scipy.linalg.lapack import dpotrf as _potrf, dtrtri as _trtri
 from scipy.stats import chi2
 
 from fgtrack import acquisition
@@ -89,7 +90,7 @@ from fgtrack.models.magnetic import MagneticParams, magnetometer_model
 from fgtrack.models.noise import NoiseParameters, magnetometer_sigma
 from fgtrack.recording import setup_sigma
 from fgtrack.models.stillness import GlrtOptions, glrt_statistic
-from fgtrack.rotations import exp_so3, exp_so3_floats, rot_to_quat, skew
+from fgtrack.rotations import exp_so3, exp_so3_floats, exp_so3_list, rot_to_quat, skew
 from fgtrack.types import Estimate, Recording
 
 #: Slices of the error state (the kinematic part; see :class:`StateLayout` for the rest).
@@ -103,9 +104,10 @@ MAG_UNUSED, MAG_ACCEPTED, MAG_REJECTED, MAG_INFLATED = 0, 1, 2, 3
 ACC_NONE, ACC_INCLINATION, ACC_RELATIVE = 0, 1, 2
 
 _I3 = np.eye(3)
-#: numpy's inverse gufunc without np.linalg.inv's Python checks (same LAPACK routine, same result):
-#: its wrapper costs more than inverting these small matrices. Inputs are finite, square, float64.
+#: numpy's inverse and solve gufuncs without np.linalg's Python checks (same LAPACK routine, same result):
+#: their wrappers cost more than inverting these small matrices. Inputs are finite, square, float64.
 _inv = _umath_linalg.inv
+_solve1 = _umath_linalg.solve1
 
 
 @dataclass
@@ -332,7 +334,7 @@ class _Inputs:
     mag_valid: np.ndarray     # (N, L, 3) bool
     mag_any: np.ndarray       # (N,) bool
     mag_all: np.ndarray       # (N,) bool: every axis of every magnetometer valid
-    imu: np.ndarray           # (N, 4, 3): f_b, w_b, f_t, w_t stacked (held), for one bias subtraction
+    step: np.ndarray          # (N, 15): f_b, w_b, f_t, w_t (held), time, age_b, age_t: one row per time update
     age_b: np.ndarray         # (N,) int: samples since the base IMU's last valid sample
     age_t: np.ndarray         # (N,) int: the same for the target IMU
     visible: np.ndarray       # (N,) bool: the magnet's field shows in the readings
@@ -351,7 +353,7 @@ class _Inputs:
         for name in ("gap_end_b", "gap_end_t"):
             if getattr(self, name) is None:
                 setattr(self, name, np.zeros(n, dtype=bool))
-        for name in ("acc_b_ok", "acc_t_ok", "relative", "zupt", "mag_any", "mag_all", "visible", "age_b", "age_t",
+        for name in ("acc_b_ok", "acc_t_ok", "relative", "zupt", "mag_any", "mag_all", "visible",
                      "gap_end_b", "gap_end_t"):
             setattr(self, name + "_list", getattr(self, name).tolist())
         self.inc_b_list = np.isfinite(self.sigma_inc_b).tolist()
@@ -431,11 +433,14 @@ def prepare_inputs(rec: Recording, options: EkfOptions) -> _Inputs:
     age_b = samples_since_valid(acc_b_ok & np.all(np.isfinite(rec.base_gyr), axis=1))
     age_t = samples_since_valid(acc_t_ok & np.all(np.isfinite(rec.target_gyr), axis=1))
     time = np.asarray(rec.time, dtype=float)
+    # one row per time update; the held inputs are views of it
+    step = np.concatenate([f_b, w_b, f_t, w_t, time[:, None], age_b[:, None], age_t[:, None]], axis=1)
+    del f_b, w_b, f_t, w_t
     return _Inputs(
-        time=time, f_b=f_b, w_b=w_b, f_t=f_t, w_t=w_t, visible=visible,
+        time=time, f_b=step[:, 0:3], w_b=step[:, 3:6], f_t=step[:, 6:9], w_t=step[:, 9:12], visible=visible,
         gap_end_b=_gap_ends(age_b, time, options.gap_reset_s), gap_end_t=_gap_ends(age_t, time, options.gap_reset_s),
         acc_b_ok=acc_b_ok, acc_t_ok=acc_t_ok, still_b=still_b, still_t=still_t,
-        imu=np.stack([f_b, w_b, f_t, w_t], axis=1),
+        step=step,
         age_b=age_b, age_t=age_t, mag_sat=mag_sat, mag_limit=limit,
         sigma_inc_b=_inclination_sigma(level_b, acc_b_ok, options),
         sigma_inc_t=_inclination_sigma(level_t, acc_t_ok, options),
@@ -575,6 +580,7 @@ class ErrorStateEkf:
         self.use = np.zeros(self.m, dtype=bool)
         self.Hm = self.H[: self.m_mag].reshape(L, 3, n)     # views: fill the mag rows
         self.r_mag = self.r[: self.m_mag].reshape(L, 3)
+        self.Hm_state = self.Hm[:, :, :N_STATE]
         self.Rv_mag = self.Rv[: self.m_mag].reshape(L, 3)
         if lay.calibrate:
             # Magnetometer l's reading depends on its own 9 calibration entries only.
@@ -597,12 +603,35 @@ class ErrorStateEkf:
         self.block_idx_of = {ms: (3 * li + a) * ms + 3 * li + b for ms in range(3 * L, self.m + 1)}
         self.diag_idx = np.arange(self.m) * (self.m + 1)
         self.ms_slice = lay.moment_scale
+        self.Hm_ms = self.Hm[:, :, self.ms_slice]
+        self.zupt_rows = slice(self.m_mag + 6, self.m_mag + 9)
+        b = slice(self.m_mag, self.m_mag + 3)
+        self.acc_b_views = (self.H[b, TH_GB], self.r[b], self.Rv[b], self.use[b])
+        t = slice(self.m_mag + 3, self.m_mag + 6)
+        self.acc_t_views = (self.H[t, TH_GB], self.H[t, TH_BT], self.H[t, BA_T], self.r[t], self.Rv[t], self.use[t])
+        _, H_v = zero_velocity_model(np.zeros(3), jacobians=True)
+        self.H[self.zupt_rows, V_TB] = H_v         # the only non-zero block of these rows
+        self.Rv[self.zupt_rows] = self.options.zupt_sigma**2
+        # x += dx * inject_mask: the state's angle slots stay zero (the orientations take the error angles)
+        self.inject_mask = np.ones(n)
+        self.inject_mask[TH_BT] = self.inject_mask[TH_GB] = 0.0
+        self.s1 = np.array([1.0, 1.0])             # [moment scale, 1]: MW's last two columns' weights
         self.idx_of = {}                            # rows used, by (all mags, base acc, target acc, zupt)
-        self.A = np.zeros((N_STATE, N_STATE))
+        # A (24 x 24) and the noise input map Gn (24 x 12) side by side: see _linearize.
+        self.AG = np.zeros((N_STATE, N_STATE + 12))
+        self.A, self.Gn = self.AG[:, :N_STATE], self.AG[:, N_STATE:]
+
+        def block(r, c):                           # flat indices of a 3 x 3 block of AG, row-major
+            return ((np.arange(3)[:, None] + r) * (N_STATE + 12) + c + np.arange(3)).ravel()
+
+        g = N_STATE
+        self.lin_idx = np.concatenate([block(3, c) for c in (0, 3, 6, 15, 21)]
+                                      + [block(6, 6), block(6, 21), block(18, 18)]
+                                      + [block(3, g + 0), block(3, g + 9), block(6, g + 9)])
         self.A[P_TB, V_TB] = _I3
         self.A[TH_BT, BG_T] = -_I3
         self.A[TH_GB, BG_B] = -_I3
-        self.Gn = np.zeros((N_STATE, 12))          # noise inputs: acc_t, acc_b, gyr_t, gyr_b
+        # noise inputs of Gn: acc_t, acc_b, gyr_t, gyr_b
         self.Gn[V_TB, 3:6] = -_I3
         self.Gn[TH_BT, 6:9] = -_I3
         self.Gn[TH_GB, 9:12] = -_I3
@@ -627,12 +656,12 @@ class ErrorStateEkf:
         self.no_disturbed = np.zeros(L, dtype=bool)
         self.disturbed = self.no_disturbed
         self.mag_status, self.mag_nis = self.no_status, self.no_nis
-        self.imu_list = self.inputs.imu.tolist()    # (N, 4, 3) nested lists: f_b, w_b, f_t, w_t
-        self.time_list = self.inputs.time.tolist()
+        # x's entries subtracted from the columns of inputs.step: the biases, else an angle slot (always 0)
+        self.step_bias = np.array([6] * 3 + list(range(21, 24)) + list(range(15, 18)) + list(range(12, 15)) + [6] * 3)
         nz = self.options.noise                    # magnetometer_sigma's coefficients, squared
         self.sig_floor2 = (nz.mag_noise_uT * self.unit_per_uT) ** 2
         self.sig_earth2, self.sig_magnet2 = nz.mag_earth_relative**2, nz.mag_magnet_relative**2
-        self.sig_coef = np.array([0.0, self.sig_earth2])   # [c_m^2 s^2, c_e^2], the first set per sample
+        self.sig_coef = np.array([[0.0], [self.sig_earth2]])   # [c_m^2 s^2, c_e^2], the first set per sample
         self.gap_pending_b = self.gap_pending_t = False
         self.n_gap_resets = 0
 
@@ -684,31 +713,21 @@ class ErrorStateEkf:
 
     def propagate(self, k: int) -> None:
         """Time update from sample k-1 to k (state and covariance)."""
-        inp, x = self.inputs, self.x
-        tl = self.time_list
-        dt = tl[k] - tl[k - 1]                     # a Python float: numpy scalars are slow in float arithmetic
-        # Both samples' four inputs, bias-corrected, on floats.
-        xl = x[0:N_STATE].tolist()
-        bgt, bat, bgb = xl[12:15], xl[15:18], xl[21:24]      # BG_T, BA_T, BG_B
-        imu = self.imu_list
-        fb0, wb0, ft0, wt0 = imu[k - 1]
-        fb1, wb1, ft1, wt1 = imu[k]
-        wb0 = [a - b for a, b in zip(wb0, bgb)]
-        wb1 = [a - b for a, b in zip(wb1, bgb)]
-        ft0 = [a - b for a, b in zip(ft0, bat)]
-        ft1 = [a - b for a, b in zip(ft1, bat)]
-        wt0 = [a - b for a, b in zip(wt0, bgt)]
-        wt1 = [a - b for a, b in zip(wt1, bgt)]
+        x = self.x
+        # Both samples' inputs, bias-corrected, their times and gap ages, as floats: one
+        # subtraction (x's angle slots are zero: the columns without a bias take one).
+        u0, u1 = (self.inputs.step[k - 1:k + 1] - x.take(self.step_bias)).tolist()
+        dt = u1[12] - u0[12]                      # a Python float: numpy scalars are slow in float arithmetic
+        pv = x[0:6].tolist()
         R_bt0 = self.R_bt
         # F is re-linearised every `relinearize_every` samples: it changes little in 17 ms.
         relin = self.Phi is None or k % self.options.relinearize_every == 0
-        age_b, age_t = max(inp.age_b_list[k - 1], inp.age_b_list[k]), max(inp.age_t_list[k - 1], inp.age_t_list[k])
+        age_b, age_t = max(u0[13], u1[13]), max(u0[14], u1[14])
         hold = self.options.gap_hold_s
         coast_b, coast_t = age_b * dt > hold, age_t * dt > hold
         if coast_b or coast_t:
             relin = relin and not (coast_b and coast_t)
-        out = _strapdown_lists(xl[0:3], xl[3:6], R_bt0, self.R_gb, fb0, wb0, ft0, wt0, fb1, wb1, ft1, wt1,
-                               dt, self.full, relin)
+        out = _strapdown_core(pv[0:3], pv[3:6], R_bt0, self.R_gb, u0, u1, dt, self.full, relin)
         if coast_b or coast_t:
             # Held inputs no longer trusted: coast (see EkfOptions.gap_hold_s).
             x[P_TB] += x[V_TB] * dt
@@ -719,8 +738,7 @@ class ErrorStateEkf:
             x[0:6] = out[0] + out[1]              # p_tb, v_tb (lists)
             self.R_bt, self.R_gb = out[2], out[3]
         if relin:
-            self._linearize(out[4], R_bt0, [0.5 * (a + b) for a, b in zip(wt0, wt1)],
-                            [0.5 * (a + b) for a, b in zip(wb0, wb1)])
+            self._linearize(out[4], out[5], out[6], out[7])
         qn = self.qn
         if age_b or age_t:
             qn = self._gap_noise(age_b * dt, age_t * dt, dt)
@@ -740,30 +758,29 @@ class ErrorStateEkf:
         q[6:9] += (o.gap_angular_acc * age_t) ** 2 * dt
         return q
 
-    def _linearize(self, jac, R_bt, w_t, w_b) -> None:
+    def _linearize(self, jac, Rf, w_t, w_b) -> None:
         """Fill the error dynamics A (24 x 24) and the noise input map G (24 x 12).
 
-        A holds the relative acceleration's Jacobians and the error-angle
-        dynamics of :func:`fgtrack.models.kinematics.relative_angular_velocity`:
+        A holds the relative acceleration's Jacobians ``jac`` (row-major lists
+        from :func:`_strapdown_core`: w.r.t. p, v, θ_bt, b_gb; w.r.t. b_at it is
+        ``-R_bt``, ``Rf`` being R_bt row-major) and the error-angle dynamics of
+        :func:`fgtrack.models.kinematics.relative_angular_velocity`:
         ``dθ_bt' = -[w_t]x dθ_bt - db_gt + R_bt^T db_gb``, ``dθ_gb' = -[w_b]x dθ_gb - db_gb``.
         Gyroscope noise enters like the bias errors, accelerometer noise through
         R_bt (target) and -I (base). (The noise of the differenced base rates in
         the angular-acceleration term is left out: it is anti-correlated from
-        sample to sample and does not accumulate.)
+        sample to sample and does not accumulate.) A and G are views of one
+        buffer, so every entry that changes is written by one ``put``.
         """
-        A, Gn = self.A, self.Gn
-        A[V_TB, P_TB] = jac.p
-        A[V_TB, V_TB] = jac.v
-        A[V_TB, TH_BT] = jac.theta_bt
-        A[V_TB, BA_T] = jac.target_acc_bias
-        A[V_TB, BG_B] = jac.base_gyr_bias
-        R_tb = R_bt.T
-        A[TH_BT, TH_BT] = _skew3(-w_t[0], -w_t[1], -w_t[2])
-        A[TH_BT, BG_B] = R_tb
-        A[TH_GB, TH_GB] = _skew3(-w_b[0], -w_b[1], -w_b[2])
-        Gn[V_TB, 0:3] = R_bt
-        Gn[V_TB, 9:12] = jac.base_gyr_bias
-        Gn[TH_BT, 9:12] = R_tb
+        d_p, d_v, d_th, d_bg = jac
+        R_tb = Rf[0::3] + Rf[1::3] + Rf[2::3]
+        t0, t1, t2 = w_t
+        b0, b1, b2 = w_b
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = Rf
+        self.AG.put(self.lin_idx, [*d_p, *d_v, *d_th, -r0, -r1, -r2, -r3, -r4, -r5, -r6, -r7, -r8, *d_bg,
+                                   0.0, t2, -t1, -t2, 0.0, t0, t1, -t0, 0.0, *R_tb,          # [-w_t]x, R_bt^T
+                                   0.0, b2, -b1, -b2, 0.0, b0, b1, -b0, 0.0,                 # [-w_b]x
+                                   *Rf, *d_bg, *R_tb])                                       # G
 
     def _propagate_covariance(self, dt: float, qn: np.ndarray, fresh: bool) -> None:
         """P <- Phi P Phi^T + Q with Phi = I + A dt + (A dt)^2 / 2 on the 24 kinematic states.
@@ -774,18 +791,17 @@ class ErrorStateEkf:
         """
         if fresh or dt != self.dt_lin or qn is not self.qn_lin:
             Ad = self.A * dt
-            self.Phi = self.eye + Ad + 0.5 * (Ad @ Ad)
-            self.Q = ((self.Gn * qn) @ self.Gn.T + self.q_walk) * dt
+            self.Phi = self.eye + Ad + 0.5 * Ad.dot(Ad)
+            self.PhiT = self.Phi.T.copy()
+            self.Q = ((self.Gn * qn).dot(self.Gn.T) + self.q_walk) * dt
             self.dt_lin, self.qn_lin = dt, qn
         Phi, P = self.Phi, self.P
         if self.layout.calibrate:
             c = N_STATE
-            T = Phi @ P[:c]                        # (24, n): the kinematic rows, then their columns
-            Pnn = T[:, :c] @ Phi.T
-            Pnn += self.Q
-            P[:c, :c] = Pnn
-            P[:c, c:] = T[:, c:]
-            P[c:, :c] = T[:, c:].T
+            Pk = P[:c]
+            Pk[:] = Phi.dot(Pk)                   # the kinematic rows ...
+            np.add(Pk[:, :c].dot(self.PhiT), self.Q, out=Pk[:, :c])     # ... then their columns
+            P[c:, :c] = Pk[:, c:].T
         else:
             self.P = Phi @ P @ Phi.T + self.Q
 
@@ -827,7 +843,7 @@ class ErrorStateEkf:
         else:
             if use_mag:
                 use[:m0] = True
-            key = (use_mag, bool(use[m0]), bool(use[m0 + 3]), bool(use[m0 + 6]))
+            key = (use_mag, self.acc_b_used, self.acc_mode != ACC_NONE, self.zupt_flag)
             idx = self.idx_of.get(key)
             if idx is None:
                 idx = self.idx_of[key] = np.flatnonzero(use)
@@ -835,8 +851,8 @@ class ErrorStateEkf:
             return
         P = self.P
         Hs = self.H.take(idx, axis=0)
-        HPs = Hs @ P
-        S = HPs @ Hs.T
+        HPs = Hs.dot(P)
+        S = HPs.dot(Hs.T)
         S.reshape(-1)[:: idx.size + 1] += self.Rv.take(idx)      # S is a fresh C-contiguous array: a view
         r = self.r.take(idx)
         # Gates drop rows (rarely): mags first in idx, then acc and zupt rows.
@@ -851,8 +867,8 @@ class ErrorStateEkf:
             if not keep.any():
                 return
         X = _solve_spd(S, HPs)                     # S^-1 H P, (m, n)
-        dx = r @ X
-        D = HPs.T @ X
+        dx = r.dot(X)
+        D = HPs.T.dot(X)
         P = np.subtract(P, D, out=D)               # P - H^T S^-1 H P, in the fresh product's buffer
         self.n_updates += 1
         if self.n_updates % 8 == 0:
@@ -870,32 +886,28 @@ class ErrorStateEkf:
     def _fill_mag(self, k: int) -> None:
         """MAG rows of H, r and R (model noise from :func:`magnetometer_sigma`)."""
         params = self.params_earth if self.lost else self.params
-        x = self.x
-        MW, zl = _mag_products(x[P_TB], self.R_bt, self.R_gb, x[B_G], params, self.mag_const)
         s = params.moment_scale
+        s1 = self.s1
+        s1[0] = s
+        MW, zl = _mag_products(self.x[P_TB], self.R_bt, self.R_gb, self.x[B_G], params, self.mag_const, s1)
         Hm, lay = self.Hm, self.layout
+        self.Hm_state[:] = MW[:, :, :N_STATE]       # MW's first columns are laid out like the state
         if self.lost:
             # No fix: the magnet's terms are unknown, the earth field's are kept.
             Hm[:, :, P_TB] = 0.0
             Hm[:, :, TH_BT] = 0.0
-            Hm[:, :, B_G] = MW[:, :, 9:12]
-        else:
-            Hm[:, :, P_TB] = MW[:, :, 0:3]
-            Hm[:, :, 6:12] = MW[:, :, 6:12]       # TH_BT, B_G
-        Hm[:, :, TH_GB] = MW[:, :, 12:15]
         if lay.calibrate:
             # d y_li / d A_l[i, j] = (R_bl^T z_l)_j: the only non-zero entries of the calibration block.
             self.H_cal[:] = zl[:, None, :]
-            Hm[:, :, self.ms_slice] = 0.0 if self.lost else MW[:, :, 15:16]
+            self.Hm_ms[:] = 0.0 if self.lost else MW[:, :, _W_DS:_W_DS + 1]
         # magnetometer_sigma(earth, magnet)^2 from the squared norms of MW's last two columns
-        sq = MW[:, :, 15:17]
-        sq = (sq * sq).sum(axis=1)                 # (L, 2): |d_s|^2, |earth|^2
+        sq = MW[:, :, _W_DS:]
         coef = self.sig_coef
-        coef[0] = self.sig_magnet2 * s * s
-        self.Rv_mag[:] = (sq @ coef + self.sig_floor2)[:, None]
+        coef[0, 0] = self.sig_magnet2 * s * s
+        np.add((sq * sq).sum(axis=1).dot(coef), self.sig_floor2, out=self.Rv_mag)
         if self.lost:
             self.Rv_mag += self.lost_var
-        self.r_mag[:] = self.inputs.mag[k] - (MW[:, :, 16] + s * MW[:, :, 15])
+        np.subtract(self.inputs.mag[k], sq @ s1, out=self.r_mag)
 
     def _gate_mags(self, k: int, S: np.ndarray, idx: np.ndarray):
         """Chi-square gate per magnetometer on its valid axes.
@@ -923,8 +935,8 @@ class ErrorStateEkf:
             r = np.where(valid, self.r_mag, 0.0)
             dof = valid.sum(axis=1)
             thr = self.dof_threshold[dof]
-        d2 = (r[:, None, :] @ _inv(blocks, signature="d->d") @ r[..., None])[:, 0, 0]
-        if complete and self.n_rejecting == 0 and d2.max() <= thr:
+        d2 = (_solve1(blocks, r, signature="dd->d") * r).sum(axis=1)      # r^T B^-1 r per magnetometer
+        if complete and self.n_rejecting == 0 and max(d2.tolist()) <= thr:
             # The common case: every magnetometer present and consistent.
             self.mag_status, self.mag_nis = self.all_accepted, d2
             self.disturbed = self.no_disturbed
@@ -1124,16 +1136,17 @@ class ErrorStateEkf:
     def _fill_acc(self, k: int) -> None:
         """ACC rows: base inclination; target inclination or the relative model."""
         inp, x = self.inputs, self.x
-        b = slice(self.m_mag, self.m_mag + 3)
         t = slice(self.m_mag + 3, self.m_mag + 6)
         H, r, Rv, use = self.H, self.r, self.Rv, self.use
         self.acc_mode = ACC_NONE
-        if inp.inc_b_list[k]:
+        self.acc_b_used = inp.inc_b_list[k]
+        if self.acc_b_used:
             h, H_gb, _ = _inclination_rows(self.R_gb, self.gravity)
-            H[b, TH_GB] = H_gb                     # the only non-zero block of these rows
-            r[b] = inp.f_b[k] - h
-            Rv[b] = inp.sigma_inc_b[k] ** 2
-            use[b] = True
+            Hb, rb, Rvb, useb = self.acc_b_views
+            Hb[:] = H_gb                           # the only non-zero block of these rows
+            np.subtract(inp.f_b[k], h, out=rb)
+            Rvb[:] = inp.sigma_inc_b[k] ** 2
+            useb[:] = True
         if inp.relative_list[k]:
             h, H_bt, H_b = relative_accelerometer_model(self.R_bt, inp.f_b[k], x[BA_T], jacobians=True)
             H[t, TH_GB] = 0.0
@@ -1145,21 +1158,19 @@ class ErrorStateEkf:
             use[t] = True
         elif inp.inc_t_list[k]:
             h, H_gb, H_bt = _inclination_rows(self.R_gb, self.gravity, self.R_bt, x[BA_T])
-            H[t, TH_GB] = H_gb
-            H[t, TH_BT] = H_bt
-            H[t, BA_T] = _I3                       # inclination_model's H_bias
-            r[t] = inp.f_t[k] - h
-            Rv[t] = inp.sigma_inc_t[k] ** 2
+            Ht_gb, Ht_bt, Ht_ba, rt, Rvt, uset = self.acc_t_views
+            Ht_gb[:] = H_gb
+            Ht_bt[:] = H_bt
+            Ht_ba[:] = _I3                         # inclination_model's H_bias
+            np.subtract(inp.f_t[k], h, out=rt)
+            Rvt[:] = inp.sigma_inc_t[k] ** 2
             self.acc_mode = ACC_INCLINATION
-            use[t] = True
+            uset[:] = True
 
     def _fill_zupt(self) -> None:
-        """ZUPT rows: v_tb = 0."""
-        i = slice(self.m_mag + 6, self.m_mag + 9)
-        h, H_v = zero_velocity_model(self.x[V_TB], jacobians=True)
-        self.H[i, V_TB] = H_v                      # the only non-zero block of these rows
-        self.r[i] = -h
-        self.Rv[i] = self.options.zupt_sigma**2
+        """ZUPT rows: v_tb = 0 (their H and R are constant, written by _allocate)."""
+        i = self.zupt_rows
+        np.negative(zero_velocity_model(self.x[V_TB]), out=self.r[i])
         self.use[i] = True
 
     def _inject(self, dx: np.ndarray) -> None:
@@ -1171,31 +1182,26 @@ class ErrorStateEkf:
         less than its rounding over a few samples).
         """
         x = self.x
-        x += dx                                   # vectors, biases and calibration in one go
+        x += dx * self.inject_mask                # vectors, biases and calibration in one go
         if self.lost:
             x[P_TB], x[V_TB] = self.p_hold, 0.0   # held (see update): nothing measures them
         dl = dx[6:21].tolist()
         d_bt, d_gb = dl[0:3], dl[12:15]           # TH_BT, TH_GB
-        self.R_bt = self.R_bt @ exp_so3_floats(*d_bt)
-        self.R_gb = self.R_gb @ exp_so3_floats(*d_gb)
-        x[TH_BT] = 0.0
-        x[TH_GB] = 0.0
+        self.R_bt = self.R_bt.dot(exp_so3_floats(*d_bt))
+        self.R_gb = self.R_gb.dot(exp_so3_floats(*d_gb))
         if self.layout.calibrate:
             self.params.moment_scale = x.item(self.ms_slice.start)
         P = self.P
         for sl, d in ((TH_BT, d_bt), (TH_GB, d_gb)):
             if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] > 1e-6:
                 G = _I3 - 0.5 * _skew3(*d)
-                P[sl] = G @ P[sl]
-                P[:, sl] = P[:, sl] @ G.T
-
-
-
+                P[sl] = G.dot(P[sl])
+                P[:, sl] = P[:, sl].dot(G.T)
 
 
 def _rel_acc(p, v, R, ft, fb, w, wd, full):
-    """:func:`fgtrack.models.kinematics.relative_acceleration` on floats (lists), one sample."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    """:func:`fgtrack.models.kinematics.relative_acceleration` on floats (lists; R row-major), one sample."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
     a0 = r00 * ft[0] + r01 * ft[1] + r02 * ft[2] - fb[0]
     a1 = r10 * ft[0] + r11 * ft[1] + r12 * ft[2] - fb[1]
     a2 = r20 * ft[0] + r21 * ft[1] + r22 * ft[2] - fb[2]
@@ -1224,60 +1230,88 @@ def _strapdown_single(p, v, R_bt, R_gb, u0: ImuPair, u1: ImuPair, dt: float, ful
 
 
 def _strapdown_lists(pl, vl, R_bt, R_gb, fb0, wb0, ft0, wt0, fb1, wb1, ft1, wt1, dt, full, jacobians):
-    """:func:`_strapdown_single` with the vectors given as lists of three floats (the filter's loop).
+    """:func:`_strapdown_single` with the vectors given as lists of three floats.
 
-    Returns p and v as lists too.
+    Returns p and v as lists too, the Jacobians as :class:`AccelerationJacobians`.
     """
-    wd = [(b - a) / dt for a, b in zip(wb0, wb1)]
-    wbm = [0.5 * (a + b) for a, b in zip(wb0, wb1)]
-    wtm = [0.5 * (a + b) for a, b in zip(wt0, wt1)]
+    out = _strapdown_core(pl, vl, R_bt, R_gb, fb0 + wb0 + ft0 + wt0, fb1 + wb1 + ft1 + wt1, dt, full, jacobians)
+    if not jacobians:
+        return out[:4]
+    d_p, d_v, d_theta, d_bg = (np.array(j).reshape(3, 3) for j in out[4])
+    return out[:4] + (AccelerationJacobians(p=d_p, v=d_v, theta_bt=d_theta, target_acc_bias=-R_bt,
+                                            base_gyr_bias=d_bg),)
+
+
+_ZERO9 = [0.0] * 9
+
+
+def _strapdown_core(pl, vl, R_bt, R_gb, u0, u1, dt, full, jacobians):
+    """The filter's strapdown step on floats: ``u0``, ``u1`` are the bias-corrected inputs of both samples.
+
+    ``u`` lists ``f_b, w_b, f_t, w_t`` (12 floats, more are ignored). Returns
+    ``p1, v1`` (lists), ``R_bt1, R_gb1`` (arrays), and with ``jacobians`` the
+    relative acceleration's Jacobians w.r.t. p, v, θ_bt and b_gb as row-major
+    lists of 9 floats (w.r.t. b_at it is ``-R_bt``), R_bt the same way and the
+    mean rates w_t, w_b over the interval (bias-corrected).
+    """
+    fb0, wb0, ft0, wt0 = u0[0:3], u0[3:6], u0[6:9], u0[9:12]
+    fb1, wb1, ft1, wt1 = u1[0:3], u1[3:6], u1[6:9], u1[9:12]
+    # unrolled: list comprehensions cost more than the arithmetic here
+    a0_, a1_, a2_ = wb0
+    b0_, b1_, b2_ = wb1
+    wd = [(b0_ - a0_) / dt, (b1_ - a1_) / dt, (b2_ - a2_) / dt]
+    wbm = [0.5 * (a0_ + b0_), 0.5 * (a1_ + b1_), 0.5 * (a2_ + b2_)]
+    wtm = [0.5 * (wt0[0] + wt1[0]), 0.5 * (wt0[1] + wt1[1]), 0.5 * (wt0[2] + wt1[2])]
     h = 0.5 * dt
-    R_gb1 = R_gb @ exp_so3_floats(dt * wbm[0], dt * wbm[1], dt * wbm[2])
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R = R_bt.tolist()
+    R_gb1 = R_gb.dot(exp_so3_floats(dt * wbm[0], dt * wbm[1], dt * wbm[2]))
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R = R_bt.ravel().tolist()
     # relative rate w_t - R_bt^T w_b at the start, then at the midpoint with R predicted there
     x0, x1, x2 = wb0
-    e = exp_so3_floats(h * (wt0[0] - (r00 * x0 + r10 * x1 + r20 * x2)),
-                       h * (wt0[1] - (r01 * x0 + r11 * x1 + r21 * x2)),
-                       h * (wt0[2] - (r02 * x0 + r12 * x1 + r22 * x2))).ravel().tolist()
+    e = exp_so3_list(h * (wt0[0] - (r00 * x0 + r10 * x1 + r20 * x2)),
+                     h * (wt0[1] - (r01 * x0 + r11 * x1 + r21 * x2)),
+                     h * (wt0[2] - (r02 * x0 + r12 * x1 + r22 * x2)))
     # R_mid^T w_bm with R_mid = R_bt Exp(.): Exp(.)^T (R_bt^T w_bm), on floats
     x0, x1, x2 = wbm
     c0, c1, c2 = r00 * x0 + r10 * x1 + r20 * x2, r01 * x0 + r11 * x1 + r21 * x2, r02 * x0 + r12 * x1 + r22 * x2
-    R_bt1 = R_bt @ exp_so3_floats(dt * (wtm[0] - (e[0] * c0 + e[3] * c1 + e[6] * c2)),
-                         dt * (wtm[1] - (e[1] * c0 + e[4] * c1 + e[7] * c2)),
-                         dt * (wtm[2] - (e[2] * c0 + e[5] * c1 + e[8] * c2)))
-    a0 = _rel_acc(pl, vl, R, ft0, fb0, wb0, wd, full)
-    pp = [pi + dt * vi + 0.5 * dt * dt * ai for pi, vi, ai in zip(pl, vl, a0)]
-    vp = [vi + dt * ai for vi, ai in zip(vl, a0)]
-    a1 = _rel_acc(pp, vp, R_bt1.tolist(), ft1, fb1, wb1, wd, full)
+    R_bt1 = R_bt.dot(exp_so3_floats(dt * (wtm[0] - (e[0] * c0 + e[3] * c1 + e[6] * c2)),
+                                    dt * (wtm[1] - (e[1] * c0 + e[4] * c1 + e[7] * c2)),
+                                    dt * (wtm[2] - (e[2] * c0 + e[5] * c1 + e[8] * c2))))
+    a0 = a00, a01, a02 = _rel_acc(pl, vl, R, ft0, fb0, wb0, wd, full)
+    p0_, p1_, p2_ = pl
+    v0_, v1_, v2_ = vl
+    hdt2 = 0.5 * dt * dt
+    pp = [p0_ + dt * v0_ + hdt2 * a00, p1_ + dt * v1_ + hdt2 * a01, p2_ + dt * v2_ + hdt2 * a02]
+    vp = [v0_ + dt * a00, v1_ + dt * a01, v2_ + dt * a02]
+    a10, a11, a12 = _rel_acc(pp, vp, R_bt1.ravel().tolist(), ft1, fb1, wb1, wd, full)
     c = dt * dt / 6.0
-    p1 = [pi + dt * vi + c * (2.0 * ai + bi) for pi, vi, ai, bi in zip(pl, vl, a0, a1)]
-    v1 = [vi + h * (ai + bi) for vi, ai, bi in zip(vl, a0, a1)]
+    p1 = [p0_ + dt * v0_ + c * (2.0 * a00 + a10), p1_ + dt * v1_ + c * (2.0 * a01 + a11),
+          p2_ + dt * v2_ + c * (2.0 * a02 + a12)]
+    v1 = [v0_ + h * (a00 + a10), v1_ + h * (a01 + a11), v2_ + h * (a02 + a12)]
     if not jacobians:
         return p1, v1, R_bt1, R_gb1
-    # On floats, with [a]x [b]x = b a^T - (a.b) I:  d_theta = -R [f]x (columns R (e_j x f) ...)
+    # With [a]x [b]x = b a^T - (a.b) I:  d_theta = -R [f]x (columns R (e_j x f) ...)
     f0, f1, f2 = ft0
-    d_theta = np.array([[r02 * f1 - r01 * f2, r00 * f2 - r02 * f0, r01 * f0 - r00 * f1],
-                        [r12 * f1 - r11 * f2, r10 * f2 - r12 * f0, r11 * f0 - r10 * f1],
-                        [r22 * f1 - r21 * f2, r20 * f2 - r22 * f0, r21 * f0 - r20 * f1]])
+    d_theta = [r02 * f1 - r01 * f2, r00 * f2 - r02 * f0, r01 * f0 - r00 * f1,
+               r12 * f1 - r11 * f2, r10 * f2 - r12 * f0, r11 * f0 - r10 * f1,
+               r22 * f1 - r21 * f2, r20 * f2 - r22 * f0, r21 * f0 - r20 * f1]
     if full:
         w0, w1, w2 = wb0
         d0, d1, d2 = wd
         n2 = w0 * w0 + w1 * w1 + w2 * w2
-        d_p = np.array([[n2 - w0 * w0, d2 - w0 * w1, -d1 - w0 * w2],       # -([wd]x + w w^T - |w|^2 I)
-                        [-d2 - w1 * w0, n2 - w1 * w1, d0 - w1 * w2],
-                        [d1 - w2 * w0, -d0 - w2 * w1, n2 - w2 * w2]])
-        d_v = _skew3(-2.0 * w0, -2.0 * w1, -2.0 * w2)
+        d_p = [n2 - w0 * w0, d2 - w0 * w1, -d1 - w0 * w2,       # -([wd]x + w w^T - |w|^2 I)
+               -d2 - w1 * w0, n2 - w1 * w1, d0 - w1 * w2,
+               d1 - w2 * w0, -d0 - w2 * w1, n2 - w2 * w2]
+        d_v = [0.0, 2.0 * w2, -2.0 * w1, -2.0 * w2, 0.0, 2.0 * w0, 2.0 * w1, -2.0 * w0, 0.0]   # [-2w]x
         p0, p1_, p2 = pl
         q = [w1 * p2 - w2 * p1_, w2 * p0 - w0 * p2, w0 * p1_ - w1 * p0]
         c0, c1, c2 = [2.0 * a + b for a, b in zip(vl, q)]
         wp = w0 * p0 + w1 * p1_ + w2 * p2
-        d_bg = np.array([[wp - p0 * w0, c2 - p0 * w1, -c1 - p0 * w2],      # -([c]x + p w^T - (w.p) I)
-                         [-c2 - p1_ * w0, wp - p1_ * w1, c0 - p1_ * w2],
-                         [c1 - p2 * w0, -c0 - p2 * w1, wp - p2 * w2]])
+        d_bg = [wp - p0 * w0, c2 - p0 * w1, -c1 - p0 * w2,      # -([c]x + p w^T - (w.p) I)
+                -c2 - p1_ * w0, wp - p1_ * w1, c0 - p1_ * w2,
+                c1 - p2 * w0, -c0 - p2 * w1, wp - p2 * w2]
     else:
-        d_p = d_v = d_bg = np.zeros((3, 3))
-    return p1, v1, R_bt1, R_gb1, AccelerationJacobians(p=d_p, v=d_v, theta_bt=d_theta, target_acc_bias=-R_bt,
-                                                       base_gyr_bias=d_bg)
+        d_p = d_v = d_bg = _ZERO9
+    return p1, v1, R_bt1, R_gb1, (d_p, d_v, d_theta, d_bg), R, wtm, wbm
 
 
 def _inclination_rows(R_gb, gravity: float, R_bt=None, bias=None):
@@ -1285,29 +1319,64 @@ def _inclination_rows(R_gb, gravity: float, R_bt=None, bias=None):
 
     ``R^T (0, 0, g)`` is g times R's last row; fewer numpy calls (tested against the model).
     """
-    g_x = gravity * (R_gb[2] if R_bt is None else R_gb[2] @ R_bt)
+    g_x = gravity * (R_gb[2] if R_bt is None else R_gb[2].dot(R_bt))
     S = _skew3(*g_x.tolist())
     if R_bt is None:
         return g_x, S, None
-    return g_x + bias, S @ R_bt.T, S
+    return g_x + bias, S.dot(R_bt.T), S
 
 
 def _skew3(x: float, y: float, z: float) -> np.ndarray:
     return np.array([0.0, -z, y, z, 0.0, -x, -y, x, 0.0]).reshape(3, 3)
 
 
+#: Columns of :func:`_mag_products`' work buffer ``W`` and of its product ``MW``: the first 24 are
+#: laid out like the kinematic error state (so they are H's magnetometer rows as they stand), then
+#: the dipole's field gradient J, the field per unit moment scale and the earth-field part.
+_W_J, _W_DS, _W_EARTH, _W_COLS = slice(24, 27), 27, 28, 29
+
+
+def _mag_linear_map() -> np.ndarray:
+    """(18, 20): from the entries of ``r [r, m]^T`` (row-major, (3, 6)) to those of
+    ``3 r r^T - (r.r) I`` (9), ``r.r``, ``r m^T + m r^T + (r.m) I`` (9) and ``r.m``."""
+    T = np.zeros((3, 6, 20))
+    for i in range(3):
+        for j in range(3):
+            T[i, j, 3 * i + j] += 3.0                  # 3 r_i r_j
+            T[i, 3 + j, 10 + 3 * i + j] += 1.0         # r_i m_j
+            T[j, 3 + i, 10 + 3 * i + j] += 1.0         # m_i r_j
+        T[i, i, 9] = T[i, 3 + i, 19] = 1.0            # traces
+        for a in range(3):
+            T[i, i, 4 * a] -= 1.0                      # - (r.r) delta_ab
+            T[i, 3 + i, 10 + 4 * a] += 1.0             # + (r.m) delta_ab
+    return T.reshape(18, 20)
+
+
+_MAG_T = _mag_linear_map()
+
+
 def _mag_constants(params: MagneticParams) -> tuple:
-    """The parts of :func:`_mag_rows` that do not change while the filter runs (geometry of the setup).
+    """The parts of :func:`_mag_products` that do not change while the filter runs (geometry of the setup).
 
     ``C = [m_t, pos, -[pos]x, -[m_t]x]`` (3, 8): one product ``R_bt @ C`` rotates them all;
-    ``W`` (L, 3, 17) is the work buffer of the right-hand sides that the calibration maps multiply.
+    ``W`` (L, 3, 29) is the work buffer of the right-hand sides that the calibration maps multiply
+    (its columns of states the field does not depend on stay zero).
     """
     R_bl = np.ascontiguousarray(params.mag_rotation, dtype=float)
     m_t = params.magnet_rotation @ params.magnet_moment
     pos = np.asarray(params.magnet_position, dtype=float)
     C = np.concatenate([m_t[:, None], pos[:, None], -skew(pos), -skew(m_t)], axis=1)
-    W = np.zeros((len(R_bl), 3, 17))
-    return R_bl, np.ascontiguousarray(np.swapaxes(R_bl, -1, -2)), C, np.asarray(params.mag_position, dtype=float), W
+    L = len(R_bl)
+    W = np.zeros((L, 3, _W_COLS))
+    views = tuple(W[:, :, c] for c in (_W_J, P_TB, TH_BT, B_G, TH_GB, _W_DS, _W_EARTH, slice(_W_DS, None)))
+    # (3 L, .) views of the blocks that multiply one matrix shared by all magnetometers (2-D products)
+    flat = tuple(v.reshape(3 * L, -1) for v in (views[0], views[1], views[2], views[5]))
+    R_blT = np.ascontiguousarray(np.swapaxes(R_bl, -1, -2))
+    R_blT_diag = np.zeros((3 * L, 3 * L))          # block diagonal: all R_bl^T W_l in one 2-D product
+    for l in range(L):
+        R_blT_diag[3 * l:3 * l + 3, 3 * l:3 * l + 3] = R_blT[l]
+    return (R_bl, R_blT, C, np.asarray(params.mag_position, dtype=float), W, views, np.zeros((L, 6)), flat,
+            R_blT_diag)
 
 
 def _mag_rows(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = None):
@@ -1317,51 +1386,60 @@ def _mag_rows(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = 
     dθ_bt, dθ_gb, B_g (L, 3, 3) each and the moment scale (L, 3, 1), and
     ``R_bl^T z_l`` (L, 3), which the calibration entries multiply.
     ``const`` is :func:`_mag_constants` of ``params`` (computed here if None).
-    Written for few numpy calls (their overhead dominates at these sizes): every
-    output but ``zl`` is ``M_l @ (something)``, so the somethings are gathered in
-    one buffer and multiplied by ``M = A_l R_bl^T`` at once.
     """
     MW, zl = _mag_products(p, R_bt, R_gb, B_g, params, const)
     s = params.moment_scale
-    earth = MW[:, :, 16]
-    y = earth + s * MW[:, :, 15]
-    return y, earth, MW[:, :, 0:3], MW[:, :, 6:9], MW[:, :, 12:15], MW[:, :, 9:12], MW[:, :, 15:16], zl
+    earth = MW[:, :, _W_EARTH]
+    y = earth + s * MW[:, :, _W_DS]
+    return (y, earth, MW[:, :, P_TB], MW[:, :, TH_BT], MW[:, :, TH_GB], MW[:, :, B_G],
+            MW[:, :, _W_DS:_W_DS + 1], zl)
 
 
-def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = None):
-    """The core of :func:`_mag_rows`: ``M_l @ [G, J, -(G [pm]x + J [m_b]x) R_bt, R_gb^T, [B_b]x, J m_t, B_b]``.
+def _mag_products(p, R_bt, R_gb, B_g, params: MagneticParams, const: tuple | None = None, s1=None):
+    """The core of :func:`_mag_rows`: ``M_l @ W_l`` with ``M_l = A_l R_bl^T``, for every magnetometer.
 
-    Returns that (L, 3, 17) product (columns 0:3 d/dp_tb, 6:9 d/dθ_bt, 9:12
-    d/dB_g, 12:15 d/dθ_gb, 15 d/ds, 16 the earth-field part) and ``zl`` (L, 3).
+    (2-D products use ``ndarray.dot``: the same BLAS call as ``@`` at half its call overhead.)
+
+    ``W_l`` has, in the columns of the error state, ``G`` (d/dp_tb),
+    ``-(G [pm]x + J [m_b]x)`` rotated (d/dθ_bt), ``R_gb^T`` (d/dB_g) and
+    ``[B_b]x`` (d/dθ_gb), zeros elsewhere, then ``J``, ``J m_t`` (d/ds) and
+    ``B_b`` (columns ``_W_J``, ``_W_DS``, ``_W_EARTH``). Returns that
+    (L, 3, 29) product and ``zl = R_bl^T z_l`` (L, 3). Written for few numpy
+    calls: their overhead, not the arithmetic, is the cost at these sizes.
+    ``s1`` is ``[moment_scale, 1]`` if the caller has it as an array.
     """
     if const is None:
         const = _mag_constants(params)
-    R_bl, R_blT, C, mag_pos, W = const
+    R_bl, R_blT, C, mag_pos, W, (W_J, W_p, W_bt, W_B, W_gb, W_ds, W_earth, W_tail), V, flat, R_blT_diag = const
+    J2, G2, W_bt2, W_ds2 = flat
+    L = len(mag_pos)
     k, s = params.field_scale, params.moment_scale
-    RC = R_bt @ C
+    RC = R_bt.dot(C)
     m_tb = RC[:, 0]
     r = (p + RC[:, 1]) - mag_pos                                      # (L, 3)
-    B_b = B_g @ R_gb
-    rc = r[:, :, None]
-    rr = rc * r[:, None, :]
-    rho2 = r[:, None, :] @ rc                                         # (L, 1, 1)
-    inv5 = k * rho2**-2.5
-    J = np.multiply(3.0 * rr - rho2 * _I3, inv5, out=W[:, :, 3:6])
-    m_b = s * m_tb
-    rmT = rc * m_b                                                    # r m_b^T
-    rm = (r @ m_b)[:, None, None]                                     # r . m_b
-    G = np.multiply(inv5, 3.0 * (rm * _I3 + rmT + rmT.transpose(0, 2, 1)) - (15.0 / rho2) * rm * rr,
-                    out=W[:, :, 0:3])
+    B_b = B_g.dot(R_gb)
+    # J = k/rho^5 (3 r r^T - rho^2 I), G = dJm/dr = 3k/rho^5 (r.m I + r m^T + m r^T - 5 r.m/rho^2 r r^T):
+    # both are linear in the entries of r [r, m_b]^T but for scalar factors, so one product with the
+    # constant _MAG_T gives 3 r r^T - rho^2 I, rho^2, r m^T + m r^T + r.m I and r.m at once.
+    V[:, 3:] = s * m_tb                                              # m_b, in every row
+    V[:, :3] = r
+    O = r[:, :, None] * V[:, None, :]                                 # (L, 3, 6): r r^T | r m_b^T
+    T = O.reshape(-1, 18).dot(_MAG_T)                                 # (L, 20)
+    rho2, rm = T[:, 9:10], T[:, 19:20]
+    inv5 = k * rho2**-2.5                                             # (L, 1)
+    J = np.multiply(T[:, 0:9].reshape(-1, 3, 3), inv5[:, :, None], out=W_J)
+    G = T[:, 10:19].reshape(-1, 3, 3) + ((-5.0 * rm) / rho2)[:, :, None] * O[:, :, 0:3]
+    G = np.multiply(G, (3.0 * inv5)[:, :, None], out=W_p)
     # d y / d θ_bt = -M (G [pm]x + J [m_b]x) R_bt, with skew(R a) R = R skew(a)
-    np.add(G @ RC[:, 2:5], J @ (s * RC[:, 5:8]), out=W[:, :, 6:9])
+    np.add(G2.dot(RC[:, 2:5]), J2.dot(s * RC[:, 5:8]), out=W_bt2)
     b0, b1, b2 = B_b.tolist()
-    W[:, :, 9:12] = R_gb.T
-    W[:, :, 12:15] = _skew3(b0, b1, b2)
-    Jm = J @ m_tb                                                     # (L, 3): field per unit scale
-    W[:, :, 15] = Jm
-    W[:, :, 16] = B_b
-    MW = (params.calibration @ R_blT) @ W                             # (L, 3, 17)
-    zl = ((B_b + s * Jm)[:, None, :] @ R_bl)[:, 0, :]
+    W_B[:] = R_gb.T
+    W_gb[:] = [[0.0, -b2, b1], [b2, 0.0, -b0], [-b1, b0, 0.0]]        # [B_b]x
+    W_ds2[:, 0] = J2.dot(m_tb)                                        # field per unit scale
+    W_earth[:] = B_b
+    RW = R_blT_diag.dot(W.reshape(3 * L, _W_COLS))                    # (3 L, 29)
+    MW = params.calibration @ RW.reshape(L, 3, _W_COLS)               # (L, 3, 29)
+    zl = RW[:, _W_DS:].dot((s, 1.0) if s1 is None else s1).reshape(L, 3)   # R_bl^T (B_b + s J m_t)
     return MW, zl
 
 
@@ -1377,10 +1455,17 @@ def _wahba(v: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
 def _solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
     """``S^-1 B`` for the (symmetric positive definite, well scaled) innovation covariance.
 
-    Through the explicit inverse: for these sizes (m <= 21) LAPACK's solve
-    costs twice the inverse and a product, its fixed overheads dominating.
+    Through the explicit inverse from the Cholesky factor, ``S^-1 = U^-1 U^-T``:
+    for these sizes (m <= 21) LAPACK's solvers cost several times that and a
+    product, their fixed overheads dominating (and the LU inverse twice the
+    Cholesky one). If S is not numerically positive definite, the LU inverse.
     """
-    return _inv(S, signature="d->d") @ B
+    U, info = _potrf(S, lower=0, clean=1)         # S is symmetric: its C order is the Fortran order of S^T = S
+    if info == 0:
+        Ui, info = _trtri(U, lower=0)
+        if info == 0:
+            return Ui.dot(Ui.T).dot(B)
+    return _inv(S, signature="d->d").dot(B)
 
 
 @dataclass(frozen=True)
@@ -1446,8 +1531,9 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate
         ``method="ekf"``; one finite row per sample: ``p_tb``, ``v_tb`` (N, 3),
         ``q_bt``, ``q_gb`` (N, 4), ``earth_field`` (N, 3), ``cov_p_tb``
         (N, 3, 3). ``extra``: ``target_gyr_bias``, ``target_acc_bias``,
-        ``base_gyr_bias`` (N, 3); ``cov_diag`` (N, 24) the error-state
-        variances; ``mag_status`` (N, L) int8 (0 unused, 1 accepted,
+        ``base_gyr_bias`` (N, 3); ``cov_diag`` (N, n) the error-state
+        variances (n = 24, plus 9 L + 1 with ``calibrate``; it and
+        ``cov_p_tb`` are views of one buffer); ``mag_status`` (N, L) int8 (0 unused, 1 accepted,
         2 rejected, 3 inflated), ``mag_nis`` (N, L) the normalised innovation
         squared of each magnetometer (-1 where unused); ``mag_disturbed``
         (N, L) int8: 1 where that magnetometer failed its gate while the others
@@ -1473,49 +1559,67 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate
     return _run(ekf, rec)
 
 
+#: Samples between copies of the per-sample diagnostics from a short list into the output arrays.
+_CHUNK = 1024
+
+
 def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
+    """The loop over the samples. Memory: the output arrays, preallocated, plus a constant."""
     n, L, nx = rec.n, ekf.L, ekf.layout.n
-    out_x = np.empty((n, nx))
-    out_R = []
+    # the state entries written out per sample: p, v, B_g, the three biases (and the moment scale)
+    cols = np.r_[0:6, B_G.start:BA_T.stop, BG_B, ekf.layout.moment_scale if ekf.layout.calibrate else slice(0, 0)]
+    out_x = np.empty((n, len(cols)))
+    out_R = np.empty((n, 2, 3, 3))
     # P's diagonal and its p_tb block, gathered by one take per sample
     pick = np.concatenate([np.arange(nx) * (nx + 1), (np.arange(3)[:, None] * nx + np.arange(3)).ravel()])
     out_P = np.empty((n, nx + 9))
-    status_l, nis_l, disturbed_l = [], [], []
-    acc_mode, zupt, lost = [], [], []
+    status, disturbed = np.empty((n, L), dtype=np.int8), np.empty((n, L), dtype=np.int8)
+    nis = np.empty((n, L))
+    acc_mode, zupt, lost = (np.empty(n, dtype=np.int8) for _ in range(3))
+    # Appending references is cheaper per sample than writing small arrays into rows; the list
+    # is emptied into the arrays every _CHUNK samples, so it does not grow with the recording.
+    chunk, k0 = [], 0
+
+    def flush():
+        sl = slice(k0, k0 + len(chunk))
+        R_bt, R_gb, st, ni, di, am, zu, lo = zip(*chunk)
+        out_R[sl, 0], out_R[sl, 1] = R_bt, R_gb
+        status[sl], nis[sl], disturbed[sl] = st, ni, di
+        acc_mode[sl], zupt[sl], lost[sl] = am, zu, lo
+        chunk.clear()
+        return sl.stop
+
     for k in range(n):
         if k:
             ekf.propagate(k)
         ekf.update(k)
-        out_x[k] = ekf.x
-        out_R.append((ekf.R_bt, ekf.R_gb))         # fresh arrays at every change, never changed in place
-        out_P[k] = ekf.P.take(pick)
-        status_l.append(ekf.mag_status)           # fresh or constant arrays, never changed in place
-        nis_l.append(ekf.mag_nis)
-        disturbed_l.append(ekf.disturbed)
-        acc_mode.append(ekf.acc_mode)
-        zupt.append(ekf.zupt_flag)
-        lost.append(ekf.lost)
+        ekf.x.take(cols, out=out_x[k])
+        ekf.P.take(pick, out=out_P[k])
+        # the arrays referenced are fresh or constant, never changed in place
+        chunk.append((ekf.R_bt, ekf.R_gb, ekf.mag_status, ekf.mag_nis, ekf.disturbed, ekf.acc_mode,
+                      ekf.zupt_flag, ekf.lost))
+        if len(chunk) == _CHUNK:
+            k0 = flush()
+    if chunk:
+        flush()
     inp = ekf.inputs
-    out_R = np.array(out_R, dtype=float).reshape(n, 2, 3, 3)
-    out_cov, cov_p = out_P[:, :nx].copy(), out_P[:, nx:].reshape(n, 3, 3)
-    status = np.array(status_l, dtype=np.int8).reshape(n, L)
-    disturbed = np.array(disturbed_l, dtype=np.int8).reshape(n, L)
-    nis = np.where(status == MAG_UNUSED, -1.0, np.array(nis_l, dtype=float).reshape(n, L))
+    nis[status == MAG_UNUSED] = -1.0
+    # views of one buffer: no copies of the largest outputs
+    out_cov, cov_p = out_P[:, :nx], out_P[:, nx:].reshape(n, 3, 3)
     extra = {
-        "target_gyr_bias": out_x[:, BG_T], "target_acc_bias": out_x[:, BA_T], "base_gyr_bias": out_x[:, BG_B],
+        "target_gyr_bias": out_x[:, 9:12], "target_acc_bias": out_x[:, 12:15], "base_gyr_bias": out_x[:, 15:18],
         "cov_diag": out_cov, "mag_status": status, "mag_nis": nis, "mag_disturbed": disturbed,
-        "acc_mode": np.array(acc_mode, dtype=np.int8), "zupt": np.array(zupt, dtype=np.int8),
-        "lost": np.array(lost, dtype=np.int8),
+        "acc_mode": acc_mode, "zupt": zupt, "lost": lost,
         "visible": inp.visible.astype(np.int8),
         "still_base": inp.still_b.astype(np.int8), "still_target": inp.still_t.astype(np.int8),
     }
     if ekf.layout.calibrate:
-        extra["mag_calibration"] = out_x[-1, ekf.layout.cal].reshape(L, 3, 3)
-        extra["moment_scale"] = out_x[:, ekf.layout.moment_scale.start]
+        extra["mag_calibration"] = ekf.x[ekf.layout.cal].reshape(L, 3, 3).copy()     # at the last sample
+        extra["moment_scale"] = out_x[:, 18]
     return Estimate(
-        time=np.asarray(rec.time, dtype=float), p_tb=out_x[:, P_TB].copy(), v_tb=out_x[:, V_TB].copy(),
+        time=np.asarray(rec.time, dtype=float), p_tb=out_x[:, 0:3].copy(), v_tb=out_x[:, 3:6].copy(),
         q_bt=rot_to_quat(out_R[:, 0]), q_gb=rot_to_quat(out_R[:, 1]), method="ekf",
-        earth_field=out_x[:, B_G].copy(), cov_p_tb=cov_p, extra=extra,
+        earth_field=out_x[:, 6:9].copy(), cov_p_tb=cov_p, extra=extra,
         attrs={"kinematics": ekf.options.kinematics, "magnet_found_at_start": int(ekf.init.magnet_found),
                "magnetometers": ",".join(str(m) for m in (ekf.options.magnetometers or range(rec.setup.n_mag)))},
     )
