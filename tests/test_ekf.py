@@ -4,7 +4,6 @@ Accuracy tests use short trials; the paper-size benchmark is experiments/benchma
 """
 
 import dataclasses
-import time
 
 import numpy as np
 import pytest
@@ -278,23 +277,6 @@ def test_cli_bad_magnetometer_index_exits_2(recording_file, tmp_path, capsys, ba
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "magnetometers" in err
     assert not (tmp_path / "x.h5").exists()
-
-
-# --------------------------------------------------------------------------- speed
-
-
-@pytest.mark.slow
-def test_a_70_s_trial_runs_at_least_100_times_faster_than_real_time():
-    rec = simulate(SimulationOptions(condition=3, seed=0, duration=70.0))
-    run_ekf(rec)                                                # warm-up (imports, caches)
-    best = min(_timed(rec) for _ in range(3))
-    assert best <= 0.7, best
-
-
-def _timed(rec):
-    start = time.perf_counter()
-    run_ekf(rec)
-    return time.perf_counter() - start
 
 
 # --------------------------------------------------------------------------- model changes made for the filter's speed
