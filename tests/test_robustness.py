@@ -144,8 +144,10 @@ _SPORADIC = {
     # itself gives 2.12 and 5.37: the hand's path in those 2 s is far from any smooth bridge.
     ("smoother", "gap", 1): "smoother: 2.1 -> 4.3 mm (ratio 2.10; the oracle bridge's ratio 2.12)",
     ("smoother", "gap", 2): "smoother: 1.4 -> 7.6 mm (ratio 5.42; the oracle bridge's ratio 5.37)",
-    ("ekf", "packet_loss", 1): "EKF: 3.2 -> 5.6 mm (ratio 1.73; cause not isolated: interpolating the lost "
-                               "IMU rows offline does not help)",
+    ("ekf", "packet_loss", 1): "EKF: 3.2 -> 5.6 mm (ratio 1.73). The target IMU's losses cause it (alone: 5.3 mm; "
+                               "base IMU 3.9, magnetometers 3.4); bridging the lost rows by holding or interpolating "
+                               "them does not help, and the process-noise inflation only moves the failure to "
+                               "another seed (10 % loss costs 1.3-1.7x on every seed)",
 }
 
 
