@@ -1,19 +1,37 @@
 """What the smoother's self-calibration recovers, and what the data can tell it.
 
 For each condition and seed: the smoother with the recorded (measured) setup
-and with the simulator's true setup substituted (oracle; the /setup/sigma
-priors kept), for several ``calibrate`` modes. Prints, per run, the position
-RMS, the constant part of the position error (mean error vector, frame b) and
-what is left around it, the calibration estimates against the truth
-(moment scale, magnet offset p^t_m, magnetometer positions, residual maps)
-and, with ``--posterior``, the posterior 1-sigma of the calibration variables
-and of p_tb at the middle sample (linearised at the solution, QR, robust
-weights at the solution).
+(``file``), with the simulator's true setup substituted (``true``; the
+/setup/sigma priors kept), or with the true setup and the readings corrected by
+the true residual maps, ``y <- A_l^-1 y`` (``truemaps``: every calibration
+error removed), for a ``calibrate`` mode. Prints, per run, the position RMS,
+the constant part of the position error (mean error vector, frame b) and what
+is left around it, the calibration estimates against the truth (moment scale,
+magnet offset p^t_m, magnetometer positions, residual maps) and, with
+``--posterior``, the posterior 1-sigma of the calibration variables and of
+p_tb at the middle sample (linearised at the solution, QR, robust weights at
+the solution). ``--summary`` turns the ``--json`` rows into mean +- std tables.
 
     PYTHONPATH=. nice -n 19 python experiments/calibration_observability.py \
-        --conditions 2 --seeds 0 1 2 3 4 --variants file:none file:full true:none true:full
+        --conditions 2 --seeds 0 1 2 3 4 --posterior --json c2.jsonl \
+        --variants file:full true:none true:full truemaps:none truemaps:full file:none file:geometry
+    PYTHONPATH=. python experiments/calibration_observability.py --summary c2.jsonl
 
-The recordings and EKF runs are cached in ``--cache`` (default /tmp/fgtrack-calobs).
+``--sim magnetometer.gradient_uT_per_m=0`` (simulator options), ``--set
+huber_k=0`` (smoother options), ``--noise ...`` and ``--sigma ...`` (priors)
+vary one thing at a time. The recordings and EKF runs are cached in
+``--cache`` (default /tmp/fgtrack-calobs).
+
+Findings (2026-12, 70 s trials, seeds 0-4, 4 magnetometers): condition 2 is
+limited by the information in the data, not by the solver. The trunk turns
+about its (near vertical) long axis, so in frame b the vertical earth field
+and the magnet's field are both constant: the residual maps' action on the
+vertical field is indistinguishable from a few millimetres of magnet position,
+and the relative heading about the moment axis (also near vertical) trades
+against the lateral lever arm in the IMU chains. Posterior 1-sigma of p_tb
+about (3.7, 5.2, 2.3) mm; the maps' uncertainty is what makes it (with them
+known: about 1.7 mm). With every calibration error removed the smoother is at
+0.8 mm.
 """
 
 from __future__ import annotations
@@ -103,22 +121,41 @@ class Capture:
 
 
 def posterior(problem, values, k_mid: int) -> dict:
-    """Posterior 1-sigma of calibration variables and of p_tb at sample k_mid."""
+    """Posterior 1-sigma of the calibration variables and of p_tb at sample k_mid.
+
+    Also ``p_tb|<group>``: p_tb's 1-sigma were that group of calibration
+    variables known exactly (Schur complement of the joint marginal), which
+    names the parameters p_tb's uncertainty comes from.
+    """
     gfg = linearize(problem.graph, values, problem.batches)
     tree = gfg.eliminateMultifrontal(problem.ordering, gtsam.EliminateQR)
-    out = {}
-    cal = [(name, key) for name, key in (("scale", keys.MOMENT_SCALE), ("magnet", keys.MAGNET_OFFSET))
-           if values.exists(key)]
     L = problem.batches[0].params.n_mag
-    cal += [(f"pos{l}", keys.mag_position(l)) for l in range(L) if values.exists(keys.mag_position(l))]
-    for name, key in cal:
-        out[name] = np.sqrt(np.diag(tree.marginalCovariance(key)))
+    groups = {"scale": [keys.MOMENT_SCALE], "magnet": [keys.MAGNET_OFFSET],
+              "pos": [keys.mag_position(l) for l in range(L)], "maps": [keys.mag_calibration(l) for l in range(L)]}
+    groups = {g: [k for k in ks if values.exists(k)] for g, ks in groups.items()}
+    groups = {g: ks for g, ks in groups.items() if ks}
     kx, kh = keys.trunk_pose(k_mid), keys.hand_pose(k_mid)
-    joint = tree.jointMarginalCovariance([kx, kh])
-    C = np.block([[joint.at(kx, kx), joint.at(kx, kh)], [joint.at(kh, kx), joint.at(kh, kh)]])
+    order = [kx, kh] + [k for ks in groups.values() for k in ks]
+    joint = tree.jointMarginalCovariance(order)
+    C = np.block([[joint.at(a, b) for b in order] for a in order])
+    dims = [joint.at(k, k).shape[0] for k in order]
+    start = dict(zip(order, np.cumsum([0] + dims[:-1])))
+    idx = lambda ks: np.concatenate([np.arange(start[k], start[k] + joint.at(k, k).shape[0]) for k in ks])
     rel = relative_pose(values.atPose3(kx), values.atPose3(kh), jacobians=True)
-    J = np.hstack([rel.dp_trunk, rel.dp_hand])
-    out["p_tb"] = np.sqrt(np.diag(J @ C @ J.T))
+    J = np.zeros((3, C.shape[0]))
+    J[:, idx([kx])], J[:, idx([kh])] = rel.dp_trunk, rel.dp_hand
+    C_p = J @ C @ J.T
+    out = {"p_tb": np.sqrt(np.diag(C_p))}
+    for name, key in (("scale", keys.MOMENT_SCALE), ("magnet", keys.MAGNET_OFFSET)):
+        if values.exists(key):
+            out[name] = np.sqrt(np.diag(joint.at(key, key)))
+    for l in range(L):
+        if values.exists(keys.mag_position(l)):
+            out[f"pos{l}"] = np.sqrt(np.diag(joint.at(keys.mag_position(l), keys.mag_position(l))))
+    for g, ks in groups.items():
+        i = idx(ks)
+        C_pg = J @ C[:, i]
+        out[f"p_tb|{g}"] = np.sqrt(np.maximum(np.diag(C_p - C_pg @ np.linalg.solve(C[np.ix_(i, i)], C_pg.T)), 0))
     return out
 
 
@@ -164,7 +201,8 @@ def run(condition, seed, variant, args):
     keep = ref_t >= ref_t[0] + args.skip
     err = (est.p_tb - rec.reference.p_tb)[keep] * 1e3
     mean = err.mean(axis=0)
-    row = dict(condition=condition, seed=seed, variant=variant, seconds=seconds,
+    label = variant + "".join(f" {kv}" for group in (args.sim, args.set, args.noise, args.sigma) for kv in group or ())
+    row = dict(condition=condition, seed=seed, variant=label, seconds=seconds,
                pos_rms_mm=ev.pos_rms_mm, ekf_pos_rms_mm=ev_ekf.pos_rms_mm, rel_rms_deg=ev.rel_rms_deg,
                offset_mm=mean, offset_norm_mm=float(np.linalg.norm(mean)),
                residual_rms_mm=float(np.sqrt(np.mean(np.sum((err - mean) ** 2, axis=1)))),
@@ -198,6 +236,21 @@ def summarize(paths) -> None:
               f"{ms(get('offset_norm_mm'))} | {ms(get('residual_rms_mm'))} | "
               f"{ms(np.abs(get('scale_err_pct')))} | {ms(norm('magnet_err_mm'))} | {ms(norm('magnet_prior_err_mm'))} | "
               f"{post_s} |")
+    print()
+    print("| cond | setup:calibrate | scale err within 1 % | magnet err within 1 mm | post. sigma scale [%] "
+          "(prior) | post. sigma magnet [mm] (prior) | magnet moved [mm] |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    for (c, v), by_seed in sorted(groups.items()):
+        g = [r for r in by_seed.values() if "scale" in r.get("posterior", {})]
+        if not g:
+            continue
+        ok_s = sum(abs(r["scale_err_pct"]) <= 1.0 for r in g)
+        ok_m = sum(np.linalg.norm(r["magnet_err_mm"]) <= 1.0 for r in g)
+        ps = np.mean([r["posterior"]["scale"][0] for r in g]) * 100
+        pm = np.sqrt(np.mean(np.square([r["posterior"]["magnet"] for r in g]), axis=0)) * 1e3
+        moved = [float(np.linalg.norm(np.subtract(r["magnet_err_mm"], r["magnet_prior_err_mm"]))) for r in g]
+        print(f"| {c} | {v} | {ok_s}/{len(g)} | {ok_m}/{len(g)} | {ps:.2f} (3.00) | {fmt(pm)} (1.5 each) | "
+              f"{ms(moved)} |")
 
 
 def main():
