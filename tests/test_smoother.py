@@ -7,8 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from factors.calibration import map_prior_covariance
 from fgtrack.errors import InputError
 from fgtrack.models.noise import NoiseParameters
+from fgtrack.recording import setup_sigma
 from fgtrack.rotations import quat_angle, quat_to_rot
 from fgtrack.simulation import SimulationOptions, simulate
 from fgtrack.smoother import SmootherOptions, run_smoother
@@ -124,7 +126,7 @@ def test_realistic_short_trial_improves_on_ekf():
     from fgtrack.ekf import run_ekf
     rec = simulate(SimulationOptions(condition=3, seed=2, duration=20.0))
     ekf = run_ekf(rec)
-    est = run_smoother(rec, initial=ekf)
+    est = run_smoother(rec, SmootherOptions(calibration_covariance=True), initial=ekf)
     rms_s, rms_e = errors(est, rec, 5.0)[3], errors(ekf, rec, 5.0)[3]
     assert rms_s < 0.5 * rms_e
     assert rms_s < 5e-3
@@ -132,6 +134,20 @@ def test_realistic_short_trial_improves_on_ekf():
     assert est.extra["calibration/mag_gain"].shape == (rec.setup.n_mag, 3, 3)
     for name in ("bias/base_gyr", "bias/target_acc"):
         assert est.extra[name].shape == (rec.n, 3)
+    # Posterior sigma of the calibration: positive, never above the prior's (data only add
+    # information), and the moment scale clearly informed by a trial with the hand moving.
+    L = rec.setup.n_mag
+    prior = {"moment_scale": np.full(1, setup_sigma(rec.setup, "magnet_moment")),
+             "magnet_position": np.full(3, setup_sigma(rec.setup, "magnet_position")),
+             "mag_position": np.full((L, 3), setup_sigma(rec.setup, "mag_position")),
+             "mag_gain": np.tile(np.sqrt(np.diag(map_prior_covariance(setup_sigma(rec.setup, "mag_gain"),
+                                                                      setup_sigma(rec.setup, "mag_orientation"))
+                                         )).reshape(3, 3), (L, 1, 1))}
+    for name, p in prior.items():
+        post = est.extra[f"calibration_sigma/{name}"]
+        assert post.shape == p.shape
+        assert np.all(post > 0) and np.all(post <= p * (1 + 1e-6))
+    assert est.extra["calibration_sigma/moment_scale"][0] < 0.8 * prior["moment_scale"][0]
 
 
 def test_magnetometer_subset_and_fixed_lag(ideal_rec, ideal_ekf):

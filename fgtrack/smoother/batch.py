@@ -13,7 +13,7 @@ from factors.calibration import read_params
 from factors.magnetometer import earth_field_3d
 from factors.relative import relative_pose, relative_velocity
 from fgtrack.rotations import rot_to_quat
-from fgtrack.smoother.covariance import p_tb_covariance
+from fgtrack.smoother.covariance import calibration_sigma, p_tb_covariance
 from fgtrack.smoother.disturbance import detect_disturbed, whitened_residual
 from fgtrack.smoother.initial import InitialGuess
 from fgtrack.smoother.lm import levenberg_marquardt
@@ -38,6 +38,9 @@ class StretchResult:
         Calibrated magnetic parameters.
     info : dict
         Iterations, costs, timings, factor counts.
+    calibration_sigma : dict or None
+        Posterior 1-sigma of the calibration variables
+        (:func:`fgtrack.smoother.covariance.calibration_sigma`), when asked for.
     """
 
     p_tb: np.ndarray
@@ -51,6 +54,7 @@ class StretchResult:
     cov_p_tb: np.ndarray | None = None
     info: dict = field(default_factory=dict)
     mag_disturbed: np.ndarray | None = None
+    calibration_sigma: dict | None = None
 
 
 def read_states(values: gtsam.Values, problem: Problem, rec, n: int) -> dict:
@@ -121,9 +125,11 @@ def smooth_stretch(rec, guess: InitialGuess, options: SmootherOptions) -> Stretc
     t_lm = time.perf_counter() - t0 - t_build
     states = read_states(lm.values, problem, rec, rec.n)
     cov = p_tb_covariance(problem.graph, lm.values, rec.n, problem.batches, problem.ordering) if options.covariance else None
+    cal_sigma = calibration_sigma(problem.graph, lm.values, problem.layout, rec.setup.n_mag, problem.batches,
+                                  problem.ordering) if options.covariance or options.calibration_covariance else None
     info = dict(iterations=lm.iterations, initial_cost=lm.initial_cost, final_cost=lm.final_cost,
                 converged=lm.converged, solver=lm.solver, qr_steps=lm.qr_steps, build_seconds=t_build, lm_seconds=t_lm,
                 n_factors=problem.graph.size(), n_variables=problem.values.size(),
                 mag_disturbed=int(disturbed.sum()), **{f"factors_{k}": v for k, v in problem.counts.items()})
     return StretchResult(params=read_params(lm.values, rec.setup, problem.layout), cov_p_tb=cov, info=info,
-                         mag_disturbed=disturbed, **states)
+                         mag_disturbed=disturbed, calibration_sigma=cal_sigma, **states)

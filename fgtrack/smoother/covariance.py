@@ -1,4 +1,4 @@
-"""Marginal covariance of p_tb (frame b) from the Gaussian factor graph at the solution.
+"""Marginal covariances at the solution: p_tb (frame b) per sample, and the calibration variables.
 
 ``gtsam.Marginals`` factors with Cholesky, which can refuse per-sample IMU
 chains; here the linearised graph is eliminated with QR into a Bayes tree and
@@ -45,4 +45,36 @@ def p_tb_covariance(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: 
         rel = relative_pose(values.atPose3(kx), values.atPose3(kh), jacobians=True)
         J = np.hstack([rel.dp_trunk, rel.dp_hand])
         out[k] = J @ C @ J.T
+    return out
+
+
+def calibration_sigma(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, layout, n_mag: int, batches=(),
+                      ordering: gtsam.Ordering | None = None) -> dict:
+    """Posterior 1-sigma of the calibration variables of ``layout`` (robust weights at the solution).
+
+    Compared with the prior sigma it shows what the data told: a parameter
+    the motion cannot separate keeps a posterior sigma close to its prior's.
+
+    Returns
+    -------
+    dict
+        Only the groups of ``layout``: ``moment_scale`` (1,), ``magnet_position``
+        (3,) m, ``mag_position`` (L, 3) m, ``mag_gain`` (L, 3, 3) (entries of A_l).
+    """
+    if layout == type(layout)():
+        return {}
+    gfg = linearize(graph, values, batches)
+    if ordering is None:
+        ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
+    tree = gfg.eliminateMultifrontal(ordering, gtsam.EliminateQR)
+    sd = lambda key: np.sqrt(np.diag(tree.marginalCovariance(key)))
+    out = {}
+    if layout.scale:
+        out["moment_scale"] = sd(keys.MOMENT_SCALE)
+    if layout.magnet:
+        out["magnet_position"] = sd(keys.MAGNET_OFFSET)
+    if layout.positions:
+        out["mag_position"] = np.stack([sd(keys.mag_position(l)) for l in range(n_mag)])
+    if layout.maps:
+        out["mag_gain"] = np.stack([sd(keys.mag_calibration(l)).reshape(3, 3) for l in range(n_mag)])
     return out

@@ -22,7 +22,12 @@ class SmootherOptions:
     lag : float or None, s
         Fixed-lag mode (IncrementalFixedLagSmoother) with this lag; None = batch.
     covariance : bool
-        Compute the marginal covariance of p_tb (frame b) for every sample.
+        Compute the marginal covariance of p_tb (frame b) for every sample
+        (and ``calibration_covariance``).
+    calibration_covariance : bool
+        Posterior 1-sigma of the calibration variables, written as
+        ``calibration_sigma/*`` in Estimate.extra: a parameter the motion
+        cannot separate keeps about its prior sigma (costs one QR elimination).
     noise : NoiseParameters
         Sensor noise and model-error defaults (shared with the EKF).
     glrt : GlrtOptions
@@ -125,6 +130,7 @@ class SmootherOptions:
     calibrate: str = "full"
     lag: float | None = None
     covariance: bool = False
+    calibration_covariance: bool = False
     noise: NoiseParameters = field(default_factory=NoiseParameters)
     glrt: GlrtOptions = field(default_factory=GlrtOptions)
     substeps: int = 4

@@ -94,9 +94,12 @@ def _combine(rec: Recording, parts: list[tuple[tuple, StretchResult]]) -> dict:
 
 
 def _calibration(parts) -> dict:
-    """Calibration of the windows, averaged with weights = samples owned."""
+    """Calibration of the windows (and its posterior sigma if computed), averaged with weights = samples owned."""
     w = np.array([own1 - own0 for (_, _, own0, own1), _ in parts], dtype=float)
     extras = [calibration_extra(res.params) for _, res in parts]
+    if all(res.calibration_sigma for _, res in parts):
+        for e, (_, res) in zip(extras, parts):
+            e.update({f"calibration_sigma/{k}": v for k, v in res.calibration_sigma.items()})
     return {k: np.tensordot(w / w.sum(), np.stack([e[k] for e in extras]), axes=1) for k in extras[0]}
 
 
@@ -118,7 +121,10 @@ def run_smoother(recording: Recording, options: SmootherOptions | None = None, i
     Estimate
         Method ``"smoother"``; extra: ``bias/{base,target}_{acc,gyr}`` (N, 3) and
         ``calibration/{moment_scale, magnet_position, mag_position, mag_gain}``
-        (``mag_gain`` = the maps A_l, (L, 3, 3)); attrs: iterations, costs, timings.
+        (``mag_gain`` = the maps A_l, (L, 3, 3)); with ``options.covariance`` or
+        ``options.calibration_covariance`` also ``calibration_sigma/...``, the
+        posterior 1-sigma of those that were estimated (same shapes; per window and
+        averaged like the estimates); attrs: iterations, costs, timings.
 
     Raises
     ------
