@@ -87,7 +87,7 @@ from fgtrack.models.constraints import MeasurementVolume, zero_velocity_model
 from fgtrack.models.inertial import inclination_model, relative_accelerometer_model
 from fgtrack.models.kinematics import AccelerationJacobians, ImuPair, strapdown_step
 from fgtrack.models.magnetic import MagneticParams, magnetometer_model
-from fgtrack.models.noise import NoiseParameters, magnetometer_sigma
+from fgtrack.models.noise import MIN_NOISE_SAMPLES, NoiseParameters, magnetometer_sigma, white_noise_sigma
 from fgtrack.recording import setup_sigma
 from fgtrack.models.stillness import GlrtOptions, glrt_statistic
 from fgtrack.rotations import exp_so3, exp_so3_floats, exp_so3_list, rot_to_quat, skew
@@ -231,6 +231,11 @@ class EkfOptions:
         Samples between attempts to (re)locate the magnet by the multi-start
         fit of :mod:`fgtrack.initialization` while the filter has no valid fix
         (start out of reach) or while most magnetometers keep being rejected.
+    noise_window : float, s
+        With ``noise.mag_noise_from_data``, the magnetometer noise floor is
+        measured once a second from the readings of the last this many seconds
+        (causal; :func:`fgtrack.models.noise.white_noise_sigma`; from half this
+        time on), never below ``noise.mag_noise_uT``.
     """
 
     noise: NoiseParameters = field(default_factory=NoiseParameters)
@@ -262,6 +267,7 @@ class EkfOptions:
     gap_tilt_factor: float = 1.0
     calibrate: bool = True
     estimate_moment_scale: bool = True
+    noise_window: float = 10.0
 
     def validate(self, n_mag: int) -> None:
         """Raise :class:`InputError` for an unusable option."""
@@ -274,6 +280,8 @@ class EkfOptions:
                 raise InputError(f"magnetometers {mags}: expected distinct indices in 0..{n_mag - 1}")
         if not 0.0 < self.mag_gate < 1.0:
             raise InputError(f"mag_gate {self.mag_gate!r}: expected a probability in (0, 1)")
+        if not self.noise_window > 0.0:
+            raise InputError(f"noise_window {self.noise_window!r}: expected a positive number of seconds")
 
 
 # --------------------------------------------------------------------------- preprocessing
@@ -543,6 +551,8 @@ class ErrorStateEkf:
         self.volume_center = np.asarray(self.volume.center, dtype=float).reshape(3).tolist()
         self.volume_half = np.broadcast_to(np.asarray(self.volume.half_size, dtype=float), (3,)).tolist()
         self.inputs = prepare_inputs(rec, options)
+        self.mag_raw = rec.mag
+        self.adapt_noise = bool(options.noise.mag_noise_from_data)
         self.layout = StateLayout(self.L, options.calibrate)
         self.x = np.zeros(self.layout.n)
         self.params = MagneticParams.from_setup(rec.setup)
@@ -659,7 +669,11 @@ class ErrorStateEkf:
         # x's entries subtracted from the columns of inputs.step: the biases, else an angle slot (always 0)
         self.step_bias = np.array([6] * 3 + list(range(21, 24)) + list(range(15, 18)) + list(range(12, 15)) + [6] * 3)
         nz = self.options.noise                    # magnetometer_sigma's coefficients, squared
-        self.sig_floor2 = (nz.mag_noise_uT * self.unit_per_uT) ** 2
+        self.sig_floor2 = self.sig_floor2_default = self.sig_floor2_max = (nz.mag_noise_uT * self.unit_per_uT) ** 2
+        t = self.inputs.time
+        dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+        self.noise_stride = max(1, int(round(1.0 / dt)))
+        self.noise_window_n = max(MIN_NOISE_SAMPLES + 2, int(round(self.options.noise_window / dt)))
         self.sig_earth2, self.sig_magnet2 = nz.mag_earth_relative**2, nz.mag_magnet_relative**2
         self.sig_coef = np.array([[0.0], [self.sig_earth2]])   # [c_m^2 s^2, c_e^2], the first set per sample
         self.gap_pending_b = self.gap_pending_t = False
@@ -807,8 +821,18 @@ class ErrorStateEkf:
 
     # ---------------------------------------------------------------- measurement update
 
+    def _measure_mag_noise(self, k: int) -> None:
+        """The magnetometer noise floor from the readings up to sample k (see ``EkfOptions.noise_window``)."""
+        sigma = white_noise_sigma(self.mag_raw[max(0, k + 1 - self.noise_window_n):k + 1])
+        sigma = sigma[np.isfinite(sigma)]
+        if sigma.size:
+            self.sig_floor2 = max(self.sig_floor2_default, float(sigma.max()) ** 2)
+            self.sig_floor2_max = max(self.sig_floor2_max, self.sig_floor2)
+
     def update(self, k: int) -> None:
         """Joint MAG + ACC + ZUPT update at sample k, then the orientation update."""
+        if self.adapt_noise and k % self.noise_stride == 0 and 2 * k >= self.noise_window_n:
+            self._measure_mag_noise(k)
         inp = self.inputs
         use = self.use
         use[:] = False
@@ -1621,5 +1645,6 @@ def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
         q_bt=rot_to_quat(out_R[:, 0]), q_gb=rot_to_quat(out_R[:, 1]), method="ekf",
         earth_field=out_x[:, 6:9].copy(), cov_p_tb=cov_p, extra=extra,
         attrs={"kinematics": ekf.options.kinematics, "magnet_found_at_start": int(ekf.init.magnet_found),
+               "mag_noise_uT_max": float(np.sqrt(ekf.sig_floor2_max)) / ekf.unit_per_uT,
                "magnetometers": ",".join(str(m) for m in (ekf.options.magnetometers or range(rec.setup.n_mag)))},
     )

@@ -132,6 +132,8 @@ def test_realistic_short_trial_improves_on_ekf():
     assert rms_s < 5e-3
     assert 0.9 < float(est.extra["calibration/moment_scale"]) < 1.1
     assert est.extra["calibration/mag_gain"].shape == (rec.setup.n_mag, 3, 3)
+    # The magnetometers' noise measured from the whole recording (0.2 uT simulated, the default floor).
+    assert 0.2 <= est.attrs["mag_noise_uT"] <= 0.2 * 1.1
     for name in ("bias/base_gyr", "bias/target_acc"):
         assert est.extra[name].shape == (rec.n, 3)
     # Posterior sigma of the calibration: positive, never above the prior's (data only add

@@ -7,6 +7,7 @@ white-noise density ``d`` gives a per-sample standard deviation ``d * sqrt(rate)
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,11 @@ class NoiseParameters:
         ruler-measured offsets, the dipole approximation of a real magnet.
     earth_field_walk_uT : float, uT/sqrt(s)
         Random walk of the earth field as the trunk moves through gradients.
+    mag_noise_from_data : bool
+        Raise ``mag_noise_uT`` to the white noise measured in the readings
+        (:func:`white_noise_sigma`) where that is larger: a datasheet floor is
+        a best case, and weighting noisier readings as if they were quiet lets
+        them overrule every prior (the smoother's calibration wanders).
     """
 
     gyr_noise_density: float = np.deg2rad(0.01)
@@ -50,6 +56,7 @@ class NoiseParameters:
     mag_earth_relative: float = 0.005
     mag_magnet_relative: float = 0.05
     earth_field_walk_uT: float = 0.05
+    mag_noise_from_data: bool = True
 
     def gyr_sigma(self, rate: float) -> float:
         """Per-sample gyroscope noise [rad/s] at ``rate`` [Hz]."""
@@ -86,3 +93,62 @@ def magnetometer_sigma(earth_part, magnet_part, noise: NoiseParameters, unit_per
     m2 = (magnet_part * magnet_part).sum(axis=-1)
     floor = noise.mag_noise_uT * unit_per_uT
     return np.sqrt(floor**2 + noise.mag_earth_relative**2 * e2 + noise.mag_magnet_relative**2 * m2)
+
+
+#: At least this many finite second differences per magnetometer for :func:`white_noise_sigma`.
+MIN_NOISE_SAMPLES = 30
+
+
+def white_noise_sigma(y: np.ndarray) -> np.ndarray:
+    """White-noise standard deviation of each magnetometer, measured from its readings.
+
+    The second difference ``y[k+1] - 2 y[k] + y[k-1]`` of a signal sampled much
+    faster than it changes is the noise's, with variance ``6 sigma^2``; the
+    median absolute value over all samples and axes (1.4826 MAD: a Gaussian's
+    sigma) ignores the samples where the field itself changes fast, so the
+    estimate needs no model of the motion.
+
+    Parameters
+    ----------
+    y : (N, L, 3) array, unit of /mag
+        Readings; rows with NaN (lost) are left out with their neighbours.
+
+    Returns
+    -------
+    (L,) array, unit of /mag
+        NaN for a magnetometer with fewer than :data:`MIN_NOISE_SAMPLES`
+        finite second differences.
+    """
+    y = np.asarray(y, dtype=float)
+    d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]                      # (N-2, L, 3)
+    out = np.full(y.shape[1], np.nan)
+    for l in range(y.shape[1]):
+        d = d2[:, l][np.all(np.isfinite(d2[:, l]), axis=1)]
+        if d.shape[0] >= MIN_NOISE_SAMPLES:
+            out[l] = 1.4826 * np.median(np.abs(d)) / np.sqrt(6.0)
+    return out
+
+
+def measured_mag_noise(noise: NoiseParameters, mag: np.ndarray, unit_per_uT: float) -> NoiseParameters:
+    """``noise`` with ``mag_noise_uT`` raised to the largest measured white noise of ``mag``.
+
+    Parameters
+    ----------
+    noise : NoiseParameters
+        Unchanged (returned as is) when ``noise.mag_noise_from_data`` is False.
+    mag : (N, L, 3) array, unit of /mag
+    unit_per_uT : float
+        1 for readings in uT, ``1 / earth_field_uT`` for normalized readings.
+
+    Returns
+    -------
+    NoiseParameters
+        A copy; ``mag_noise_uT`` never below ``noise.mag_noise_uT``.
+    """
+    if not noise.mag_noise_from_data:
+        return noise
+    sigma = white_noise_sigma(mag) / unit_per_uT
+    sigma = sigma[np.isfinite(sigma)]
+    if sigma.size == 0:
+        return noise
+    return dataclasses.replace(noise, mag_noise_uT=max(noise.mag_noise_uT, float(sigma.max())))

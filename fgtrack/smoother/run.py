@@ -9,6 +9,7 @@ import numpy as np
 
 from factors.calibration import calibration_extra, check_mode
 from fgtrack.errors import InputError
+from fgtrack.models.noise import measured_mag_noise
 from fgtrack.smoother.batch import StretchResult, smooth_stretch
 from fgtrack.smoother.gaps import bridge_total_gaps
 from fgtrack.smoother.initial import InitialGuess, from_estimate
@@ -141,6 +142,9 @@ def run_smoother(recording: Recording, options: SmootherOptions | None = None, i
     _check_options(rec, options)
     if options.magnetometers is not None:
         rec = rec.select_magnetometers([int(l) for l in options.magnetometers])
+    # Offline, the whole recording measures the magnetometers' noise (noise.mag_noise_from_data).
+    unit_per_uT = 1.0 if rec.setup.mag_unit == "uT" else 1.0 / rec.setup.earth_field_uT
+    options.noise = measured_mag_noise(options.noise, rec.mag, unit_per_uT)
     t0 = time.perf_counter()
     guess = _initial_guess(rec, initial)
     t_init = time.perf_counter() - t0
@@ -176,6 +180,7 @@ def run_smoother(recording: Recording, options: SmootherOptions | None = None, i
         "magnetometers": ",".join(map(str, options.magnetometers)) if options.magnetometers is not None
         else "all",
         "mode": "fixed-lag" if options.lag is not None else "batch",
+        "mag_noise_uT": float(options.noise.mag_noise_uT),
         "keyframe_spacing": int(options.keyframe_spacing),
     }
     if options.lag is not None:

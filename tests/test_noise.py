@@ -1,0 +1,62 @@
+"""The magnetometer noise measured from the readings (fgtrack.models.noise)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fgtrack.models.noise import MIN_NOISE_SAMPLES, NoiseParameters, measured_mag_noise, white_noise_sigma
+from fgtrack.simulation import SimulationOptions, simulate
+from fgtrack.simulation.sensors import MagnetometerErrorOptions
+
+
+def test_white_noise_of_a_slow_signal_is_recovered_and_lost_rows_are_left_out():
+    rng = np.random.default_rng(0)
+    t = np.arange(0.0, 30.0, 1 / 60)
+    signal = np.stack([np.sin(0.5 * t), np.cos(0.3 * t), 0.2 * t], axis=1)[:, None, :] * [[1.0], [2.0]]
+    sigma = np.array([0.01, 0.03])
+    y = signal + rng.normal(size=signal.shape) * sigma[None, :, None]
+    y[rng.random(t.size) < 0.1, 1] = np.nan
+    np.testing.assert_allclose(white_noise_sigma(y), sigma, rtol=0.05)
+    assert np.isnan(white_noise_sigma(y[:MIN_NOISE_SAMPLES])).all()
+
+
+@pytest.mark.parametrize("condition", [1, 3])
+@pytest.mark.parametrize("noise_uT", [0.2, 0.6])
+def test_realistic_readings_give_the_simulated_noise(condition, noise_uT):
+    # The magnet moving near the magnetometers must not count as noise.
+    rec = simulate(SimulationOptions(condition=condition, seed=2, duration=20.0,
+                                     magnetometer=MagnetometerErrorOptions(noise_uT=noise_uT)))
+    measured = white_noise_sigma(rec.mag) * rec.setup.earth_field_uT
+    np.testing.assert_allclose(measured, noise_uT, rtol=0.05)
+
+
+def test_measured_noise_only_raises_the_floor_and_can_be_switched_off():
+    rng = np.random.default_rng(1)
+    quiet = rng.normal(size=(600, 2, 3)) * 0.1
+    loud = rng.normal(size=(600, 2, 3)) * 0.5
+    noise = NoiseParameters(mag_noise_uT=0.2)
+    assert measured_mag_noise(noise, quiet, 1.0).mag_noise_uT == 0.2
+    assert measured_mag_noise(noise, loud, 1.0).mag_noise_uT == pytest.approx(0.5, rel=0.05)
+    # Normalized readings: the unit converts back to uT.
+    assert measured_mag_noise(noise, loud / 49.0, 1 / 49.0).mag_noise_uT == pytest.approx(0.5, rel=0.05)
+    off = NoiseParameters(mag_noise_uT=0.2, mag_noise_from_data=False)
+    assert measured_mag_noise(off, loud, 1.0) is off
+
+
+@pytest.mark.parametrize("noise_uT, expected", [(0.2, 0.2), (0.6, 0.6)])
+def test_the_ekf_weights_the_readings_by_the_measured_noise(noise_uT, expected):
+    from fgtrack.ekf import EkfOptions, run_ekf
+    from fgtrack.errors import InputError
+
+    rec = simulate(SimulationOptions(condition=3, seed=1, duration=15.0,
+                                     magnetometer=MagnetometerErrorOptions(noise_uT=noise_uT)))
+    est = run_ekf(rec)
+    # Causal, over 10 s windows: the largest floor used is within 15 % of the truth (the maximum over
+    # windows and magnetometers of a 5 %-accurate estimate), and never below the default floor.
+    assert 0.2 <= est.attrs["mag_noise_uT_max"] <= expected * 1.15
+    assert est.attrs["mag_noise_uT_max"] >= expected * 0.95
+    fixed = run_ekf(rec, EkfOptions(noise=NoiseParameters(mag_noise_from_data=False)))
+    assert fixed.attrs["mag_noise_uT_max"] == pytest.approx(0.2, rel=1e-12)
+    with pytest.raises(InputError, match="noise_window"):
+        run_ekf(rec, EkfOptions(noise_window=0.0))
