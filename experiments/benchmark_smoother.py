@@ -165,7 +165,7 @@ def main(argv=None) -> int:
     parser.add_argument("--conditions", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--calibrate", nargs="+", default=["full", "geometry", "none"])
     parser.add_argument("--duration", type=float, default=70.0)
-    parser.add_argument("--keyframe-spacing", type=int, nargs="+", default=[1],
+    parser.add_argument("--keyframe-spacing", type=int, nargs="+", default=[SmootherOptions.keyframe_spacing],
                         help="run each trial with each of these keyframe spacings (samples per keyframe)")
     parser.add_argument("--long-minutes", type=float, default=10.0,
                         help="also smooth one recording this long in windows (0: skip)")

@@ -25,11 +25,12 @@ is not estimated at all: a zero-sigma prior would be an infinite weight.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import gtsam
 import numpy as np
 
 from factors import keys
-from dataclasses import dataclass
 
 from fgtrack.errors import InputError
 from fgtrack.models.magnetic import MagneticParams
@@ -96,43 +97,139 @@ def map_prior_covariance(gain: float, orientation: float) -> np.ndarray:
     return cov
 
 
-def insert_initial(values: gtsam.Values, setup, layout: CalibrationLayout) -> None:
-    """Insert the calibration variables of ``layout`` at the setup's values (D_l = 0)."""
+@dataclass
+class CalibrationPrior:
+    """Calibration carried over from an earlier smoothed trial of the same, unchanged setup.
+
+    A lab calibrates once in a trial whose motion separates the parameters
+    (the hand moving relative to the trunk, the trunk turning) and reuses the
+    result where the motion cannot (condition 2: the hand still relative to the
+    trunk). The earlier posterior replaces the ``/setup/sigma`` prior of each
+    group it holds: mean and marginal 1-sigma per entry (correlations dropped,
+    which leaves the prior no tighter than the posterior's diagonal).
+    Groups it lacks keep the setup's prior. Shapes as in ``Estimate.extra``
+    (``calibration/*`` and ``calibration_sigma/*``); None: group absent.
+
+    Attributes
+    ----------
+    moment_scale, moment_scale_sigma : float or None
+    magnet_position, magnet_position_sigma : (3,) arrays or None, m
+    mag_position, mag_position_sigma : (L, 3) arrays or None, m
+    mag_gain, mag_gain_sigma : (L, 3, 3) arrays or None
+        The maps A_l and the sigma of their entries.
+    """
+
+    moment_scale: float | None = None
+    moment_scale_sigma: float | None = None
+    magnet_position: np.ndarray | None = None
+    magnet_position_sigma: np.ndarray | None = None
+    mag_position: np.ndarray | None = None
+    mag_position_sigma: np.ndarray | None = None
+    mag_gain: np.ndarray | None = None
+    mag_gain_sigma: np.ndarray | None = None
+
+    _GROUPS = ("moment_scale", "magnet_position", "mag_position", "mag_gain")
+
+    @classmethod
+    def from_extra(cls, extra: dict, source: str = "estimate") -> "CalibrationPrior":
+        """From an estimate's ``extra`` (the smoother run with ``calibration_covariance`` or ``--covariance``).
+
+        Raises
+        ------
+        InputError
+            When it holds no calibration with its sigma, or a sigma that is not positive and finite.
+        """
+        kw = {}
+        for g in cls._GROUPS:
+            mean, sigma = extra.get(f"calibration/{g}"), extra.get(f"calibration_sigma/{g}")
+            if mean is None or sigma is None:
+                continue
+            mean, sigma = np.asarray(mean, dtype=float), np.asarray(sigma, dtype=float)
+            if sigma.size == mean.size:
+                sigma = sigma.reshape(mean.shape)
+            if mean.shape != sigma.shape or not np.all(np.isfinite(mean)) or not np.all(np.isfinite(sigma)) \
+                    or not np.all(sigma > 0):
+                raise InputError(f"{source}: calibration_sigma/{g} must be positive and finite, shaped like "
+                                 f"calibration/{g} {mean.shape}")
+            kw[g] = float(mean) if g == "moment_scale" else mean
+            kw[f"{g}_sigma"] = float(sigma) if g == "moment_scale" else sigma
+        if not kw:
+            raise InputError(f"{source}: no calibration/* with calibration_sigma/* (smooth that trial with "
+                             "--covariance to write them)")
+        return cls(**kw)
+
+    def check(self, n_mag: int) -> None:
+        """InputError unless the per-magnetometer groups have ``n_mag`` rows."""
+        for g, shape in (("mag_position", (n_mag, 3)), ("mag_gain", (n_mag, 3, 3))):
+            value = getattr(self, g)
+            if value is not None and np.shape(value) != shape:
+                raise InputError(f"calibration prior: {g} has shape {np.shape(value)}, the recording needs {shape}")
+
+    def select(self, indices) -> "CalibrationPrior":
+        """The prior of the magnetometers ``indices`` (as :meth:`Recording.select_magnetometers`)."""
+        idx = list(indices)
+        pick = lambda a: None if a is None else np.asarray(a)[idx]  # noqa: E731
+        return CalibrationPrior(self.moment_scale, self.moment_scale_sigma, self.magnet_position,
+                                self.magnet_position_sigma, pick(self.mag_position), pick(self.mag_position_sigma),
+                                pick(self.mag_gain), pick(self.mag_gain_sigma))
+
+
+def _means(setup, prior: CalibrationPrior | None) -> dict:
+    """Prior means of the variables: the carried-over calibration where given, else the setup (D_l = 0)."""
+    p = prior or CalibrationPrior()
+    L = setup.n_mag
+    return {
+        "scale": np.array([1.0 if p.moment_scale is None else p.moment_scale]),
+        "magnet": np.array(setup.magnet_position if p.magnet_position is None else p.magnet_position, dtype=float),
+        "positions": np.array(setup.mag_position if p.mag_position is None else p.mag_position, dtype=float),
+        "maps": np.zeros((L, 9)) if p.mag_gain is None else (np.asarray(p.mag_gain) - np.eye(3)).reshape(L, 9),
+    }
+
+
+def insert_initial(values: gtsam.Values, setup, layout: CalibrationLayout,
+                   prior: CalibrationPrior | None = None) -> None:
+    """Insert the calibration variables of ``layout`` at their prior means (setup values, D_l = 0, or ``prior``)."""
+    m = _means(setup, prior)
     if layout.scale:
-        values.insert(keys.MOMENT_SCALE, np.array([1.0]))
+        values.insert(keys.MOMENT_SCALE, m["scale"])
     if layout.magnet:
-        values.insert(keys.MAGNET_OFFSET, np.array(setup.magnet_position, dtype=float))
+        values.insert(keys.MAGNET_OFFSET, m["magnet"])
     if layout.positions:
         for l in range(setup.n_mag):
-            values.insert(keys.mag_position(l), np.array(setup.mag_position[l], dtype=float))
+            values.insert(keys.mag_position(l), m["positions"][l])
     if layout.maps:
         for l in range(setup.n_mag):
-            values.insert(keys.mag_calibration(l), np.zeros(9))
+            values.insert(keys.mag_calibration(l), m["maps"][l])
 
 
-def prior_factors(setup, layout: CalibrationLayout) -> gtsam.NonlinearFactorGraph:
-    """C++ prior factors of the calibration variables of ``layout`` (centred on the setup)."""
+def prior_factors(setup, layout: CalibrationLayout,
+                  prior: CalibrationPrior | None = None) -> gtsam.NonlinearFactorGraph:
+    """C++ prior factors of the calibration variables of ``layout``: /setup/sigma about the setup, or ``prior``."""
     graph = gtsam.NonlinearFactorGraph()
     L = setup.n_mag
+    p = prior or CalibrationPrior()
+    m = _means(setup, prior)
+    diagonal = lambda sigma: gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float).ravel())  # noqa: E731
     if layout.scale:
-        s_moment = float(setup_sigma(setup, "magnet_moment"))
-        graph.add(gtsam.PriorFactorVector(keys.MOMENT_SCALE, np.array([1.0]),
-                                          gtsam.noiseModel.Isotropic.Sigma(1, s_moment)))
+        s_moment = float(setup_sigma(setup, "magnet_moment")) if p.moment_scale_sigma is None else p.moment_scale_sigma
+        graph.add(gtsam.PriorFactorVector(keys.MOMENT_SCALE, m["scale"], gtsam.noiseModel.Isotropic.Sigma(1, s_moment)))
     if layout.magnet:
-        s_magnet = float(setup_sigma(setup, "magnet_position"))
-        graph.add(gtsam.PriorFactorVector(keys.MAGNET_OFFSET, np.array(setup.magnet_position, dtype=float),
-                                          gtsam.noiseModel.Isotropic.Sigma(3, s_magnet)))
+        model = (gtsam.noiseModel.Isotropic.Sigma(3, float(setup_sigma(setup, "magnet_position")))
+                 if p.magnet_position_sigma is None else diagonal(p.magnet_position_sigma))
+        graph.add(gtsam.PriorFactorVector(keys.MAGNET_OFFSET, m["magnet"], model))
     if layout.positions:
         s_pos = _per_mag(setup_sigma(setup, "mag_position"), L)
         for l in range(L):
-            graph.add(gtsam.PriorFactorVector(keys.mag_position(l), np.array(setup.mag_position[l], dtype=float),
-                                              gtsam.noiseModel.Isotropic.Sigma(3, s_pos[l])))
+            model = (gtsam.noiseModel.Isotropic.Sigma(3, s_pos[l]) if p.mag_position_sigma is None
+                     else diagonal(p.mag_position_sigma[l]))
+            graph.add(gtsam.PriorFactorVector(keys.mag_position(l), m["positions"][l], model))
     if layout.maps:
         gain = _per_mag(setup_sigma(setup, "mag_gain"), L)
         orient = _per_mag(setup_sigma(setup, "mag_orientation"), L)
         for l in range(L):
-            model = gtsam.noiseModel.Gaussian.Covariance(map_prior_covariance(gain[l], orient[l]))
-            graph.add(gtsam.PriorFactorVector(keys.mag_calibration(l), np.zeros(9), model))
+            model = (gtsam.noiseModel.Gaussian.Covariance(map_prior_covariance(gain[l], orient[l]))
+                     if p.mag_gain_sigma is None else diagonal(p.mag_gain_sigma[l]))
+            graph.add(gtsam.PriorFactorVector(keys.mag_calibration(l), m["maps"][l], model))
     return graph
 
 

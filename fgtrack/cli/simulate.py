@@ -29,6 +29,9 @@ def register(subparsers) -> None:
     # so that every bad value gets the same one-line message format.
     parser.add_argument("--condition", type=int, required=True, help="trial condition: 1, 2 or 3")
     parser.add_argument("--seed", type=int, required=True, help="random seed (non-negative integer)")
+    parser.add_argument("--lab-seed", type=int, default=None, metavar="N",
+                        help="seed of the lab (setup errors, magnetometer calibration residuals): trials sharing it "
+                        "are movements in one unchanged lab (default: from --seed)")
     parser.add_argument("--duration", type=float, default=70.0, help="duration in s (default 70)")
     parser.add_argument("--magnetometers", type=int, default=4, metavar="L",
                         help="number of chest magnetometers, at least 1 (default 4)")
@@ -56,7 +59,7 @@ def run(args) -> int:
 
     options = SimulationOptions(condition=args.condition, seed=args.seed, duration=args.duration,
                                 n_mag=args.magnetometers, mag_unit=args.unit, ideal=args.ideal,
-                                faults=fault_options(args))
+                                faults=fault_options(args), lab_seed=args.lab_seed)
     rec = simulate(options)
     write_recording(args.output, rec)
     print(summary_line(args.output, rec))

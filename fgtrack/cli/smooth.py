@@ -32,6 +32,9 @@ def register(subparsers) -> None:
                         help="samples per keyframe (default: SmootherOptions.keyframe_spacing, 2; 1: every sample); "
                         "every magnetometer sample is still "
                         "used, predicted from its keyframe by the preintegrated IMU data")
+    parser.add_argument("--calibration-from", metavar="ESTIMATE",
+                        help="carry over the calibration of an earlier smoothed trial of the same setup (an estimate "
+                        "written with --covariance): its posterior replaces the /setup/sigma priors")
     parser.add_argument("--verbose", action="store_true", help="print one line per iteration")
     parser.set_defaults(func=run)
 
@@ -53,10 +56,16 @@ def run(args) -> int:
     from fgtrack.recording import read_recording, write_estimate
     from fgtrack.smoother import SmootherOptions, run_smoother
 
+    from factors.calibration import CalibrationPrior
+    from fgtrack.recording import read_estimate
+
     spacing = {} if args.keyframe_spacing is None else {"keyframe_spacing": args.keyframe_spacing}
+    prior = None
+    if args.calibration_from is not None:
+        prior = CalibrationPrior.from_extra(read_estimate(args.calibration_from).extra, source=args.calibration_from)
     options = SmootherOptions(magnetometers=parse_magnetometers(args.magnetometers), lag=args.lag,
                               covariance=args.covariance, calibrate=args.calibrate, verbose=args.verbose,
-                              **spacing)
+                              calibration_prior=prior, **spacing)
     rec = read_recording(args.recording)
     est = run_smoother(rec, options)
     write_estimate(args.output, est)

@@ -73,6 +73,12 @@ class SimulationOptions:
         True physical constants (panel, magnet, earth field).
     faults : FaultOptions
         Injected faults (:mod:`fgtrack.simulation.faults`), all off by default.
+    lab_seed : int or None
+        Seed of the lab itself: the magnetometers' mounting rotations, the setup's
+        measurement errors, the magnetometers' calibration residuals and the field
+        gradient. Trials with the same ``lab_seed`` and different ``seed`` are
+        different movements in one unchanged lab (a calibration carried over from
+        one applies to the other). None: drawn from ``seed``.
     """
 
     condition: int = 1
@@ -89,6 +95,7 @@ class SimulationOptions:
     motion: MotionOptions = field(default_factory=MotionOptions)
     lab: LabSetup = field(default_factory=LabSetup)
     faults: FaultOptions = field(default_factory=FaultOptions)
+    lab_seed: int | None = None
 
     def ideal_copy(self) -> "SimulationOptions":
         """The same trial (motion, true setup) with every error effect off.
@@ -132,6 +139,8 @@ class SimulationOptions:
             seed_ok = False
         if not seed_ok:
             raise InputError(f"seed {self.seed!r}: expected a non-negative integer")
+        if self.lab_seed is not None and not (isinstance(self.lab_seed, (int, np.integer)) and self.lab_seed >= 0):
+            raise InputError(f"lab_seed {self.lab_seed!r}: expected a non-negative integer or None")
         self.faults.validate(float(self.duration), int(self.n_mag))
 
 
@@ -285,6 +294,10 @@ def simulate(options: SimulationOptions) -> Recording:
     from fgtrack import __version__
 
     streams = _Streams.from_seed(int(options.seed))
+    if options.lab_seed is not None:
+        lab_streams = _Streams.from_seed(int(options.lab_seed))
+        streams = dataclasses.replace(streams, mag_build=lab_streams.mag_build, setup_errors=lab_streams.setup_errors,
+                                      mag_calibration=lab_streams.mag_calibration, gradient=lab_streams.gradient)
     fault_rng = FaultStreams.from_generator(streams.faults)
     faults = options.faults
     lab = options.lab
@@ -329,7 +342,8 @@ def simulate(options: SimulationOptions) -> Recording:
     if disturbance is not None:
         reference.extra["mag_disturbance"] = disturbance
     attrs = {
-        "condition": int(options.condition), "seed": int(options.seed), "simulator": SIMULATOR_NAME,
+        "condition": int(options.condition), "seed": int(options.seed),
+        **({} if options.lab_seed is None else {"lab_seed": int(options.lab_seed)}), "simulator": SIMULATOR_NAME,
         "simulator_version": __version__, "ideal": bool(options.ideal), "field_model": mag_opts.field_model,
         **faults.attrs(),
     }

@@ -134,6 +134,10 @@ class SmootherOptions:
         overlapping windows of this length, so memory stays bounded.
     overlap : float, s
         Overlap of consecutive windows; the switch is at its middle.
+    calibration_prior : factors.calibration.CalibrationPrior or None
+        Calibration carried over from an earlier trial of the same setup
+        (``fgtrack smooth --calibration-from ESTIMATE``): its posterior replaces
+        the /setup/sigma prior of each group it holds. None: /setup/sigma.
     gap_bridge : float or None, s
         Total gaps (no unit has data) at least this long are bridged, after the
         solve, by the cubic Hermite between the solved edge states
@@ -187,6 +191,7 @@ class SmootherOptions:
     relative_tolerance: float = 1e-5
     window: float = 90.0
     overlap: float = 10.0
+    calibration_prior: object | None = None
     gap_bridge: float | None = 0.75
     verbose: bool = False
 
@@ -194,6 +199,8 @@ class SmootherOptions:
         """Flat dict of the options (for Estimate.attrs)."""
         out = {}
         for k, v in asdict(self).items():
+            if k == "calibration_prior":
+                continue
             if isinstance(v, dict):
                 out.update({f"{k}.{kk}": vv for kk, vv in v.items() if vv is not None})
             elif v is not None:

@@ -670,8 +670,8 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     mag, batch = magnetometer_factors(rec, guess, layout, options, knot, exclude, kf)
     counts["magnetometer"] = len(batch)
     graph.push_back(mag)
-    insert_initial(values, setup, layout)
-    graph.push_back(prior_factors(setup, layout))
+    insert_initial(values, setup, layout, options.calibration_prior)
+    graph.push_back(prior_factors(setup, layout, options.calibration_prior))
     return Problem(graph=graph, values=values, knot=knot, layout=layout, batches=[batch], counts=counts,
                    ordering=time_ordering(n, knot, bias_block, values, is_kf), bias_block=bias_block, stage1=stage1,
                    keyframes=kf)

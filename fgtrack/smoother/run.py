@@ -140,8 +140,12 @@ def run_smoother(recording: Recording, options: SmootherOptions | None = None, i
     options = dataclasses.replace(options) if options is not None else SmootherOptions()
     rec = recording
     _check_options(rec, options)
+    if options.calibration_prior is not None:
+        options.calibration_prior.check(recording.setup.n_mag)
     if options.magnetometers is not None:
         rec = rec.select_magnetometers([int(l) for l in options.magnetometers])
+        if options.calibration_prior is not None:
+            options.calibration_prior = options.calibration_prior.select([int(l) for l in options.magnetometers])
     # Offline, the whole recording measures the magnetometers' noise (noise.mag_noise_from_data).
     unit_per_uT = 1.0 if rec.setup.mag_unit == "uT" else 1.0 / rec.setup.earth_field_uT
     options.noise = measured_mag_noise(options.noise, rec.mag, unit_per_uT)
@@ -181,6 +185,7 @@ def run_smoother(recording: Recording, options: SmootherOptions | None = None, i
         else "all",
         "mode": "fixed-lag" if options.lag is not None else "batch",
         "mag_noise_uT": float(options.noise.mag_noise_uT),
+        "calibration_prior": "carried over" if options.calibration_prior is not None else "setup",
         "keyframe_spacing": int(options.keyframe_spacing),
     }
     if options.lag is not None:
