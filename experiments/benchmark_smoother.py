@@ -165,13 +165,17 @@ def main(argv=None) -> int:
     parser.add_argument("--conditions", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--calibrate", nargs="+", default=["full", "geometry", "none"])
     parser.add_argument("--duration", type=float, default=70.0)
-    parser.add_argument("--keyframe-spacing", type=int, nargs="+", default=[SmootherOptions.keyframe_spacing],
+    parser.add_argument("--keyframe-spacing", type=int, nargs="+", default=None,
                         help="run each trial with each of these keyframe spacings (samples per keyframe)")
     parser.add_argument("--long-minutes", type=float, default=10.0,
                         help="also smooth one recording this long in windows (0: skip)")
     parser.add_argument("--json", metavar="FILE", help="write all rows as JSON")
     parser.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.keyframe_spacing is None:
+        from fgtrack.smoother.options import SmootherOptions  # the smoother's default spacing
+
+        args.keyframe_spacing = [SmootherOptions.keyframe_spacing]
     if args.child:
         c, s, cal, d, kf = args.child
         print(json.dumps(one_trial(int(c), int(s), cal, float(d), int(kf))))
