@@ -72,5 +72,6 @@ def run(args) -> int:
     a = est.attrs
     kf = f", keyframe every {a['keyframe_spacing']} samples" if a.get("keyframe_spacing", 1) != 1 else ""
     print(f"{args.output}: smoother ({a['mode']}, calibrate {a['calibrate']}{kf}), {est.time.size} samples, "
-          f"{a['iterations']} iterations, cost {a['final_cost']:.6g}, {a['smoother_seconds']:.1f} s")
+          f"{a['iterations']} iterations, cost {a['final_cost']:.6g}, {a['smoother_seconds']:.1f} s"
+          + ("" if a["converged"] else " (not converged: stopped at the iteration limit)"))
     return 0

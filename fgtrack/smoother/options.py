@@ -124,7 +124,9 @@ class SmootherOptions:
     disturbance_floor : float
         ... and this many sigmas.
     max_iterations : int
-        Levenberg-Marquardt iterations (each: one linearisation).
+        Levenberg-Marquardt iterations (each: one linearisation). Realistic
+        70 s trials converge in 16-27; a weakly observable one (condition 2 with
+        a weak magnet) took 44, and 30 left it at 36 mm instead of 14.
     lambda_initial : float
         Initial damping, relative to the Hessian diagonal (Marquardt scaling).
     relative_tolerance : float
@@ -186,7 +188,7 @@ class SmootherOptions:
     disturbance_window: float = 1.0
     disturbance_ratio: float = 3.0
     disturbance_floor: float = 3.0
-    max_iterations: int = 30
+    max_iterations: int = 50
     lambda_initial: float = 1e-5
     relative_tolerance: float = 1e-5
     window: float = 90.0
