@@ -35,15 +35,8 @@ def truth_start(rec, mags):
     r = rec.select_magnetometers(mags)
     ekf = ErrorStateEkf(r, EkfOptions())
     ref = r.reference
-    ekf.x[0:3], ekf.x[3:6] = ref.p_tb[0], ref.extra["v_tb"][0]
-    ekf.R_bt, ekf.R_gb = quat_to_rot(ref.q_bt[0]), quat_to_rot(ref.q_gb[0])
-    ekf.lost = False
-    P = ekf.P
-    for sl in (slice(0, 3), slice(6, 9)):
-        P[sl, :] = 0.0
-        P[:, sl] = 0.0
-    P[0:3, 0:3] = 0.005**2 * np.eye(3)
-    P[6:9, 6:9] = np.deg2rad(2.0) ** 2 * np.eye(3)
+    ekf.start_at(ref.p_tb[0], ref.extra["v_tb"][0], quat_to_rot(ref.q_bt[0]), quat_to_rot(ref.q_gb[0]),
+                 0.005, np.deg2rad(2.0))
     return _run(ekf, r), r
 
 

@@ -679,6 +679,33 @@ class ErrorStateEkf:
         self.gap_pending_b = self.gap_pending_t = False
         self.n_gap_resets = 0
 
+    def start_at(self, p_tb: np.ndarray, v_tb: np.ndarray, R_bt: np.ndarray, R_gb: np.ndarray,
+                 sigma_position: float, sigma_angle: float, B_g: np.ndarray | None = None) -> None:
+        """Replace the initial fix by a given pose (e.g. the truth, to separate tracking from the start).
+
+        Parameters
+        ----------
+        p_tb, v_tb : (3,) arrays, m, m/s
+        R_bt, R_gb : (3, 3) arrays
+        sigma_position : float, m
+            1-sigma of p_tb; its correlations with the other states are cleared.
+        sigma_angle : float, rad
+            1-sigma of the relative orientation (likewise).
+        B_g : (3,) array, optional
+            Earth field in frame g, unit of /mag (else the start's).
+        """
+        x, P = self.x, self.P
+        x[P_TB], x[V_TB] = p_tb, v_tb
+        if B_g is not None:
+            x[B_G] = B_g
+        self.R_bt, self.R_gb = np.array(R_bt, dtype=float), np.array(R_gb, dtype=float)
+        self.lost = False
+        for sl in (P_TB, TH_BT):
+            P[sl, :] = 0.0
+            P[:, sl] = 0.0
+        P[P_TB, P_TB] = sigma_position**2 * _I3
+        P[TH_BT, TH_BT] = sigma_angle**2 * _I3
+
     def _init_state(self, rec: Recording) -> None:
         o, inp = self.options, self.inputs
         n0 = min(o.init.n_samples, len(inp.time))

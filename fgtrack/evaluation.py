@@ -45,6 +45,7 @@ from typing import Mapping
 import numpy as np
 
 from fgtrack.errors import InputError
+from fgtrack.interpolation import cubic_hermite
 from fgtrack.models.magnetic import snr_db as _snr_db_normalized
 from fgtrack.rotations import quat_angle, quat_conj, quat_mul, quat_normalize, quat_to_rotvec, rotvec_to_quat
 from fgtrack.types import Estimate, Recording, Reference
@@ -356,8 +357,6 @@ def gap_oracle_error_mm(ref: Reference, t: np.ndarray, start: float, length: flo
     (K,) array, mm
         NaN outside the gap.
     """
-    from scipy.interpolate import CubicHermiteSpline
-
     t = np.asarray(t, dtype=float)
     tr, p = ref.time, ref.p_tb
     i0 = int(np.searchsorted(tr, start)) - 1
@@ -368,8 +367,9 @@ def gap_oracle_error_mm(ref: Reference, t: np.ndarray, start: float, length: flo
     if causal:
         bridged = np.broadcast_to(p[i0], (int(inside.sum()), 3))
     else:
-        v = [(p[i + 1] - p[i - 1]) / (tr[i + 1] - tr[i - 1]) for i in (i0, i1)]
-        bridged = CubicHermiteSpline(tr[[i0, i1]], p[[i0, i1]], np.array(v), axis=0)(t[inside])
+        h = tr[i1] - tr[i0]
+        v0, v1 = ((p[i + 1] - p[i - 1]) / (tr[i + 1] - tr[i - 1]) for i in (i0, i1))
+        bridged = cubic_hermite((t[inside] - tr[i0]) / h, p[i0], v0 * h, p[i1], v1 * h)
     out = np.full(t.shape, np.nan)
     out[inside] = 1e3 * np.linalg.norm(bridged - interpolate_linear(tr, p, t[inside]), axis=1)
     return out

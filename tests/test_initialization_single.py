@@ -120,16 +120,8 @@ def test_single_magnetometer_tracks_once_started_at_the_truth():
     rec = simulate(SimulationOptions(condition=2, seed=0, duration=20.0, ideal=True)).select_magnetometers([0])
     ekf = ErrorStateEkf(rec, EkfOptions())
     ref = rec.reference
-    ekf.x[0:3], ekf.x[3:6] = ref.p_tb[0], ref.extra["v_tb"][0]
-    ekf.R_bt, ekf.R_gb = quat_to_rot(ref.q_bt[0]), quat_to_rot(ref.q_gb[0])
-    ekf.x[9:12] = ref.extra["earth_field"][0]
-    ekf.lost = False
-    P = ekf.P
-    for sl in (slice(0, 3), slice(6, 9)):
-        P[sl, :] = 0.0
-        P[:, sl] = 0.0
-    P[0:3, 0:3] = 0.005**2 * np.eye(3)
-    P[6:9, 6:9] = np.deg2rad(2.0) ** 2 * np.eye(3)
+    ekf.start_at(ref.p_tb[0], ref.extra["v_tb"][0], quat_to_rot(ref.q_bt[0]), quat_to_rot(ref.q_gb[0]),
+                 0.005, np.deg2rad(2.0), B_g=ref.extra["earth_field"][0])
     est = _run(ekf, rec)
     err = np.linalg.norm(est.p_tb - ref.p_tb, axis=1)
     assert np.sqrt(np.mean(err**2)) < 0.015

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from fgtrack.interpolation import cubic_hermite
 from fgtrack.types import Recording
 
 
@@ -66,13 +67,11 @@ def hermite_bridge(time: np.ndarray, p: np.ndarray, v: np.ndarray, a: int, b: in
     p_ab : (b - a, 3) array, m
     v_ab : (b - a, 3) array, m/s
     """
-    t0, t1 = time[a - 1], time[b]
-    h = t1 - t0
-    s = ((time[a:b] - t0) / h)[:, None]
+    h = time[b] - time[a - 1]
+    s = (time[a:b] - time[a - 1]) / h
     p0, p1, m0, m1 = p[a - 1], p[b], v[a - 1] * h, v[b] * h
-    s2, s3 = s * s, s * s * s
-    pos = (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * m0 + (-2 * s3 + 3 * s2) * p1 + (s3 - s2) * m1
-    vel = ((6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * m0 + (-6 * s2 + 6 * s) * p1 + (3 * s2 - 2 * s) * m1) / h
+    pos = cubic_hermite(s, p0, m0, p1, m1)
+    vel = cubic_hermite(s, p0, m0, p1, m1, derivative=True) / h
     return pos, vel
 
 

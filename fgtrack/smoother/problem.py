@@ -40,6 +40,7 @@ from factors.constraints import relative_zero_velocity_factor, volume_factor, ze
 from factors.inertial import inclination_factor, relative_accelerometer_factor
 from factors.magnetometer import MagnetometerBatch, magnetometer_noise
 from factors.relative import ImuDeltas, SamplePrediction
+from fgtrack.interpolation import cubic_hermite
 from fgtrack.models.constraints import MeasurementVolume
 from fgtrack.models.magnetic import MagneticParams, earth_field_reading, magnetometer_model
 from fgtrack.models.noise import magnetometer_sigma
@@ -174,10 +175,7 @@ def _hermite(x: np.ndarray, a: int, b: int, s: np.ndarray, good: np.ndarray) -> 
     chord = (x[b] - x[a]) / span
     m_a = x[a] - x[a - 1] if a >= 1 and good[a - 1] else chord
     m_b = x[b + 1] - x[b] if b + 1 < n and good[b + 1] else chord
-    s = s[:, None]
-    s2, s3 = s * s, s * s * s
-    return ((2 * s3 - 3 * s2 + 1) * x[a] + (s3 - 2 * s2 + s) * span * m_a + (-2 * s3 + 3 * s2) * x[b]
-            + (s3 - s2) * span * m_b)
+    return cubic_hermite(s, x[a], span * m_a, x[b], span * m_b)
 
 
 def interpolation_errors(x: np.ndarray, good: np.ndarray, span: int) -> tuple[float, float]:
@@ -200,8 +198,7 @@ def interpolation_errors(x: np.ndarray, good: np.ndarray, span: int) -> tuple[fl
     s = h / span
     line = x[k] + (x[k + span] - x[k]) * s
     ma, mb = x[k] - x[k - 1], x[k + span + 1] - x[k + span]
-    cubic = ((2 * s**3 - 3 * s**2 + 1) * x[k] + (s**3 - 2 * s**2 + s) * span * ma + (-2 * s**3 + 3 * s**2) * x[k + span]
-             + (s**3 - s**2) * span * mb)
+    cubic = cubic_hermite(np.array([s]), x[k], span * ma, x[k + span], span * mb)
     return (float(np.sqrt(np.mean(np.square(x[k + h] - line)))),
             float(np.sqrt(np.mean(np.square(x[k + h] - cubic)))))
 
