@@ -73,6 +73,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import asdict, dataclass, field
+from functools import partial
 
 import numpy as np
 from numpy.linalg import _umath_linalg
@@ -89,7 +90,8 @@ from fgtrack.models.kinematics import AccelerationJacobians, ImuPair, strapdown_
 from fgtrack.models.magnetic import MagneticParams, magnetometer_model
 from fgtrack.models.noise import MIN_NOISE_SAMPLES, NoiseParameters, magnetometer_sigma, white_noise_sigma
 from fgtrack.recording import setup_sigma
-from fgtrack.models.stillness import GlrtOptions, glrt_statistic
+from fgtrack.bridging import bridge_error_sigma, extrapolate_missing, hold_missing, samples_since_valid
+from fgtrack.models.stillness import GlrtOptions, detect_still
 from fgtrack.rotations import exp_so3, exp_so3_floats, exp_so3_list, rot_to_quat, skew
 from fgtrack.types import Estimate, Recording
 
@@ -184,13 +186,27 @@ class EkfOptions:
         ``mag_gate`` chi-square gate. It replaces the target's inclination.
     zupt_sigma : float, m/s
         Noise of the zero-velocity pseudo-measurement.
+    extrapolate_s : float, s
+        While an IMU's samples are missing its inputs are continued along the
+        line through its last three valid samples for up to this long, then
+        held (:func:`extrapolate_missing`; 0 holds the last sample). A burst
+        of lost packets is mostly shorter than this.
+    extrapolate_fit_span : float, s
+        The three samples of that line must lie within this time, else the
+        last one is held (a line through samples far apart predicts nothing).
+    bridge_window : float, s
+        The bridged inputs' error (process noise while bridging, so that the
+        covariance grows over a burst of lost samples and the magnetometers can
+        pull the state back) is measured on the recording: the same
+        continuation, tried at every valid sample over the last this many
+        seconds (:func:`fgtrack.bridging.bridge_error_sigma`), since it depends
+        on how fast the person moves at the time.
     gap_angular_acc : float, rad/s^2
-        While an IMU's samples are missing its last input is held; the held
-        rate is taken to be wrong by ``gap_angular_acc`` times the time since
-        the last real sample (process noise), so that the covariance grows
-        over a gap and the magnetometers can pull the state back after it.
+        Before the recording has shown it, the bridged rate is taken to be
+        wrong by this times the time since the last real sample (weight: five
+        measured errors).
     gap_jerk : float, m/s^3
-        The same for the held specific force.
+        The same for the bridged specific force.
     relinearize_every : int
         The transition matrix (the relative acceleration's Jacobians) is
         re-evaluated every this many samples and reused in between: it changes
@@ -214,11 +230,13 @@ class EkfOptions:
         leaves the orientations tens of degrees off; updates linearised there
         throw the position out.)
     gap_hold_s : float, s
-        Once an IMU has been missing this long its held input is no longer
+        Once an IMU has been missing this long its bridged input is no longer
         integrated: the relative pose then coasts (position on the decaying
         velocity, relative orientation kept; the trunk's orientation kept too
-        if the base is missing), since a held rate or specific force is wrong
-        by more, the longer it is held, than assuming no motion.
+        if the base is missing), since a continued rate or specific force is
+        wrong by more, the longer it is continued, than assuming no motion
+        (over 2 s gaps in condition 3, coasting from 0.15 s instead of 0.25 s
+        took the error inside the gap from 54 to 49 mm; experiments/robustness.py).
     gap_velocity_tau : float, s
         Time constant of that velocity's decay.
     gap_tilt_floor : float, rad
@@ -256,12 +274,15 @@ class EkfOptions:
     relative_norm_gate: float = 0.1
     relative_rate_gate: float = 0.3
     zupt_sigma: float = 0.02
-    gap_angular_acc: float = 5.0
-    gap_jerk: float = 50.0
+    extrapolate_s: float = 0.1
+    extrapolate_fit_span: float = 0.1
+    bridge_window: float = 2.0
+    gap_angular_acc: float = 2.0
+    gap_jerk: float = 20.0
     reacquire_interval: int = 15
     relinearize_every: int = 2
     gap_reset_s: float = 0.3
-    gap_hold_s: float = 0.25
+    gap_hold_s: float = 0.15
     gap_velocity_tau: float = 0.3
     gap_tilt_floor: float = np.deg2rad(3.0)
     gap_tilt_factor: float = 1.0
@@ -282,43 +303,12 @@ class EkfOptions:
             raise InputError(f"mag_gate {self.mag_gate!r}: expected a probability in (0, 1)")
         if not self.noise_window > 0.0:
             raise InputError(f"noise_window {self.noise_window!r}: expected a positive number of seconds")
+        if not (self.extrapolate_s >= 0.0 and self.extrapolate_fit_span > 0.0):
+            raise InputError(f"extrapolate_s {self.extrapolate_s!r}, extrapolate_fit_span "
+                             f"{self.extrapolate_fit_span!r}: expected >= 0 and > 0 seconds")
 
 
 # --------------------------------------------------------------------------- preprocessing
-
-
-def samples_since_valid(ok: np.ndarray) -> np.ndarray:
-    """For each sample, how many samples ago the last valid one was (0 where valid), (N,) int.
-
-    Before the first valid sample the count is taken from the start.
-    """
-    idx = np.arange(len(ok))
-    last = np.where(ok, idx, -1)
-    np.maximum.accumulate(last, out=last)
-    return np.where(last >= 0, idx - last, idx + 1)
-
-
-def hold_missing(x: np.ndarray) -> np.ndarray:
-    """Replace NaN rows by the last finite row (the first finite one before it).
-
-    A causal filter cannot interpolate towards a sample it has not seen, so a
-    lost IMU sample is bridged by holding the previous input.
-
-    Parameters
-    ----------
-    x : (N, 3) array
-
-    Returns
-    -------
-    (N, 3) array, finite wherever any row is finite (zeros if none is)
-    """
-    ok = np.all(np.isfinite(x), axis=1)
-    if not ok.any():
-        return np.zeros_like(x)
-    idx = np.where(ok, np.arange(len(x)), 0)
-    np.maximum.accumulate(idx, out=idx)
-    idx[: np.argmax(ok)] = np.argmax(ok)
-    return x[idx]
 
 
 @dataclass
@@ -374,8 +364,10 @@ def _slow(gyr: np.ndarray, time: np.ndarray, max_rate: float, max_angular_acc: f
     A turning unit away from the centre of rotation feels ``dw/dt x r`` even
     while its rate passes through zero; the angular acceleration shows it. It
     is differenced over ``lag`` samples (causal), which divides the gyroscope
-    noise in it by about ``lag``.
+    noise in it by about ``lag``. A lost sample counts as its last valid one
+    (else every sample within ``lag`` of a lost packet would count as fast).
     """
+    gyr = hold_missing(gyr)
     with np.errstate(invalid="ignore"):
         wdot = np.full(len(time), np.inf)
         wdot[lag:] = np.linalg.norm(gyr[lag:] - gyr[:-lag], axis=1) / (time[lag:] - time[:-lag])
@@ -397,25 +389,33 @@ def prepare_inputs(rec: Recording, options: EkfOptions) -> _Inputs:
     """Vectorised preprocessing of a recording for the filter loop."""
     g = rec.setup.gravity
     glrt = GlrtOptions(**{**asdict(options.glrt), "causal": True})
-    thr = glrt.resolved_threshold()
     acc_b_ok = np.all(np.isfinite(rec.base_acc), axis=1)
     acc_t_ok = np.all(np.isfinite(rec.target_acc), axis=1)
-    # NaN windows give T = inf: "moving", so a unit that lost samples gets neither ZUPT nor tight inclination.
-    still_b = glrt_statistic(rec.base_acc, rec.base_gyr, g, glrt) < thr
-    still_t = glrt_statistic(rec.target_acc, rec.target_gyr, g, glrt) < thr
+    # Lost samples are left out of the windows (stillness.py); a unit stays "moving" only while too many are lost.
+    still_b = detect_still(rec.base_acc, rec.base_gyr, g, glrt)
+    still_t = detect_still(rec.target_acc, rec.target_gyr, g, glrt)
     # For the inclination the sample itself must also be slow: the trailing
     # window reacts to the onset of motion a few samples late (one sample
     # weighs 1/W in T), and a turning trunk's IMU feels dw/dt x r.
     # The GLRT's tremor-tolerant noise levels would read tilts of a few tenths of a
     # degree into the inclination: the level test uses the stricter ones of glrt_level.
     lv = GlrtOptions(**{**asdict(options.glrt_level), "causal": True})
-    lthr = lv.resolved_threshold()
-    level_b = ((glrt_statistic(rec.base_acc, rec.base_gyr, g, lv) < lthr)
+    level_b = (detect_still(rec.base_acc, rec.base_gyr, g, lv)
                & _slow(rec.base_gyr, rec.time, options.still_rate_factor * lv.sigma_gyr, options.still_angular_acc))
-    level_t = ((glrt_statistic(rec.target_acc, rec.target_gyr, g, lv) < lthr)
+    level_t = (detect_still(rec.target_acc, rec.target_gyr, g, lv)
                & _slow(rec.target_gyr, rec.time, options.still_rate_factor * lv.sigma_gyr, options.still_angular_acc))
-    f_b, w_b = hold_missing(rec.base_acc), hold_missing(rec.base_gyr)
-    f_t, w_t = hold_missing(rec.target_acc), hold_missing(rec.target_gyr)
+    bridge = partial(extrapolate_missing, time=rec.time, horizon=options.extrapolate_s,
+                     fit_span=options.extrapolate_fit_span)
+    f_b, w_b = bridge(rec.base_acc), bridge(rec.base_gyr)
+    f_t, w_t = bridge(rec.target_acc), bridge(rec.target_gyr)
+    dt_med = float(np.median(np.diff(rec.time))) if rec.n > 1 else 1.0
+    bridge_sigma = partial(bridge_error_sigma, time=rec.time, horizon=options.extrapolate_s,
+                           fit_span=options.extrapolate_fit_span, window=options.bridge_window,
+                           max_age=max(1, int(np.ceil(options.gap_hold_s / dt_med))))
+    sig = [bridge_sigma(rec.base_acc, prior_rate=options.gap_jerk),
+           bridge_sigma(rec.base_gyr, prior_rate=options.gap_angular_acc),
+           bridge_sigma(rec.target_acc, prior_rate=options.gap_jerk),
+           bridge_sigma(rec.target_gyr, prior_rate=options.gap_angular_acc)]
     with np.errstate(invalid="ignore"):
         norm_diff = np.abs(np.linalg.norm(rec.target_acc, axis=1) - np.linalg.norm(rec.base_acc, axis=1))
     # Both units feel the same acceleration only if neither turns nor spins up:
@@ -442,7 +442,8 @@ def prepare_inputs(rec: Recording, options: EkfOptions) -> _Inputs:
     age_t = samples_since_valid(acc_t_ok & np.all(np.isfinite(rec.target_gyr), axis=1))
     time = np.asarray(rec.time, dtype=float)
     # one row per time update; the held inputs are views of it
-    step = np.concatenate([f_b, w_b, f_t, w_t, time[:, None], age_b[:, None], age_t[:, None]], axis=1)
+    step = np.concatenate([f_b, w_b, f_t, w_t, time[:, None], age_b[:, None], age_t[:, None],
+                           np.stack(sig, axis=1)], axis=1)
     del f_b, w_b, f_t, w_t
     return _Inputs(
         time=time, f_b=step[:, 0:3], w_b=step[:, 3:6], f_t=step[:, 6:9], w_t=step[:, 9:12], visible=visible,
@@ -667,7 +668,7 @@ class ErrorStateEkf:
         self.disturbed = self.no_disturbed
         self.mag_status, self.mag_nis = self.no_status, self.no_nis
         # x's entries subtracted from the columns of inputs.step: the biases, else an angle slot (always 0)
-        self.step_bias = np.array([6] * 3 + list(range(21, 24)) + list(range(15, 18)) + list(range(12, 15)) + [6] * 3)
+        self.step_bias = np.array([6] * 3 + list(range(21, 24)) + list(range(15, 18)) + list(range(12, 15)) + [6] * 7)
         nz = self.options.noise                    # magnetometer_sigma's coefficients, squared
         self.sig_floor2 = self.sig_floor2_default = self.sig_floor2_max = (nz.mag_noise_uT * self.unit_per_uT) ** 2
         t = self.inputs.time
@@ -782,21 +783,23 @@ class ErrorStateEkf:
             self._linearize(out[4], out[5], out[6], out[7])
         qn = self.qn
         if age_b or age_t:
-            qn = self._gap_noise(age_b * dt, age_t * dt, dt)
+            qn = self._gap_noise([max(a, b) for a, b in zip(u0[15:19], u1[15:19])], dt)
         self._propagate_covariance(dt, qn, fresh=relin)
 
-    def _gap_noise(self, age_b: float, age_t: float, dt: float) -> np.ndarray:
-        """Input noise densities (12,) over an interval where IMU inputs are held for ``age`` seconds.
+    def _gap_noise(self, sigma: list, dt: float) -> np.ndarray:
+        """Input noise densities (12,) over an interval where IMU inputs are bridged.
 
-        A held input wrong by sigma over the interval dt adds ``sigma^2 dt^2`` of
-        variance: a density of ``sigma^2 dt``.
+        ``sigma`` is the bridge's error (base acc, base gyr, target acc, target
+        gyr; :func:`fgtrack.bridging.bridge_error_sigma`). An input wrong by
+        sigma over the interval dt adds ``sigma^2 dt^2`` of variance: a density
+        of ``sigma^2 dt``.
         """
-        o = self.options
+        s_fb, s_wb, s_ft, s_wt = sigma
         q = self.qn.copy()
-        q[3:6] += (o.gap_jerk * age_b) ** 2 * dt
-        q[9:12] += (o.gap_angular_acc * age_b) ** 2 * dt
-        q[0:3] += (o.gap_jerk * age_t) ** 2 * dt
-        q[6:9] += (o.gap_angular_acc * age_t) ** 2 * dt
+        q[3:6] += s_fb * s_fb * dt
+        q[9:12] += s_wb * s_wb * dt
+        q[0:3] += s_ft * s_ft * dt
+        q[6:9] += s_wt * s_wt * dt
         return q
 
     def _linearize(self, jac, Rf, w_t, w_b) -> None:

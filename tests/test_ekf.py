@@ -11,7 +11,7 @@ from scipy.stats import chi2
 
 from fgtrack.cli import main
 from fgtrack.ekf import (MAG_ACCEPTED, MAG_INFLATED, MAG_REJECTED, MAG_UNUSED, B_G, P_TB, EkfOptions,
-                         ErrorStateEkf, hold_missing, run_ekf)
+                         ErrorStateEkf, run_ekf)
 from fgtrack.errors import InputError
 from fgtrack.initialization import InitOptions, initial_state
 from fgtrack.models.magnetic import MagneticParams
@@ -171,13 +171,6 @@ def test_single_magnetometer_case_runs_finite(realistic):
 
 
 # --------------------------------------------------------------------------- resilience
-
-
-def test_hold_missing_bridges_nan_rows_causally():
-    x = np.arange(15, dtype=float).reshape(5, 3)
-    x[[0, 2, 3]] = np.nan
-    held = hold_missing(x)
-    np.testing.assert_array_equal(held[[0, 1, 2, 3, 4]], x[[1, 1, 1, 1, 4]])
 
 
 def test_missing_samples_skip_their_unit_and_keep_every_row_finite(realistic):

@@ -256,10 +256,31 @@ def test_glrt_false_alarm_rate_matches_design():
     assert stillness.detect_still(acc_moving, gyr, 9.81, opts)[valid].mean() < 0.5
 
 
-def test_glrt_missing_samples_are_not_still_and_causal_window():
-    opts = stillness.GlrtOptions(window=5, causal=True)
-    acc = np.tile([0, 0, 9.81], (20, 1))
-    gyr = np.zeros((20, 3))
-    acc[10] = np.nan
+def test_glrt_judges_windows_on_their_valid_samples_and_is_causal():
+    opts = stillness.GlrtOptions(window=5, causal=True)          # judged with >= 3 of 5 valid
+    acc = np.tile([0, 0, 9.81], (30, 1))
+    gyr = np.zeros((30, 3))
+    acc[10] = np.nan                                             # one lost sample: its windows still judged
+    acc[20:23] = np.nan                                          # three lost: windows with < 3 valid are not
     T = stillness.glrt_statistic(acc, gyr, 9.81, opts)
-    assert np.all(np.isinf(T[:4])) and np.all(np.isinf(T[10:15])) and np.all(T[4:10] < 1e-9)
+    assert np.all(np.isinf(T[:4])) and np.all(np.abs(T[4:20]) < 1e-9)
+    assert np.all(np.isinf(T[22:25])) and np.all(np.abs(T[[20, 21, 25, 26]]) < 1e-9)
+    assert stillness.detect_still(acc, gyr, 9.81, opts)[10:15].all()
+
+
+def test_glrt_false_alarm_rate_holds_with_lost_samples():
+    # With c valid samples of W the threshold is that of a c-sample window: the design rate holds.
+    rng = np.random.default_rng(8)
+    opts = stillness.GlrtOptions(window=9, sigma_acc=0.02, sigma_gyr=0.002, false_alarm=0.05)
+    n = 40000
+    acc = np.array([0, 0, 9.81]) + rng.normal(size=(n, 3)) * opts.sigma_acc
+    gyr = rng.normal(size=(n, 3)) * opts.sigma_gyr
+    lost = rng.random(n) < 0.2
+    acc[lost] = np.nan
+    T = stillness.glrt_statistic(acc, gyr, 9.81, opts)
+    judged = np.isfinite(T)
+    assert judged.mean() > 0.95
+    rate = 1.0 - stillness.detect_still(acc, gyr, 9.81, opts)[judged].mean()
+    assert 0.04 < rate < 0.06
+
+

@@ -125,18 +125,18 @@ def check_fault(estimator: str, fault: str, seed: int) -> None:
 
 
 # --------------------------------------------------------------------------- known failures
-# Measured with the estimators as of 2026-12-12 07:10 (experiments/robustness.py; "a -> b mm" is the RMS
+# Measured with the estimators as of 2026-12-12 11:20 (experiments/robustness.py; "a -> b mm" is the RMS
 # without -> with the fault). Non-strict xfail: the suite stays green and an XPASS shows a failure that
 # went away (then delete its entry).
 
 _SYSTEMATIC = {
     # Not attainable by a causal estimator: with no data for 2 s the moving hand's path is unknown. Even
     # an oracle that bridges the gap by the minimum-acceleration (Hermite) path through the TRUE states at
-    # both of its ends, with clean-trial errors elsewhere, gives whole-trial ratios of 1.17-4.86 (mean 2.42,
+    # both of its ends, with clean-trial errors elsewhere, gives whole-trial ratios of up to 4.65 (mean 2.42,
     # seeds 0-4) against the EKF's clean errors (experiments/robustness.py --faults gap). What the EKF does
     # hold is tested in test_gap_is_bridged_and_recovered below.
-    ("ekf", "gap"): "EKF: 3.1 -> 13.8 mm over the trial (seeds 0-4); 47.7 mm RMS inside the 2 s without data, "
-                    "as good as holding the true pre-gap position (49.7 mm); outside it unchanged (3.2 mm)",
+    ("ekf", "gap"): "EKF: 3.0 -> 14.1 mm over the trial (seeds 0-4); 48.7 mm RMS inside the 2 s without data, "
+                    "as good as holding the true pre-gap position (49.7 mm); outside it unchanged (3.1 mm)",
 }
 _SPORADIC = {
     # The smoother bridges a total gap at the Hermite oracle's level (5.6 / 13.4 / 26.0 mm against 7.1 /
@@ -144,10 +144,6 @@ _SPORADIC = {
     # itself gives 2.12 and 5.37: the hand's path in those 2 s is far from any smooth bridge.
     ("smoother", "gap", 1): "smoother: 2.1 -> 4.3 mm (ratio 2.10; the oracle bridge's ratio 2.12)",
     ("smoother", "gap", 2): "smoother: 1.4 -> 7.6 mm (ratio 5.42; the oracle bridge's ratio 5.37)",
-    ("ekf", "packet_loss", 1): "EKF: 3.2 -> 5.6 mm (ratio 1.73). The target IMU's losses cause it (alone: 5.3 mm; "
-                               "base IMU 3.9, magnetometers 3.4); bridging the lost rows by holding or interpolating "
-                               "them does not help, and the process-noise inflation only moves the failure to "
-                               "another seed (10 % loss costs 1.3-1.7x on every seed)",
 }
 
 
