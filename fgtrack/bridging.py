@@ -146,24 +146,39 @@ def bridge_error_sigma(x: np.ndarray, time: np.ndarray, horizon: float, fit_span
     np.maximum.accumulate(last, out=last)
     lost = np.flatnonzero(~ok & (last >= 0))
     a_lost = np.minimum(age[lost], max_age)
+    # The line through each three consecutive valid samples, indexed by its last one: mean time,
+    # mean value and slope (the same least squares as _line_at, fitted once for every age).
+    i = np.arange(2, n)
+    fit = np.zeros(n, dtype=bool)
+    fit[i] = ok[i] & ok[i - 1] & ok[i - 2] & (time[i] - time[i - 2] <= fit_span)
+    tm = np.zeros(n)
+    xm = np.zeros((n, 3))
+    slope = np.zeros((n, 3))
+    tm[i] = (time[i] + time[i - 1] + time[i - 2]) / 3.0
+    xm[i] = (xv[i] + xv[i - 1] + xv[i - 2]) / 3.0
+    num = sum((time[i - m] - tm[i])[:, None] * (xv[i - m] - xm[i]) for m in range(3))
+    den = sum((time[i - m] - tm[i]) ** 2 for m in range(3))
+    slope[i] = num / np.where(den > 0, den, 1.0)[:, None]
+    idx = np.arange(n)
+    lo = np.maximum(idx + 1 - w, 0)
+    hi = idx + 1
     for a in range(1, max_age + 1):
-        e2 = np.zeros(n)
-        k = np.arange(a + 2, n)
-        j = np.stack([k - a - 2, k - a - 1, k - a], axis=1)
-        good = ok[k] & ok[j].all(axis=1) & (time[j[:, 2]] - time[j[:, 0]] <= fit_span)
+        k = np.arange(a, n)
+        j = k - a
+        good = ok[k] & fit[j]
         k, j = k[good], j[good]
-        pred = _line_at(xv, time, j, np.minimum(time[k], time[j[:, -1]] + horizon))
+        pred = xm[j] + slope[j] * (np.minimum(time[k], time[j] + horizon) - tm[j])[:, None]
+        e2 = np.zeros(n)
         e2[k] = np.mean((xv[k] - pred) ** 2, axis=1)
         cnt = np.zeros(n)
         cnt[k] = 1.0
         s2 = np.concatenate([[0.0], np.cumsum(e2)])
         c = np.concatenate([[0.0], np.cumsum(cnt)])
-        lo = np.maximum(np.arange(n) + 1 - w, 0)
-        hi = np.arange(n) + 1
-        prior2 = (prior_rate * a * dt) ** 2
-        var = (s2[hi] - s2[lo] + prior_count * prior2) / (c[hi] - c[lo] + prior_count)
         sel = a_lost == a
-        sigma[lost[sel]] = np.sqrt(var[last[lost[sel]]])
+        at = last[lost[sel]]
+        prior2 = (prior_rate * a * dt) ** 2
+        var = (s2[hi[at]] - s2[lo[at]] + prior_count * prior2) / (c[hi[at]] - c[lo[at]] + prior_count)
+        sigma[lost[sel]] = np.sqrt(var)
     beyond = age[lost] > max_age
     sigma[lost[beyond]] *= age[lost[beyond]] / max_age
     return sigma
