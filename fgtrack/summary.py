@@ -181,12 +181,18 @@ def _reference_summary(ref: Reference | None, setup: Setup) -> dict | None:
         "extra": sorted(ref.extra),
         "distance_m": {
             "mag": [_stats(d) for d in dist.T],
-            "nearest": _stats(dist.min(axis=1)),
+            "nearest": _stats(np.min(dist, axis=1)),
         },
+        # An optical reference drops markers: NaN rows are allowed and left out of the statistics.
+        "missing_samples": int(np.sum(~np.all(np.isfinite(ref.p_tb), axis=1))),
     }
 
 
 def _stats(x: np.ndarray) -> dict:
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    if not x.size:
+        return {"min": None, "median": None, "max": None}
     return {"min": float(np.min(x)), "median": float(np.median(x)), "max": float(np.max(x))}
 
 

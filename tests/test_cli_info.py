@@ -209,3 +209,18 @@ def test_reference_object_is_unchanged_by_summary():
     summarize(rec)
     assert isinstance(rec.reference, Reference)
     np.testing.assert_array_equal(rec.reference.p_tb, p_tb)
+
+
+def test_reference_dropouts_are_left_out_of_the_summary(tmp_path, capsys):
+    # An optical reference loses markers: NaN rows are valid and must not turn the statistics into NaN.
+    rec = crafted_recording()
+    rec.reference.p_tb[[3, 7]] = np.nan
+    ref = summarize(rec)["reference"]
+    assert ref["missing_samples"] == 2
+    assert all(np.isfinite(v) for d in ref["distance_m"]["mag"] + [ref["distance_m"]["nearest"]] for v in d.values())
+    write_recording(tmp_path / "r.h5", rec)
+    assert main(["info", "--json", str(tmp_path / "r.h5")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["reference"]["missing_samples"] == 2
+    assert main(["info", str(tmp_path / "r.h5")]) == 0
+    assert "nan" not in capsys.readouterr().out

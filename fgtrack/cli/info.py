@@ -98,11 +98,14 @@ def _format_reference(ref: dict | None) -> list[str]:
         return ["reference        none"]
     setup = "true setup values" if ref["true_setup"] else "setup values"
     lines = [f"reference        M = {ref['n_samples']} over {ref['duration_s']:.3f} s (distances use the {setup})"]
+    if ref.get("missing_samples"):
+        lines.append(f"  missing        {ref['missing_samples']} samples (NaN rows, left out of the distances)")
     if ref["extra"]:
         lines.append("  extra          " + ", ".join(ref["extra"]))
     lines.append(f"distance magnet to magnetometer [m] {'min':>8} {'median':>8} {'max':>8}")
     rows = [(_mag_name(l), d) for l, d in enumerate(ref["distance_m"]["mag"])]
     rows.append(("nearest", ref["distance_m"]["nearest"]))
     for name, d in rows:
-        lines.append(f"  {name:<34}{d['min']:>8.3f} {d['median']:>8.3f} {d['max']:>8.3f}")
+        cells = " ".join(f"{d[k]:>8.3f}" if d[k] is not None else f"{'-':>8}" for k in ("min", "median", "max"))
+        lines.append(f"  {name:<34}{cells}")
     return lines
