@@ -132,7 +132,7 @@ class Scenario:
                             (0.015, 0.055, -0.135), (0.015, -0.060, -0.130))
     mag_rotvecs_deg: tuple | None = None  # nominal q_bl as rotation vectors [deg]; None: identity
     mag_build_deg: float = 1.0            # true deviation of each q_bl from nominal (1 sigma)
-    moment: tuple = (0.75, 0.0, 0.0)      # A m^2, frame m
+    moment: tuple = (0.8, 0.0, 0.0)       # A m^2, frame m
     q_tm_rotvec_deg: tuple = (0.0, 4.0, -3.0)
     magnet_position: tuple = (0.012, 0.045, -0.008)  # p^t_m [m]
     rest: float = 1.5
@@ -141,13 +141,16 @@ class Scenario:
     reach_speed: tuple = (0.35, 0.9)      # peak speed of a reach [m/s]
     dwell: tuple = (0.3, 1.5)
     hand_angle_deg: float = 35.0
-    workspace: tuple = (0.15, 0.45)       # distance from the board's centre [m]
+    workspace: tuple = (0.15, 0.35)       # distance of reach targets from the board's centre [m]
     trunk_lean_deg: tuple = (8.0, 15.0)
     trunk_side_deg: float = 4.0
     trunk_sway_deg: float = 1.5
+    trunk_sway_m: float = 0.003           # postural sway of the hips [m]
     trunk_turn_deg: tuple | None = None   # amplitude range of turns about the vertical
     trunk_turn_rate: float = 1.2          # peak rate [rad/s]
     imu_error_scale: float = 1.0
+    imu_scale_error: float = 0.003        # per-axis scale error (1 sigma), gyro and accelerometer
+    imu_misalignment_deg: float = 0.15    # per-entry cross-axis error (1 sigma)
     mag_noise_uT: float = 0.15
     mag_gain_error: float = 0.003
     mag_offset_uT: float = 0.1
@@ -170,10 +173,11 @@ SCENARIOS = {
         trunk_lean_deg=(12.0, 18.0), trunk_side_deg=8.0),
     "uT 50 Hz": Scenario(
         "uT 50 Hz", duration=60.0, rate=50.0, unit="uT", earth_uT=51.5, dip_deg=72.0,
-        mag_noise_uT=0.25, moment=(0.0, -0.7, 0.0), q_tm_rotvec_deg=(90.0, 0.0, 0.0)),
+        mag_noise_uT=0.25, moment=(0.0, -0.8, 0.0), q_tm_rotvec_deg=(90.0, 0.0, 0.0)),
     "fast reaches": Scenario(
         "fast reaches", duration=50.0, rate=100.0, reach_speed=(1.3, 2.2), dwell=(0.1, 0.5),
-        hand_angle_deg=50.0, workspace=(0.15, 0.45)),
+        hand_angle_deg=50.0),
+    "far reaches": Scenario("far reaches", duration=60.0, rate=60.0, workspace=(0.15, 0.45)),
     "trunk turning": Scenario(
         "trunk turning", duration=60.0, rate=100.0, trunk_turn_deg=(35.0, 70.0), trunk_turn_rate=1.8,
         reach_speed=(0.3, 0.7)),
@@ -182,6 +186,35 @@ SCENARIOS = {
         mag_rotvecs_deg=((0.0, 0.0, 90.0),)),
     "no initial rest": Scenario("no initial rest", duration=50.0, rate=100.0, rest=0.0),
 }
+
+
+#: One change each, applied on top of a scenario (``--variant``), to find which property breaks an estimator.
+VARIANTS = {
+    "none": {},
+    "near start": dict(start_distance=(0.15, 0.18)),
+    "near workspace": dict(workspace=(0.15, 0.25)),
+    "far workspace": dict(workspace=(0.15, 0.45)),
+    "strong magnet": dict(moment_scale=2.0),
+    "flipped magnet": dict(moment_scale=-1.0),
+    "hand axes as fgtrack's": dict(R_bt0=((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))),
+    "exact setup": dict(setup_errors=dict(magnet_moment=0.0, magnet_position=0.0, mag_position=0.0,
+                                          mag_orientation=0.0), earth_norm_error=0.0),
+    "no earth-norm error": dict(earth_norm_error=0.0),
+    "no hard-iron offset": dict(mag_offset_uT=0.0),
+    "ideal IMUs": dict(imu_error_scale=0.0),
+    "no IMU scale errors": dict(imu_scale_error=0.0, imu_misalignment_deg=0.0),
+    "trunk still": dict(trunk_sway_deg=0.0, trunk_sway_m=0.0),
+    "no packet loss": dict(packet_loss=0.0),
+    "quiet magnetometers": dict(mag_noise_uT=0.02, mag_gain_error=0.0, mag_offset_uT=0.0),
+}
+
+
+def apply_variant(sc: Scenario, name: str) -> Scenario:
+    kw = dict(VARIANTS[name])
+    scale = kw.pop("moment_scale", None)
+    if scale is not None:
+        kw["moment"] = tuple(scale * np.asarray(sc.moment, float))
+    return dataclasses.replace(sc, **kw)
 
 
 # --------------------------------------------------------------------------- motion
@@ -273,11 +306,11 @@ def draw_motion(sc: Scenario, rng) -> Motion:
         side=np.deg2rad(rng.uniform(-1, 1) * sc.trunk_side_deg),
         turn_t=np.array(turn_t), turn_v=np.array(turn_v)[:, None],
         sway_ang=Wobble.draw(rng, np.deg2rad(sc.trunk_sway_deg), (0.05, 0.5)),
-        sway_pos=Wobble.draw(rng, 0.003, (0.05, 0.4)),
+        sway_pos=Wobble.draw(rng, sc.trunk_sway_m, (0.05, 0.4)),
         hip=np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), 0.55]),
         hip_to_base=np.array([0.10, 0.0, 0.42]),
         knot_t=np.array(knot_t), knot_p=np.array(knot_p), knot_phi=np.array(knot_phi),
-        hand_pos_wobble=Wobble.draw(rng, 0.003, (0.3, 2.5)),
+        hand_pos_wobble=Wobble.draw(rng, 0.002, (0.2, 2.0)),
         hand_ang_wobble=Wobble.draw(rng, np.deg2rad(2.0), (0.3, 2.5)),
         R_bt0=R_bt0,
     )
@@ -394,10 +427,11 @@ def simulate(sc: Scenario, seed: int, ideal: bool = False) -> tuple[Recording, R
     s = sc.imu_error_scale * e
     r_imu = {}
     for unit in ("base", "target"):
+        scale, mis = s * sc.imu_scale_error, s * np.deg2rad(sc.imu_misalignment_deg)
         r_imu[f"{unit}_gyr"], _ = imu_errors(kin[f"{unit}_gyr"], sc.rate, s * np.deg2rad(0.012), s * np.deg2rad(0.3),
-                                             s * 4e-5, s * 0.003, s * np.deg2rad(0.15), rng)
+                                             s * 4e-5, scale, mis, rng)
         r_imu[f"{unit}_acc"], _ = imu_errors(kin[f"{unit}_acc"], sc.rate, s * 180e-6 * 9.81, s * 0.04,
-                                             s * 4e-4, s * 0.003, s * np.deg2rad(0.15), rng)
+                                             s * 4e-4, scale, mis, rng)
     A = np.eye(3) + e * sc.mag_gain_error * rng.normal(size=(L, 3, 3))
     off = e * sc.mag_offset_uT * rng.normal(size=(L, 3))
     y = np.einsum("lij,nlj->nli", A, B) + off + e * sc.mag_noise_uT * rng.normal(size=B.shape)
@@ -422,9 +456,10 @@ def simulate(sc: Scenario, seed: int, ideal: bool = False) -> tuple[Recording, R
         mag_position=true.mag_position + se["mag_position"] * z(L, 3),
         mag_orientation=quat_of(q_bl_true * Rotation.from_rotvec(se["mag_orientation"] * z(L, 3))),
         earth_field_uT=sc.earth_uT * (1 + sc.earth_norm_error * z(1)[0]),
-        sigma=dict(magnet_moment=se["magnet_moment"], magnet_position=se["magnet_position"],
-                   mag_position=se["mag_position"],
-                   mag_orientation=se["mag_orientation"],
+        # The lab states its usual uncertainties even where (in a variant) it happens to be exact.
+        sigma=dict(magnet_moment=max(se["magnet_moment"], 0.03), magnet_position=max(se["magnet_position"], 0.0015),
+                   mag_position=max(se["mag_position"], 0.001),
+                   mag_orientation=max(se["mag_orientation"], float(np.deg2rad(0.5))),
                    mag_gain=max(sc.mag_gain_error, 0.004)),
     )
     if sc.unit == "normalized" and meas.mag_range is not None:
@@ -574,6 +609,8 @@ def main(argv=None) -> int:
     ap.add_argument("--estimators", nargs="+", default=["ekf", "smoother"], choices=["ekf", "smoother"])
     ap.add_argument("--duration", type=float, default=None, help="override every scenario's duration [s]")
     ap.add_argument("--ideal", action="store_true", help="no sensor errors, exact setup (to isolate causes)")
+    ap.add_argument("--variant", nargs="+", default=["none"], choices=list(VARIANTS), metavar="NAME",
+                    help="one change each on top of every scenario: " + ", ".join(repr(v) for v in VARIANTS))
     ap.add_argument("--validate", action="store_true", help="only run the simulator's self-checks")
     ap.add_argument("--no-info", action="store_true", help="skip `fgtrack info` on the written files")
     args = ap.parse_args(argv)
@@ -583,12 +620,13 @@ def main(argv=None) -> int:
     os.makedirs(out, exist_ok=True)
     from fgtrack.recording import write_estimate
     rows = []
-    for name in args.scenario:
-        sc = SCENARIOS[name]
+    for name, variant in [(n, v) for n in args.scenario for v in args.variant]:
+        sc = apply_variant(SCENARIOS[name], variant)
         if args.duration:
             sc = dataclasses.replace(sc, duration=args.duration)
         rec, truth_ref = simulate(sc, args.seed, ideal=args.ideal)
-        stem = name.replace(" ", "_") + f"_seed{args.seed}" + ("_ideal" if args.ideal else "")
+        label = name if variant == "none" else f"{name} + {variant}"
+        stem = label.replace(" ", "_").replace("'", "").replace("+", "") + f"_seed{args.seed}" + ("_ideal" if args.ideal else "")
         path = os.path.join(out, stem + ".h5")
         write_recording(path, rec)
         if not args.no_info:
@@ -600,10 +638,10 @@ def main(argv=None) -> int:
                 est, secs = run_estimator(est_name, rec)
                 write_estimate(os.path.join(out, f"{stem}_{est_name}.h5"), est)
                 s = score(rec, est, truth_ref)
-                rows.append((name, est_name, s, secs, ""))
+                rows.append((label, sc, est_name, s, secs, ""))
             except Exception as exc:  # reported, not hidden: the point is to find failures
-                rows.append((name, est_name, None, float("nan"), f"{type(exc).__name__}: {exc}"))
-            _print_row(rows[-1], sc)
+                rows.append((label, sc, est_name, None, float("nan"), f"{type(exc).__name__}: {exc}"))
+            print(_md_row(rows[-1]), flush=True)
     print()
     print(f"seed {args.seed}{' (ideal sensors)' if args.ideal else ''}; errors after 10 s; "
           "position vs the optical reference in the file / vs the truth")
@@ -620,16 +658,11 @@ def _fmt(v, f="{:.1f}"):
 
 
 def _md_row(r):
-    name, est, s, secs, err = r
-    sc = SCENARIOS[name]
+    name, sc, est, s, secs, err = r
     if s is None:
         return f"| {name} | {sc.rate:g} | {len(sc.mag_positions)} | {est} | {err} | | | | |"
     return (f"| {name} | {sc.rate:g} | {len(sc.mag_positions)} | {est} | {_fmt(s['pos_ref'])} / {_fmt(s['pos'])} "
             f"| {_fmt(s['pos_max'], '{:.0f}')} | {_fmt(s['rel'], '{:.2f}')} | {_fmt(s['glob'], '{:.2f}')} | {secs:.1f} |")
-
-
-def _print_row(r, sc):
-    print(_md_row(r), flush=True)
 
 
 if __name__ == "__main__":
