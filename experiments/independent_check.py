@@ -210,6 +210,11 @@ VARIANTS = {
 
 
 def apply_variant(sc: Scenario, name: str) -> Scenario:
+    """``sc`` with the variant ``name`` applied; ``"A & B"`` applies A, then B."""
+    if " & " in name:
+        for part in name.split(" & "):
+            sc = apply_variant(sc, part)
+        return sc
     kw = dict(VARIANTS[name])
     scale = kw.pop("moment_scale", None)
     if scale is not None:
@@ -609,11 +614,16 @@ def main(argv=None) -> int:
     ap.add_argument("--estimators", nargs="+", default=["ekf", "smoother"], choices=["ekf", "smoother"])
     ap.add_argument("--duration", type=float, default=None, help="override every scenario's duration [s]")
     ap.add_argument("--ideal", action="store_true", help="no sensor errors, exact setup (to isolate causes)")
-    ap.add_argument("--variant", nargs="+", default=["none"], choices=list(VARIANTS), metavar="NAME",
-                    help="one change each on top of every scenario: " + ", ".join(repr(v) for v in VARIANTS))
+    ap.add_argument("--variant", nargs="+", default=["none"], metavar="NAME",
+                    help="one change each on top of every scenario ('A & B' combines two): "
+                    + ", ".join(repr(v) for v in VARIANTS))
     ap.add_argument("--validate", action="store_true", help="only run the simulator's self-checks")
     ap.add_argument("--no-info", action="store_true", help="skip `fgtrack info` on the written files")
     args = ap.parse_args(argv)
+    for v in args.variant:
+        unknown = [p for p in v.split(" & ") if p not in VARIANTS]
+        if unknown:
+            ap.error(f"--variant: unknown {unknown[0]!r}, expected one of {', '.join(VARIANTS)}")
     if args.validate:
         return 0 if validate() else 1
     out = args.out or os.path.join("/tmp", "fgtrack-independent")
