@@ -47,6 +47,8 @@ def cases() -> dict[str, dict]:
         "100 Hz": dict(rate=100.0),
         "3 magnetometers": dict(n_mag=3),
         "magnet 8 cm from the IMU": dict(lab=LabSetup(magnet_position=(0.08, 0.0, -0.01))),
+        "IMU scale 0.3 %, cross-axis 0.15 deg": dict(imu=ImuErrorOptions(
+            scale_sigma=0.003, cross_axis_sigma=float(np.deg2rad(0.15)))),
     }
 
 

@@ -215,6 +215,28 @@ def test_imu_noise_and_biases_are_as_configured():
     assert sa == pytest.approx(0.0152, rel=0.01)
 
 
+def test_imu_scale_errors_multiply_the_truth_and_leave_other_draws_alone():
+    base = dict(condition=3, seed=5, duration=10.0, ideal=True)
+    cross = float(np.deg2rad(0.15))
+    ideal = sim(**base)
+    only_scale = sim(**base, imu=dataclasses.replace(ImuErrorOptions.off(), enabled=True, scale_sigma=0.003,
+                                                     cross_axis_sigma=cross))
+    noisy = sim(**base, imu=ImuErrorOptions())
+    noisy_scaled = sim(**base, imu=ImuErrorOptions(scale_sigma=0.003, cross_axis_sigma=cross))
+    np.testing.assert_array_equal(noisy_scaled.mag, noisy.mag)
+    for unit in ("base", "target"):
+        for kind in ("gyr", "acc"):
+            truth, read = getattr(ideal, f"{unit}_{kind}"), getattr(only_scale, f"{unit}_{kind}")
+            S = np.linalg.lstsq(truth, read, rcond=None)[0].T            # read = S truth
+            np.testing.assert_allclose(S @ truth.T, read.T, atol=1e-9)
+            off = S - np.eye(3)
+            assert 0.0 < np.max(np.abs(np.diag(off))) < 5 * 0.003
+            assert 0.0 < np.max(np.abs(off - np.diag(np.diag(off)))) < 5 * cross
+            # Bias and noise are drawn as without scale errors.
+            np.testing.assert_allclose(getattr(noisy_scaled, f"{unit}_{kind}") - read,
+                                       getattr(noisy, f"{unit}_{kind}") - truth, atol=1e-12)
+
+
 def test_each_effect_can_be_turned_off_alone():
     base = dict(condition=2, seed=4, duration=5.0)
     ideal = sim(**base, ideal=True)

@@ -38,7 +38,7 @@ from fgtrack.simulation.faults import FaultOptions, FaultStreams, disturbance_fi
 from fgtrack.simulation.motion import MotionOptions, MotionTruth, simulate_motion
 from fgtrack.simulation.sensors import (
     FIELD_MODELS, ImuErrorOptions, MagnetometerErrorOptions, PacketLossOptions, calibration_residuals,
-    field_gradient, imu_readings, loss_mask, magnet_field_b, magnetometer_readings,
+    field_gradient, imu_readings, loss_mask, magnet_field_b, magnetometer_readings, scale_matrices,
 )
 from fgtrack.simulation.setup import LabSetup, SetupErrorOptions, measured_setup, panel_layout, true_setup
 from fgtrack.types import Recording, Reference, Setup
@@ -159,8 +159,9 @@ class _Streams:
     mag_noise: np.random.Generator
     gradient: np.random.Generator
     loss: np.random.Generator
-    # Spawned last: adding it left the children above (and so every earlier seed's data) unchanged.
+    # Spawned last: adding them left the children above (and so every earlier seed's data) unchanged.
     faults: np.random.Generator
+    imu_scale: np.random.Generator
 
     @classmethod
     def from_seed(cls, seed: int) -> "_Streams":
@@ -173,16 +174,21 @@ def _unit_factor(options: SimulationOptions) -> float:
     return 1.0 if options.mag_unit == "uT" else 1.0 / options.lab.earth_field_uT
 
 
-def _imu_data(truth: MotionTruth, opts: ImuErrorOptions, rate: float, rng: np.random.Generator) -> dict:
+def _imu_data(truth: MotionTruth, opts: ImuErrorOptions, rate: float, rng: np.random.Generator,
+              scale_rng: np.random.Generator) -> dict:
     """The four IMU arrays and their true biases."""
     o = opts.effective()
     sg, sa = o.noise_sigma(rate)
     dt = 1.0 / rate
+    # base gyro, base acc, target gyro, target acc
+    S = scale_matrices(o.scale_sigma, o.cross_axis_sigma, 4, scale_rng)
     out = {}
     # Fixed order of draws: base gyro, base acc, target gyro, target acc.
-    for unit, w, f in (("base", truth.w_b, truth.f_b), ("target", truth.w_t, truth.f_t)):
-        out[f"{unit}_gyr"], out[f"{unit}_gyr_bias"] = imu_readings(w, sg, o.gyr_bias_sigma, o.gyr_bias_walk, dt, rng)
-        out[f"{unit}_acc"], out[f"{unit}_acc_bias"] = imu_readings(f, sa, o.acc_bias_sigma, o.acc_bias_walk, dt, rng)
+    for i, (unit, w, f) in enumerate((("base", truth.w_b, truth.f_b), ("target", truth.w_t, truth.f_t))):
+        out[f"{unit}_gyr"], out[f"{unit}_gyr_bias"] = imu_readings(w @ S[2 * i].T, sg, o.gyr_bias_sigma,
+                                                                   o.gyr_bias_walk, dt, rng)
+        out[f"{unit}_acc"], out[f"{unit}_acc_bias"] = imu_readings(f @ S[2 * i + 1].T, sa, o.acc_bias_sigma,
+                                                                   o.acc_bias_walk, dt, rng)
     return out
 
 
@@ -320,7 +326,7 @@ def simulate(options: SimulationOptions) -> Recording:
         raise InputError(f"motion options put the magnet closer than {MIN_MAGNET_DISTANCE} m to a magnetometer")
     setup_file = measured_setup(setup_true, options.setup_errors, streams.setup_errors, mag_opts.gain_sigma)
 
-    imu = _imu_data(truth, options.imu, options.rate, streams.imu)
+    imu = _imu_data(truth, options.imu, options.rate, streams.imu, streams.imu_scale)
     mag, earth_field, A, disturbance = _mag_data(truth, setup_true, options, streams, fault_rng)
     loss = options.packet_loss
     if faults.packet_loss is not None:

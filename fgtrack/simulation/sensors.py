@@ -39,6 +39,14 @@ class ImuErrorOptions:
     gyr_bias_walk : float, rad/s/sqrt(s)
         Random walk of the bias during the trial.
     acc_bias_walk : float, m/s^2/sqrt(s)
+    scale_sigma : float
+        Residual scale error per axis after calibration (relative), gyroscope
+        and accelerometer alike; off by default. MEMS IMUs keep 0.1-0.5 %:
+        through fast turns it is an error proportional to the rate that no bias
+        follows. Neither estimator models it (README, Known limitations).
+    cross_axis_sigma : float, rad
+        Residual axis misalignment (the off-diagonal entries of the same
+        matrix); off by default.
     """
 
     enabled: bool = True
@@ -48,11 +56,13 @@ class ImuErrorOptions:
     acc_bias_sigma: float = 0.02
     gyr_bias_walk: float = 5e-5
     acc_bias_walk: float = 5e-4
+    scale_sigma: float = 0.0
+    cross_axis_sigma: float = 0.0
 
     @classmethod
     def off(cls) -> "ImuErrorOptions":
         """Perfect IMUs."""
-        return cls(False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return cls(False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     def effective(self) -> "ImuErrorOptions":
         """These options, or :meth:`off` when not enabled."""
@@ -110,6 +120,21 @@ def imu_readings(truth: np.ndarray, noise_sigma: float, bias_sigma: float, bias_
     bias = bias_process(n, dt, bias_sigma, bias_walk, rng)
     noise = noise_sigma * rng.normal(size=(n, 3))
     return truth + bias + noise, bias
+
+
+def scale_matrices(scale_sigma: float, cross_axis_sigma: float, count: int, rng: np.random.Generator) -> np.ndarray:
+    """Residual scale and misalignment of ``count`` 3-axis sensors: ``I + diag(s) + C``, (count, 3, 3).
+
+    A reading is ``S @ truth + bias + noise``. Both sigmas are drawn whether or
+    not they are zero, so that turning one off leaves the other's draws alone.
+    """
+    scale = scale_sigma * rng.normal(size=(count, 3))
+    cross = cross_axis_sigma * rng.normal(size=(count, 3, 3))
+    idx = np.arange(3)
+    cross[:, idx, idx] = 0.0
+    S = np.eye(3) + cross
+    S[:, idx, idx] += scale
+    return S
 
 
 # --------------------------------------------------------------------------- packet loss
