@@ -194,6 +194,15 @@ class EkfOptions:
     extrapolate_fit_span : float, s
         The three samples of that line must lie within this time, else the
         last one is held (a line through samples far apart predicts nothing).
+    imu_scale_sigma : float
+        Residual scale and axis error of the gyroscopes (relative, 1-sigma):
+        calibrated MEMS gyroscopes keep 0.1-0.5 %, which through a fast turn is
+        an error proportional to the rate that no bias state follows. It is
+        process noise (:meth:`ErrorStateEkf._turn_noise`), so that the filter
+        does not trust dead reckoning through turns more than the
+        magnetometers (0 turns it off).
+    imu_scale_correlation : float, s
+        How long such an error lasts (about one turn).
     bridge_window : float, s
         The bridged inputs' error (process noise while bridging, so that the
         covariance grows over a burst of lost samples and the magnetometers can
@@ -276,6 +285,8 @@ class EkfOptions:
     zupt_sigma: float = 0.02
     extrapolate_s: float = 0.1
     extrapolate_fit_span: float = 0.1
+    imu_scale_sigma: float = 0.003
+    imu_scale_correlation: float = 1.0
     bridge_window: float = 2.0
     gap_angular_acc: float = 2.0
     gap_jerk: float = 20.0
@@ -647,7 +658,8 @@ class ErrorStateEkf:
         self.Gn[TH_BT, 6:9] = -_I3
         self.Gn[TH_GB, 9:12] = -_I3
         nz = self.options.noise
-        self.qn = np.repeat([nz.acc_noise_density**2] * 2 + [nz.gyr_noise_density**2] * 2, 3)
+        self.qn = self.qn_now = np.repeat([nz.acc_noise_density**2] * 2 + [nz.gyr_noise_density**2] * 2, 3)
+        self.turn_density = self.options.imu_scale_sigma**2 * self.options.imu_scale_correlation
         q = np.zeros(N_STATE)
         q[BG_T] = q[BG_B] = nz.gyr_bias_walk**2
         q[BA_T] = nz.acc_bias_walk**2
@@ -781,10 +793,35 @@ class ErrorStateEkf:
             self.R_bt, self.R_gb = out[2], out[3]
         if relin:
             self._linearize(out[4], out[5], out[6], out[7])
-        qn = self.qn
+            if self.turn_density:
+                self.qn_now = self._turn_noise(out[6], out[7], out[5])
+        qn = self.qn_now
         if age_b or age_t:
             qn = self._gap_noise([max(a, b) for a, b in zip(u0[15:19], u1[15:19])], dt)
         self._propagate_covariance(dt, qn, fresh=relin)
+
+    def _turn_noise(self, w_t: list, w_b: list, Rf: list) -> np.ndarray:
+        """Input noise densities (12,) with the gyroscopes' scale errors while turning at w_t, w_b [rad/s].
+
+        A residual scale or axis error s makes a gyroscope wrong by about s |w|
+        for as long as the turn lasts: as process noise, a density of
+        ``(s |w|)^2 tau`` per axis (``EkfOptions.imu_scale_sigma``,
+        ``imu_scale_correlation``). The base gyroscope's turns the trunk's
+        global orientation. The relative orientation integrates the difference
+        of both rates, and while the hand turns with the trunk their scale
+        errors largely cancel (the same turn on both, wrong by a similar
+        share): the hand's term follows the relative rate ``w_t - R_bt^T w_b``.
+        """
+        q = self.qn.copy()
+        c = self.turn_density
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = Rf
+        b0, b1, b2 = w_b
+        d0 = w_t[0] - (r0 * b0 + r3 * b1 + r6 * b2)
+        d1 = w_t[1] - (r1 * b0 + r4 * b1 + r7 * b2)
+        d2 = w_t[2] - (r2 * b0 + r5 * b1 + r8 * b2)
+        q[6:9] += c * (d0 * d0 + d1 * d1 + d2 * d2)
+        q[9:12] += c * (b0 * b0 + b1 * b1 + b2 * b2)
+        return q
 
     def _gap_noise(self, sigma: list, dt: float) -> np.ndarray:
         """Input noise densities (12,) over an interval where IMU inputs are bridged.
@@ -795,7 +832,7 @@ class ErrorStateEkf:
         of ``sigma^2 dt``.
         """
         s_fb, s_wb, s_ft, s_wt = sigma
-        q = self.qn.copy()
+        q = self.qn_now.copy()
         q[3:6] += s_fb * s_fb * dt
         q[9:12] += s_wb * s_wb * dt
         q[0:3] += s_ft * s_ft * dt
