@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fgtrack.models.noise import MIN_NOISE_SAMPLES, NoiseParameters, measured_mag_noise, white_noise_sigma
+from fgtrack.models.noise import (MIN_NOISE_SAMPLES, NoiseParameters, correlated_sigma, measured_mag_noise,
+                                 white_noise_sigma)
 from fgtrack.simulation import SimulationOptions, simulate
 from fgtrack.simulation.sensors import MagnetometerErrorOptions
 
@@ -60,3 +61,25 @@ def test_the_ekf_weights_the_readings_by_the_measured_noise(noise_uT, expected):
     assert fixed.attrs["mag_noise_uT_max"] == pytest.approx(0.2, rel=1e-12)
     with pytest.raises(InputError, match="noise_window"):
         run_ekf(rec, EkfOptions(noise_window=0.0))
+
+
+@pytest.mark.parametrize("n, interval, tau", [(1, 1 / 30, 0.25), (2, 1 / 30, 0.25), (40, 1 / 60, 0.25),
+                                              (40, 0.1, 0.05), (25, 1 / 30, 0.0)])
+def test_correlated_sigma_carries_the_gls_information_of_an_ar1_error(n, interval, tau):
+    # n factors of the returned sigma, treated as independent, carry what the GLS with the
+    # exponential (AR(1)) covariance knows about a constant: 1' C^-1 1.
+    sigma = 0.01
+    lag = interval * np.abs(np.subtract.outer(np.arange(n), np.arange(n)))
+    C = sigma**2 * (np.exp(-lag / tau) if tau > 0 else np.eye(n))
+    gls = np.ones(n) @ np.linalg.solve(C, np.ones(n))
+    s_n = correlated_sigma(sigma, n, interval, tau)
+    np.testing.assert_allclose(n / s_n**2, gls, rtol=1e-9)
+    assert s_n >= sigma and (n > 1 and tau > 0) == (s_n > sigma * (1 + 1e-12))
+
+
+def test_correlated_information_of_a_long_run_follows_its_duration_not_the_rate():
+    sigma, tau, T = 0.01, 0.25, 20.0
+    info = [n / correlated_sigma(sigma, n, T / n, tau)**2 for n in (300, 600, 1200, 2400)]
+    np.testing.assert_allclose(info, (1 + T / (2 * tau)) / sigma**2, rtol=0.01)
+    # independent factors would claim the sample count instead
+    assert 2400 / sigma**2 > 50 * info[-1]

@@ -165,6 +165,8 @@ def test_magnetometer_subset_and_fixed_lag(ideal_rec, ideal_ekf):
     (dict(magnetometers=[0, 7]), "magnetometers"),
     (dict(lag=-1.0), "lag"),
     (dict(overlap=100.0), "overlap"),
+    (dict(zupt_correlation_time=-0.1), "zupt_correlation_time"),
+    (dict(relative_correlation_time=float("nan")), "relative_correlation_time"),
 ])
 def test_bad_options_are_input_errors(ideal_rec, ideal_ekf, change, message):
     with pytest.raises(InputError, match=message):
@@ -307,3 +309,61 @@ def test_keyframe_spacing_in_fixed_lag_windows_and_covariance(ideal_rec, ideal_e
     assert np.all(np.linalg.eigvalsh(win.cov_p_tb) > 0)
     # Between keyframes (first window: keyframes at 0, 3, 6, ...) the preceding keyframe's covariance.
     np.testing.assert_array_equal(win.cov_p_tb[4], win.cov_p_tb[3])
+
+
+def _velocity_prior_information(problem, key_of, n):
+    """Tight velocity priors (zero-velocity factors) of one unit: (their sample indices, information 1/sigma^2)."""
+    import gtsam
+
+    vel = {key_of(k): k for k in range(n)}
+    ks, info = [], 0.0
+    for i in range(problem.graph.size()):
+        f = problem.graph.at(i)
+        if isinstance(f, gtsam.PriorFactorVector) and f.keys()[0] in vel:
+            s = f.noiseModel().sigmas()[0]
+            if s < 0.5:  # the weak initial-velocity priors are 1 m/s
+                ks.append(vel[f.keys()[0]])
+                info += 1.0 / s**2
+    return np.sort(ks), info
+
+
+def test_zero_velocity_information_follows_the_still_time_not_the_keyframe_rate(ideal_rec):
+    from factors import keys
+    from fgtrack.models.noise import correlated_sigma
+    from fgtrack.smoother.problem import build_problem, correlated_runs
+
+    # Runs of a mask: each run's factors share its information; a stride thins within the run.
+    kfi = np.arange(0, 40, 2)
+    mask = np.zeros(40, bool)
+    mask[4:20] = mask[30:32] = True  # keyframe runs 4..18 (8 keyframes) and 30 (1)
+    out = correlated_runs(mask, kfi, 2, 0.05, 0.25, 0.01)
+    assert [k for k, _ in out] == [4, 8, 12, 16, 30]
+    assert [s for k, s in out if k == 30] == [0.01]
+    np.testing.assert_allclose([s for k, s in out if k < 30], correlated_sigma(0.01, 4, 0.1, 0.25))
+
+    # The simulated subject sits still for the first second (both units), the hand also now and
+    # then: its zero-velocity factors carry the information of that still time whatever the
+    # keyframe spacing, ...
+    guess = truth_guess(ideal_rec)
+    opts = SmootherOptions(staged=False, calibrate="none", **IDEAL)
+    tau, sigma = opts.zupt_correlation_time, opts.zupt_sigma
+    result = {}
+    for spacing in (1, 2, 4):
+        for t in (0.0, tau):
+            pr = build_problem(ideal_rec, guess, dataclasses.replace(opts, keyframe_spacing=spacing,
+                                                                     zupt_correlation_time=t))
+            result[spacing, t] = _velocity_prior_information(pr, keys.hand_vel, ideal_rec.n)
+    ks, info1 = result[1, tau]
+    runs = 1 + int(np.count_nonzero(np.diff(ks) > 1))
+    assert ks.size > 40 and ks[0] < 30  # one factor per still sample, the first second among them
+    for spacing in (2, 4):
+        assert result[spacing, tau][1] == pytest.approx(info1, rel=0.15)
+    # ... between one sigma per still run and (runs + T / (2 tau)) / sigma^2 for T seconds of
+    # stillness, where independent factors (tau = 0) claim one sigma per keyframe, in
+    # proportion to the keyframe rate.
+    T = ks.size * ideal_rec.dt
+    assert runs / sigma**2 <= info1 <= (runs + T / (2 * tau)) / sigma**2
+    for spacing in (1, 2, 4):
+        ks0, info0 = result[spacing, 0.0]
+        assert info0 == pytest.approx(ks0.size / sigma**2)
+    assert result[1, 0.0][1] > 3 * info1

@@ -152,3 +152,41 @@ def measured_mag_noise(noise: NoiseParameters, mag: np.ndarray, unit_per_uT: flo
     if sigma.size == 0:
         return noise
     return dataclasses.replace(noise, mag_noise_uT=max(noise.mag_noise_uT, float(sigma.max())))
+
+
+def correlated_sigma(sigma: float, n, interval: float, correlation_time: float) -> np.ndarray:
+    """Per-factor 1-sigma for ``n`` factors on one run of a time-correlated error, treated as independent.
+
+    Pseudo-measurements such as "a still unit has zero velocity" err by what the
+    unit really does (sway, soft tissue, a detector late at the onset of motion),
+    an error correlated over many samples; ``n`` independent factors of 1-sigma
+    ``sigma`` would claim ``n`` times the information of one. With an
+    exponential autocorrelation ``sigma^2 exp(-|s| / tau)`` (AR(1),
+    ``rho = exp(-interval / tau)`` between factors), the information that ``n``
+    equally spaced samples carry about a constant (the GLS ``1' C^-1 1``) is
+
+        I(n) = (1 + (n - 1) tanh(interval / (2 tau))) / sigma^2,
+
+    one sample's for ``n = 1``, about ``(1 + T / (2 tau)) / sigma^2`` for a run of
+    ``T = n interval >> interval``, independent of the sample or keyframe rate.
+    Spreading it evenly over the ``n`` factors gives each ``sigma sqrt(n / (I sigma^2))``;
+    ``tau = 0`` gives ``sigma`` (independent errors).
+
+    Parameters
+    ----------
+    sigma : float
+        Stationary 1-sigma of the error (any unit; the result has it).
+    n : int or array of int
+        Factors in the run (>= 1).
+    interval : float, s
+        Time between consecutive factors of the run.
+    correlation_time : float, s
+        tau, time constant of the autocorrelation (>= 0).
+
+    Returns
+    -------
+    float array shaped like ``n``
+    """
+    n = np.asarray(n, dtype=float)
+    c = 1.0 if correlation_time <= 0 else np.tanh(interval / (2.0 * correlation_time))
+    return sigma * np.sqrt(n / (1.0 + (n - 1.0) * c))

@@ -84,13 +84,40 @@ class SmootherOptions:
     inclination_stride : int
         Use every n-th still sample (the factor costs a Python call).
     zupt_sigma : float, m/s
-        Zero-velocity prior on a still unit (C++ factor, every still sample).
+        Zero-velocity prior on a still unit (C++ factor, every still keyframe):
+        the 1-sigma of what a "still" unit really moves at any one instant.
+    zupt_correlation_time : float, s
+        Time constant tau of that residual velocity's (exponential)
+        autocorrelation. What a still hand or seated trunk still does is
+        mostly postural sway and soft-tissue motion at 0.3-1 Hz, whose velocity
+        keeps its sign for a quarter period (0.25-0.8 s; 1/e of the
+        autocorrelation after 0.2-0.6 s), plus the stillness detector being
+        late or early at the ends of a movement (half a GLRT window, 70 ms at
+        60 Hz, of one sign); physiological tremor (8-12 Hz) averages out
+        within 0.1 s. The zero-velocity factors of one still run therefore
+        share the information of one correlated error
+        (:func:`fgtrack.models.noise.correlated_sigma`): a run of T seconds
+        carries about ``(1 + T / (2 tau)) / zupt_sigma^2`` whatever the
+        keyframe rate, one independent ``zupt_sigma`` per ``2 tau`` seconds,
+        instead of one per keyframe (15 per 0.5 s at 30 keyframes/s: a
+        sqrt(15) over-confident velocity). Default 0.25 s, the short end of the
+        sway's range; 0 treats every keyframe as independent.
     relative_sigma_acc : float, m/s^2
-        Relative-accelerometer factor (hand and trunk feel the same acceleration).
+        Relative-accelerometer factor (hand and trunk feel the same
+        acceleration): its error is mostly model error (lever-arm terms of the
+        trunk's rotation below the gate, soft tissue between hand and trunk),
+        not the 0.015 m/s^2 white noise of a sample.
     relative_zupt_sigma : float, m/s
         Zero relative velocity when the hand rests relative to the trunk.
     relative_stride : int
-        Every n-th sample where the relative gate is open.
+        Every n-th sample of a run where the relative gate is open (the
+        factors cost a Python call each).
+    relative_correlation_time : float, s
+        Time constant of the relative factors' errors, which come from the same
+        slow sway, soft-tissue and trunk motion as a still unit's residual
+        velocity: the factors of one run of the gate share the information of
+        a correlated error, like the zero-velocity factors (see
+        ``zupt_correlation_time``; same default and reasoning; 0: independent).
     relative_gate_acc : float, m/s^2
         Gate: the hand's and trunk's specific forces agree to this (magnitudes,
         and the rotation-induced difference at the initial guess) over the window.
@@ -171,9 +198,11 @@ class SmootherOptions:
     inclination_sigma: float = 0.05
     inclination_stride: int = 3
     zupt_sigma: float = 0.01
+    zupt_correlation_time: float = 0.25
     relative_sigma_acc: float = 0.1
     relative_zupt_sigma: float = 0.01
     relative_stride: int = 3
+    relative_correlation_time: float = 0.25
     relative_gate_acc: float = 0.1
     relative_gate_gyr: float = 0.05
     relative_gate_speed: float = 0.05

@@ -43,7 +43,7 @@ from factors.relative import ImuDeltas, SamplePrediction
 from fgtrack.interpolation import cubic_hermite
 from fgtrack.models.constraints import MeasurementVolume
 from fgtrack.models.magnetic import MagneticParams, earth_field_reading, magnetometer_model
-from fgtrack.models.noise import magnetometer_sigma
+from fgtrack.models.noise import correlated_sigma, magnetometer_sigma
 from fgtrack.models.stillness import detect_still
 from fgtrack.smoother.initial import InitialGuess
 from fgtrack.smoother.options import SmootherOptions
@@ -391,6 +391,40 @@ def valid_mag(mag: np.ndarray, mag_range: float | None) -> np.ndarray:
     return ok
 
 
+def correlated_runs(mask: np.ndarray, kfi: np.ndarray, stride: int, interval: float, correlation_time: float,
+                    sigma: float) -> list:
+    """Keyframes and 1-sigmas of pseudo-measurement factors on the runs of ``mask``.
+
+    A run is a stretch of consecutive keyframes where ``mask`` holds; every
+    ``stride``-th keyframe of a run gets a factor, and the run's factors share
+    the information of an error correlated with time constant
+    ``correlation_time`` (:func:`fgtrack.models.noise.correlated_sigma`), so
+    it does not grow with the keyframe rate.
+
+    Parameters
+    ----------
+    mask : (N,) bool array over samples (only keyframes are used)
+    kfi : (K,) int array, sample index of each keyframe
+    stride : int, keyframes between factors
+    interval : float, s, time between consecutive keyframes
+    correlation_time : float, s
+    sigma : float, stationary 1-sigma of the pseudo-measurement's error
+
+    Returns
+    -------
+    list of (int, float)
+        (sample index, 1-sigma) per factor, in time order.
+    """
+    on = np.asarray(mask, dtype=bool)[kfi]
+    edges = np.flatnonzero(np.diff(np.r_[0, on.astype(np.int8), 0]))
+    out = []
+    for a, b in zip(edges[::2], edges[1::2]):
+        ks = kfi[a:b:stride]
+        s = float(correlated_sigma(sigma, ks.size, stride * interval, correlation_time))
+        out.extend((int(k), s) for k in ks)
+    return out
+
+
 def relative_gate(rec, guess: InitialGuess, acc_b, gyr_b, acc_t, gyr_t, options: SmootherOptions) -> np.ndarray:
     """(N,) bool: the hand rests relative to the trunk (same specific force, no relative rotation).
 
@@ -624,30 +658,35 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
 
 
     # --- Stillness of each unit (GLRT, centred window): inclination and zero velocity.
-    # Never on fabricated (interpolated) samples.
+    # Never on fabricated (interpolated) samples. A still unit's residual velocity is correlated in time:
+    # the zero-velocity factors of one still run share the information of a correlated error.
     still_b = detect_still(acc_b, gyr_b - guess.bias_base[:, 3:], g, options.glrt) & good_b & is_kf
     still_t = detect_still(acc_t, gyr_t - guess.bias_target[:, 3:], g, options.glrt) & good_t & is_kf
     counts["still_base"], counts["still_target"] = int(still_b.sum()), int(still_t.sum())
     for still, acc, kp, kb, kv in ((still_b, acc_b, keys.trunk_pose, kb_b, keys.trunk_vel),
                                    (still_t, acc_t, keys.hand_pose, kb_t, keys.hand_vel)):
-        idx = np.flatnonzero(still)
-        for k in idx:
-            graph.add(zero_velocity_factor(kv(k), options.zupt_sigma))
-        for k in idx[::per_kf(options.inclination_stride)]:
+        for k, sigma in correlated_runs(still, kfi, 1, spacing * rec.dt, options.zupt_correlation_time,
+                                        options.zupt_sigma):
+            graph.add(zero_velocity_factor(kv(k), sigma))
+        for k in np.flatnonzero(still)[::per_kf(options.inclination_stride)]:
             graph.add(inclination_factor(kp(k), kb(k), acc[k], g, options.inclination_sigma))
 
-    # --- Hand at rest relative to the trunk: relative accelerometer and relative zero velocity.
+    # --- Hand at rest relative to the trunk: relative accelerometer and relative zero velocity,
+    # each weighted per run of the gate like the zero-velocity factors.
     rel = relative_gate(rec, guess, acc_b, gyr_b, acc_t, gyr_t, options) & good_b & good_t & is_kf
     counts["relative_rest"] = int(rel.sum())
-    for k in np.flatnonzero(rel)[::per_kf(options.relative_stride)]:
+    # Steady relative motion also passes the acceleration gate: relative zero velocity only where slow.
+    slow = rel & (np.linalg.norm(guess.v_tb, axis=1) <= options.relative_gate_speed)
+    stride_rel = per_kf(options.relative_stride)
+    for k, sigma in correlated_runs(rel, kfi, stride_rel, spacing * rec.dt, options.relative_correlation_time,
+                                    options.relative_sigma_acc):
         acc_b_corr = acc_b[k] - guess.bias_base[k, :3]
         graph.add(relative_accelerometer_factor(keys.trunk_pose(k), keys.hand_pose(k), kb_t(k),
-                                                acc_t[k], acc_b_corr, options.relative_sigma_acc))
-        if np.linalg.norm(guess.v_tb[k]) > options.relative_gate_speed:
-            continue  # steady relative motion also passes the acceleration gate
+                                                acc_t[k], acc_b_corr, sigma))
+    for k, sigma in correlated_runs(slow, kfi, stride_rel, spacing * rec.dt, options.relative_correlation_time,
+                                    options.relative_zupt_sigma):
         graph.add(relative_zero_velocity_factor(keys.trunk_pose(k), keys.hand_pose(k), keys.trunk_vel(k),
-                                                keys.hand_vel(k), gyr_b[k] - guess.bias_base[k, 3:],
-                                                options.relative_zupt_sigma))
+                                                keys.hand_vel(k), gyr_b[k] - guess.bias_base[k, 3:], sigma))
 
     # --- Soft measurement-volume bound.
     volume = MeasurementVolume.around(setup.mag_position, options.volume_reach)

@@ -31,6 +31,10 @@ def _check_options(rec: Recording, options: SmootherOptions) -> None:
         raise InputError(f"keyframe_spacing: {k!r}, expected an integer >= 1 (samples per keyframe)")
     if options.substeps < 1:
         raise InputError(f"substeps: {options.substeps}, expected >= 1")
+    for name in ("zupt_correlation_time", "relative_correlation_time"):
+        tau = getattr(options, name)
+        if not (np.isfinite(tau) and tau >= 0):
+            raise InputError(f"{name}: {tau!r}, expected a number of seconds >= 0")
     if not 0 <= options.overlap < options.window:
         raise InputError(f"overlap: {options.overlap} s, expected 0 <= overlap < window ({options.window} s)")
     if rec.n < 2 * options.glrt.window:
