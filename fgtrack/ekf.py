@@ -88,7 +88,8 @@ from fgtrack.models.constraints import MeasurementVolume, zero_velocity_model
 from fgtrack.models.inertial import inclination_model, relative_accelerometer_model
 from fgtrack.models.kinematics import AccelerationJacobians, ImuPair, strapdown_step
 from fgtrack.models.magnetic import MagneticParams, magnetometer_model
-from fgtrack.models.noise import MIN_NOISE_SAMPLES, NoiseParameters, magnetometer_sigma, white_noise_sigma
+from fgtrack.models.noise import (MIN_NOISE_SAMPLES, NoiseParameters, magnetometer_sigma, turn_noise_density,
+                                 white_noise_sigma)
 from fgtrack.recording import setup_sigma
 from fgtrack.bridging import bridge_error_sigma, extrapolate_missing, hold_missing, samples_since_valid
 from fgtrack.models.stillness import GlrtOptions, detect_still
@@ -194,15 +195,6 @@ class EkfOptions:
     extrapolate_fit_span : float, s
         The three samples of that line must lie within this time, else the
         last one is held (a line through samples far apart predicts nothing).
-    imu_scale_sigma : float
-        Residual scale and axis error of the gyroscopes (relative, 1-sigma):
-        calibrated MEMS gyroscopes keep 0.1-0.5 %, which through a fast turn is
-        an error proportional to the rate that no bias state follows. It is
-        process noise (:meth:`ErrorStateEkf._turn_noise`), so that the filter
-        does not trust dead reckoning through turns more than the
-        magnetometers (0 turns it off).
-    imu_scale_correlation : float, s
-        How long such an error lasts (about one turn).
     bridge_window : float, s
         The bridged inputs' error (process noise while bridging, so that the
         covariance grows over a burst of lost samples and the magnetometers can
@@ -285,8 +277,6 @@ class EkfOptions:
     zupt_sigma: float = 0.02
     extrapolate_s: float = 0.1
     extrapolate_fit_span: float = 0.1
-    imu_scale_sigma: float = 0.003
-    imu_scale_correlation: float = 1.0
     bridge_window: float = 2.0
     gap_angular_acc: float = 2.0
     gap_jerk: float = 20.0
@@ -659,7 +649,7 @@ class ErrorStateEkf:
         self.Gn[TH_GB, 9:12] = -_I3
         nz = self.options.noise
         self.qn = self.qn_now = np.repeat([nz.acc_noise_density**2] * 2 + [nz.gyr_noise_density**2] * 2, 3)
-        self.turn_density = self.options.imu_scale_sigma**2 * self.options.imu_scale_correlation
+        self.turn_density = float(turn_noise_density(1.0, nz))
         q = np.zeros(N_STATE)
         q[BG_T] = q[BG_B] = nz.gyr_bias_walk**2
         q[BA_T] = nz.acc_bias_walk**2
@@ -803,14 +793,13 @@ class ErrorStateEkf:
     def _turn_noise(self, w_t: list, w_b: list, Rf: list) -> np.ndarray:
         """Input noise densities (12,) with the gyroscopes' scale errors while turning at w_t, w_b [rad/s].
 
-        A residual scale or axis error s makes a gyroscope wrong by about s |w|
-        for as long as the turn lasts: as process noise, a density of
-        ``(s |w|)^2 tau`` per axis (``EkfOptions.imu_scale_sigma``,
-        ``imu_scale_correlation``). The base gyroscope's turns the trunk's
-        global orientation. The relative orientation integrates the difference
-        of both rates, and while the hand turns with the trunk their scale
-        errors largely cancel (the same turn on both, wrong by a similar
-        share): the hand's term follows the relative rate ``w_t - R_bt^T w_b``.
+        :func:`fgtrack.models.noise.turn_noise_density` for the base
+        gyroscope (the trunk's global orientation). The hand's term follows
+        the relative rate ``w_t - R_bt^T w_b`` rather than ``w_t``: where the
+        hand turns with the trunk (condition 2) the magnetometers hardly
+        separate the relative orientation from their calibration, and
+        loosening it there cost more than the drift it allows (condition 2,
+        12 trials with 0.3 % simulated scale errors: 8.9 mm against 8.5 mm).
         """
         q = self.qn.copy()
         c = self.turn_density

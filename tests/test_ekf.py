@@ -21,7 +21,8 @@ from fgtrack.rotations import quat_angle, quat_to_rot, rotation_angle
 from fgtrack.simulation import ImuErrorOptions, MagnetometerErrorOptions, SimulationOptions, simulate
 
 #: Noise parameters matching noise-free (ideal) data: no model error, a small sensor floor.
-IDEAL_NOISE = NoiseParameters(mag_noise_uT=0.02, mag_earth_relative=1e-4, mag_magnet_relative=1e-3)
+IDEAL_NOISE = NoiseParameters(mag_noise_uT=0.02, mag_earth_relative=1e-4, mag_magnet_relative=1e-3,
+                              gyr_scale_sigma=0.0)
 
 
 def errors(est, rec, t_from):

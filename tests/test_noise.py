@@ -83,3 +83,14 @@ def test_correlated_information_of_a_long_run_follows_its_duration_not_the_rate(
     np.testing.assert_allclose(info, (1 + T / (2 * tau)) / sigma**2, rtol=0.01)
     # independent factors would claim the sample count instead
     assert 2400 / sigma**2 > 50 * info[-1]
+
+
+def test_turn_noise_carries_a_scale_error_over_one_turn():
+    # A gyroscope wrong by s * w for one correlation time tau is off by s * w * tau at its end; white noise
+    # of the turn density accumulates the same variance over tau.
+    from fgtrack.models.noise import NoiseParameters, turn_noise_density
+    nz = NoiseParameters(gyr_scale_sigma=0.004, gyr_scale_correlation=0.8)
+    w = np.array([0.0, 0.5, 2.0])
+    var = turn_noise_density(w**2, nz) * nz.gyr_scale_correlation
+    np.testing.assert_allclose(np.sqrt(var), nz.gyr_scale_sigma * w * nz.gyr_scale_correlation)
+    assert turn_noise_density(4.0, NoiseParameters(gyr_scale_sigma=0.0)) == 0.0

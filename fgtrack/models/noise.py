@@ -44,6 +44,15 @@ class NoiseParameters:
         (:func:`white_noise_sigma`) where that is larger: a datasheet floor is
         a best case, and weighting noisier readings as if they were quiet lets
         them overrule every prior (the smoother's calibration wanders).
+    gyr_scale_sigma : float
+        Residual scale and axis error of a calibrated MEMS gyroscope
+        (relative, 1-sigma; 0.1-0.5 % is typical): through a fast turn an
+        error proportional to the rate that no bias follows. Both estimators
+        add it as process noise while a unit turns (:func:`turn_noise_density`),
+        so that they do not trust dead reckoning through turns more than the
+        magnetometers. 0 turns it off.
+    gyr_scale_correlation : float, s
+        How long such an error lasts: about one turn.
     """
 
     gyr_noise_density: float = np.deg2rad(0.01)
@@ -57,6 +66,8 @@ class NoiseParameters:
     mag_magnet_relative: float = 0.05
     earth_field_walk_uT: float = 0.05
     mag_noise_from_data: bool = True
+    gyr_scale_sigma: float = 0.003
+    gyr_scale_correlation: float = 1.0
 
     def gyr_sigma(self, rate: float) -> float:
         """Per-sample gyroscope noise [rad/s] at ``rate`` [Hz]."""
@@ -65,6 +76,24 @@ class NoiseParameters:
     def acc_sigma(self, rate: float) -> float:
         """Per-sample accelerometer noise [m/s^2] at ``rate`` [Hz]."""
         return self.acc_noise_density * np.sqrt(rate)
+
+
+def turn_noise_density(rate_sq, noise: NoiseParameters):
+    """Gyroscope noise density [rad^2/s] added per axis while a unit turns at ``|w|^2 = rate_sq`` [rad^2/s^2].
+
+    A scale error s makes the rate wrong by about ``s |w|`` for as long as the
+    turn lasts (``tau``): as white noise, a density of ``(s |w|)^2 tau``.
+
+    Parameters
+    ----------
+    rate_sq : float or array, rad^2/s^2
+    noise : NoiseParameters
+
+    Returns
+    -------
+    float or array (shape of ``rate_sq``), rad^2/s
+    """
+    return noise.gyr_scale_sigma**2 * noise.gyr_scale_correlation * rate_sq
 
 
 def magnetometer_sigma(earth_part, magnet_part, noise: NoiseParameters, unit_per_uT: float) -> np.ndarray:

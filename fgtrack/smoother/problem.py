@@ -43,7 +43,7 @@ from factors.relative import ImuDeltas, SamplePrediction
 from fgtrack.interpolation import cubic_hermite
 from fgtrack.models.constraints import MeasurementVolume
 from fgtrack.models.magnetic import MagneticParams, earth_field_reading, magnetometer_model
-from fgtrack.models.noise import correlated_sigma, magnetometer_sigma
+from fgtrack.models.noise import correlated_sigma, magnetometer_sigma, turn_noise_density
 from fgtrack.models.stillness import detect_still
 from fgtrack.smoother.initial import InitialGuess
 from fgtrack.smoother.options import SmootherOptions
@@ -277,6 +277,12 @@ def interval_inflation_from(time: np.ndarray, e_acc: np.ndarray, e_gyr: np.ndarr
             T = (m + 1) * dt
             q_a[k], q_g[k] = e_acc[j] ** 2 * T, e_gyr[j] ** 2 * T
     return q_a, q_g
+
+
+def interval_rate_sq(gyr: np.ndarray) -> np.ndarray:
+    """Squared mean rate |w|^2 [rad^2/s^2] of each interval k -> k+1, (N-1,)."""
+    w = 0.5 * (gyr[:-1] + gyr[1:])
+    return np.sum(w * w, axis=1)
 
 
 def interval_inflation(time: np.ndarray, acc: np.ndarray, gyr: np.ndarray, good: np.ndarray) -> tuple:
@@ -565,6 +571,10 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     # Intervals bridged by interpolation: their preintegration gets the interpolation error's covariance.
     infl_b = interval_inflation_from(t, ea_b, eg_b, good_b)
     infl_t = interval_inflation_from(t, ea_t, eg_t, good_t)
+    bridged = int(np.count_nonzero(infl_b[0] + infl_b[1]) + np.count_nonzero(infl_t[0] + infl_t[1]))
+    # Turning intervals: the gyroscopes' residual scale errors (models.noise.turn_noise_density).
+    infl_b = (infl_b[0], infl_b[1] + turn_noise_density(interval_rate_sq(gyr_b), options.noise))
+    infl_t = (infl_t[0], infl_t[1] + turn_noise_density(interval_rate_sq(gyr_t), options.noise))
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     counts = {}
@@ -591,8 +601,7 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     weights = interpolation_weights(options.substeps, options.interpolation)
     make_params = imu_params if per_sample_bias else imu_params_plain
     params = make_params(g, options)
-    counts["imu_inflated"] = int(np.count_nonzero(infl_b[0] + infl_b[1])
-                                 + np.count_nonzero(infl_t[0] + infl_t[1]))
+    counts["imu_inflated"] = bridged
 
     def params_of(infl, k, m=1):
         # One noise density for an IMU factor spanning m intervals: their mean keeps the integrated variance.
