@@ -125,18 +125,18 @@ def check_fault(estimator: str, fault: str, seed: int) -> None:
 
 
 # --------------------------------------------------------------------------- known failures
-# Measured with the estimators as of 2026-12-12 11:20 (experiments/robustness.py; "a -> b mm" is the RMS
+# Measured with the estimators as of 2026-12-12 12:40 (experiments/robustness.py; "a -> b mm" is the RMS
 # without -> with the fault). Non-strict xfail: the suite stays green and an XPASS shows a failure that
 # went away (then delete its entry).
 
 _SYSTEMATIC = {
     # Not attainable by a causal estimator: with no data for 2 s the moving hand's path is unknown. Even
     # an oracle that bridges the gap by the minimum-acceleration (Hermite) path through the TRUE states at
-    # both of its ends, with clean-trial errors elsewhere, gives whole-trial ratios of up to 4.65 (mean 2.42,
+    # both of its ends, with clean-trial errors elsewhere, gives whole-trial ratios of up to 5.14 (mean 2.55,
     # seeds 0-4) against the EKF's clean errors (experiments/robustness.py --faults gap). What the EKF does
     # hold is tested in test_gap_is_bridged_and_recovered below.
-    ("ekf", "gap"): "EKF: 3.0 -> 14.1 mm over the trial (seeds 0-4); 48.7 mm RMS inside the 2 s without data, "
-                    "as good as holding the true pre-gap position (49.7 mm); outside it unchanged (3.1 mm)",
+    ("ekf", "gap"): "EKF: 2.8 -> 13.9 mm over the trial (seeds 0-4); 48.1 mm RMS inside the 2 s without data, "
+                    "as good as holding the true pre-gap position (49.7 mm); outside it unchanged (3.0 mm)",
 }
 _SPORADIC = {
     # The smoother bridges a total gap at the Hermite oracle's level (5.6 / 13.4 / 26.0 mm against 7.1 /
