@@ -46,15 +46,34 @@ def hold_missing(x: np.ndarray) -> np.ndarray:
     return x[idx]
 
 
-def _line_at(x: np.ndarray, time: np.ndarray, j: np.ndarray, at: np.ndarray) -> np.ndarray:
-    """Least-squares line through the rows ``j`` (m, 3) of ``x``, evaluated at the times ``at`` (m,)."""
+def _last_lines(x: np.ndarray, ok: np.ndarray, time: np.ndarray, fit_span: float) -> tuple:
+    """The least-squares line through the last three valid rows up to each valid row i.
+
+    Returns ``fit`` (N,) bool (i valid, two valid rows before it, the three
+    within ``fit_span``), and the line's mean time ``tm`` (N,), mean value
+    ``xm`` (N, 3) and slope (N, 3), indexed by i (zeros where not ``fit``).
+    """
+    n = len(x)
+    xv = np.where(ok[:, None], x, 0.0)
+    last = np.where(ok, np.arange(n), -1)
+    np.maximum.accumulate(last, out=last)
+    before = np.concatenate([[-1], last[:-1]])             # the last valid row strictly before each one
+    i1 = np.arange(n)
+    i2 = np.where(ok, before, -1)
+    i3 = np.where(i2 >= 0, before[np.maximum(i2, 0)], -1)
+    fit = ok & (i3 >= 0)
+    fit[fit] &= time[fit] - time[i3[fit]] <= fit_span
+    j = np.stack([i3, i2, i1], axis=1)[fit]                                # (m, 3)
     t = time[j]
-    tm = t.mean(axis=1, keepdims=True)
-    xs = x[j]                                                             # (m, 3 samples, 3 axes)
-    xm = xs.mean(axis=1)
-    d = t - tm
-    slope = np.einsum("ms,msa->ma", d, xs - xm[:, None, :]) / np.sum(d * d, axis=1, keepdims=True)
-    return xm + slope * (at - tm[:, 0])[:, None]
+    tm = np.zeros(n)
+    xm = np.zeros((n, 3))
+    slope = np.zeros((n, 3))
+    tm[fit] = t.mean(axis=1)
+    xs = xv[j]
+    xm[fit] = xs.mean(axis=1)
+    d = t - tm[fit][:, None]
+    slope[fit] = np.einsum("ms,msa->ma", d, xs - xm[fit][:, None, :]) / np.sum(d * d, axis=1, keepdims=True)
+    return fit, tm, xm, slope
 
 
 def extrapolate_missing(x: np.ndarray, time: np.ndarray, horizon: float, fit_span: float) -> np.ndarray:
@@ -85,18 +104,13 @@ def extrapolate_missing(x: np.ndarray, time: np.ndarray, horizon: float, fit_spa
     out = hold_missing(x)
     if ok.all() or not ok.any() or horizon <= 0:
         return out
-    n = len(x)
-    last = np.where(ok, np.arange(n), -1)
+    fit, tm, xm, slope = _last_lines(x, ok, time, fit_span)
+    last = np.where(ok, np.arange(len(x)), -1)
     np.maximum.accumulate(last, out=last)
-    before = np.concatenate([[-1], last[:-1]])             # the last valid sample strictly before each one
     k = np.flatnonzero(~ok & (last >= 0))
-    j1 = last[k]
-    j2 = before[j1]
-    j3 = np.where(j2 >= 0, before[np.maximum(j2, 0)], -1)
-    use = j3 >= 0
-    use[use] &= time[j1[use]] - time[j3[use]] <= fit_span
-    k, j = k[use], np.stack([j3[use], j2[use], j1[use]], axis=1)
-    out[k] = _line_at(x, time, j, np.minimum(time[k], time[j[:, -1]] + horizon))
+    j = last[k]
+    k, j = k[fit[j]], j[fit[j]]
+    out[k] = xm[j] + slope[j] * (np.minimum(time[k], time[j] + horizon) - tm[j])[:, None]
     return out
 
 
@@ -105,8 +119,8 @@ def bridge_error_sigma(x: np.ndarray, time: np.ndarray, horizon: float, fit_span
     """Per-axis 1-sigma of :func:`extrapolate_missing`'s error at each lost sample, measured causally.
 
     At every valid sample ``k`` and for every age ``a = 1 .. max_age``, the
-    continuation from the three valid samples ending at ``k - a`` (consecutive
-    ones, the common case) is compared with the measured ``x_k``. The mean
+    continuation from the last three valid samples up to ``k - a`` (where
+    ``k - a`` is valid) is compared with the measured ``x_k``. The mean
     square of these errors over the last ``window`` seconds, blended with
     ``prior_count`` pseudo-errors of ``prior_rate * a * dt`` (what is assumed
     before the recording has shown anything), is the variance used at a lost
@@ -146,19 +160,8 @@ def bridge_error_sigma(x: np.ndarray, time: np.ndarray, horizon: float, fit_span
     np.maximum.accumulate(last, out=last)
     lost = np.flatnonzero(~ok & (last >= 0))
     a_lost = np.minimum(age[lost], max_age)
-    # The line through each three consecutive valid samples, indexed by its last one: mean time,
-    # mean value and slope (the same least squares as _line_at, fitted once for every age).
-    i = np.arange(2, n)
-    fit = np.zeros(n, dtype=bool)
-    fit[i] = ok[i] & ok[i - 1] & ok[i - 2] & (time[i] - time[i - 2] <= fit_span)
-    tm = np.zeros(n)
-    xm = np.zeros((n, 3))
-    slope = np.zeros((n, 3))
-    tm[i] = (time[i] + time[i - 1] + time[i - 2]) / 3.0
-    xm[i] = (xv[i] + xv[i - 1] + xv[i - 2]) / 3.0
-    num = sum((time[i - m] - tm[i])[:, None] * (xv[i - m] - xm[i]) for m in range(3))
-    den = sum((time[i - m] - tm[i]) ** 2 for m in range(3))
-    slope[i] = num / np.where(den > 0, den, 1.0)[:, None]
+    # The same lines as the bridge's, fitted once for every age.
+    fit, tm, xm, slope = _last_lines(x, ok, time, fit_span)
     idx = np.arange(n)
     lo = np.maximum(idx + 1 - w, 0)
     hi = idx + 1
