@@ -15,14 +15,20 @@ from __future__ import annotations
 import numpy as np
 
 
+def _last_valid(ok: np.ndarray) -> np.ndarray:
+    """Index of the last valid row at or before each row, -1 before the first, (N,) int."""
+    last = np.where(ok, np.arange(len(ok)), -1)
+    np.maximum.accumulate(last, out=last)
+    return last
+
+
 def samples_since_valid(ok: np.ndarray) -> np.ndarray:
     """For each sample, how many samples ago the last valid one was (0 where valid), (N,) int.
 
     Before the first valid sample the count is taken from the start.
     """
     idx = np.arange(len(ok))
-    last = np.where(ok, idx, -1)
-    np.maximum.accumulate(last, out=last)
+    last = _last_valid(ok)
     return np.where(last >= 0, idx - last, idx + 1)
 
 
@@ -40,9 +46,8 @@ def hold_missing(x: np.ndarray) -> np.ndarray:
     ok = np.all(np.isfinite(x), axis=1)
     if not ok.any():
         return np.zeros_like(x)
-    idx = np.where(ok, np.arange(len(x)), 0)
-    np.maximum.accumulate(idx, out=idx)
-    idx[: np.argmax(ok)] = np.argmax(ok)
+    idx = _last_valid(ok)
+    idx[idx < 0] = np.argmax(ok)
     return x[idx]
 
 
@@ -55,8 +60,7 @@ def _last_lines(x: np.ndarray, ok: np.ndarray, time: np.ndarray, fit_span: float
     """
     n = len(x)
     xv = np.where(ok[:, None], x, 0.0)
-    last = np.where(ok, np.arange(n), -1)
-    np.maximum.accumulate(last, out=last)
+    last = _last_valid(ok)
     before = np.concatenate([[-1], last[:-1]])             # the last valid row strictly before each one
     i1 = np.arange(n)
     i2 = np.where(ok, before, -1)
@@ -74,6 +78,15 @@ def _last_lines(x: np.ndarray, ok: np.ndarray, time: np.ndarray, fit_span: float
     d = t - tm[fit][:, None]
     slope[fit] = np.einsum("ms,msa->ma", d, xs - xm[fit][:, None, :]) / np.sum(d * d, axis=1, keepdims=True)
     return fit, tm, xm, slope
+
+
+def _continue(lines: tuple, time: np.ndarray, j: np.ndarray, k: np.ndarray, horizon: float) -> np.ndarray:
+    """The lines of :func:`_last_lines` ending at rows ``j``, continued to the times of rows ``k`` (m, 3).
+
+    Followed for ``horizon`` seconds after ``j``, held from there.
+    """
+    _, tm, xm, slope = lines
+    return xm[j] + slope[j] * (np.minimum(time[k], time[j] + horizon) - tm[j])[:, None]
 
 
 def extrapolate_missing(x: np.ndarray, time: np.ndarray, horizon: float, fit_span: float) -> np.ndarray:
@@ -104,13 +117,12 @@ def extrapolate_missing(x: np.ndarray, time: np.ndarray, horizon: float, fit_spa
     out = hold_missing(x)
     if ok.all() or not ok.any() or horizon <= 0:
         return out
-    fit, tm, xm, slope = _last_lines(x, ok, time, fit_span)
-    last = np.where(ok, np.arange(len(x)), -1)
-    np.maximum.accumulate(last, out=last)
+    lines = _last_lines(x, ok, time, fit_span)
+    last = _last_valid(ok)
     k = np.flatnonzero(~ok & (last >= 0))
     j = last[k]
-    k, j = k[fit[j]], j[fit[j]]
-    out[k] = xm[j] + slope[j] * (np.minimum(time[k], time[j] + horizon) - tm[j])[:, None]
+    k, j = k[lines[0][j]], j[lines[0][j]]
+    out[k] = _continue(lines, time, j, k, horizon)
     return out
 
 
@@ -156,12 +168,12 @@ def bridge_error_sigma(x: np.ndarray, time: np.ndarray, horizon: float, fit_span
     w = max(1, int(round(window / dt)))
     max_age = max(1, int(max_age))
     xv = np.where(ok[:, None], x, 0.0)
-    last = np.where(ok, np.arange(n), -1)
-    np.maximum.accumulate(last, out=last)
+    last = _last_valid(ok)
     lost = np.flatnonzero(~ok & (last >= 0))
     a_lost = np.minimum(age[lost], max_age)
     # The same lines as the bridge's, fitted once for every age.
-    fit, tm, xm, slope = _last_lines(x, ok, time, fit_span)
+    lines = _last_lines(x, ok, time, fit_span)
+    fit = lines[0]
     idx = np.arange(n)
     lo = np.maximum(idx + 1 - w, 0)
     hi = idx + 1
@@ -170,7 +182,7 @@ def bridge_error_sigma(x: np.ndarray, time: np.ndarray, horizon: float, fit_span
         j = k - a
         good = ok[k] & fit[j]
         k, j = k[good], j[good]
-        pred = xm[j] + slope[j] * (np.minimum(time[k], time[j] + horizon) - tm[j])[:, None]
+        pred = _continue(lines, time, j, k, horizon)
         e2 = np.zeros(n)
         e2[k] = np.mean((xv[k] - pred) ** 2, axis=1)
         cnt = np.zeros(n)

@@ -180,10 +180,9 @@ def _imu_data(truth: MotionTruth, opts: ImuErrorOptions, rate: float, rng: np.ra
     o = opts.effective()
     sg, sa = o.noise_sigma(rate)
     dt = 1.0 / rate
-    # base gyro, base acc, target gyro, target acc
     S = scale_matrices(o.scale_sigma, o.cross_axis_sigma, 4, scale_rng)
     out = {}
-    # Fixed order of draws: base gyro, base acc, target gyro, target acc.
+    # Fixed order of draws (and of S): base gyro, base acc, target gyro, target acc.
     for i, (unit, w, f) in enumerate((("base", truth.w_b, truth.f_b), ("target", truth.w_t, truth.f_t))):
         out[f"{unit}_gyr"], out[f"{unit}_gyr_bias"] = imu_readings(w @ S[2 * i].T, sg, o.gyr_bias_sigma,
                                                                    o.gyr_bias_walk, dt, rng)
