@@ -23,16 +23,15 @@ e.g. a hand held still relative to the trunk). The test is causal: the copy
 adopted at sample k has seen the data up to k only.
 
 The bank works on :class:`fgtrack.ekf.ErrorStateEkf` objects through their
-``propagate``/``update`` steps and state attributes; this module does not
-import the filter.
+public API (``clone``, ``restart_counters``, ``reset_pose``, ``propagate``,
+``update``, the state's properties); this module does not import the filter.
 """
 
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 
+from fgtrack.ekf.layout import B_G, TH_GB
 from fgtrack.initialization import Candidate, PoseFit, pose_candidates
 from fgtrack.models.magnetic import earth_field_reading
 from fgtrack.models.noise import magnetometer_sigma
@@ -83,8 +82,8 @@ class HypothesisBank:
         elapsed = float(self.hyps[best].inputs.time[k]) - self.t0
         if elapsed < o.acquisition_window_min_s:
             return None
-        p_best = self.hyps[best].x[0:3]
-        spread = max(float(np.linalg.norm(self.hyps[i].x[0:3] - p_best)) for i in np.flatnonzero(self.alive))
+        p_best = self.hyps[best].p
+        spread = max(float(np.linalg.norm(self.hyps[i].p - p_best)) for i in np.flatnonzero(self.alive))
         consistent = self.score[best] <= o.acquisition_nis_mean * 3 * self.hyps[best].L * max(self.n_scored[best], 1)
         if spread <= o.acquisition_cluster_radius:
             return self.hyps[best] if consistent else False
@@ -98,45 +97,22 @@ def spawn(main, candidate: Candidate | None):
 
     ``candidate`` None keeps the filter's own pose and covariance.
     """
-    h = copy.copy(main)
-    h.x = main.x.copy()
-    h.params = copy.copy(main.params)
-    h.params_earth = copy.copy(main.params_earth)
-    if main.layout.calibrate:
-        # The model reads the calibration maps from the state (a view), as in the filter itself.
-        h.params.calibration = h.x[main.layout.cal].reshape(main.L, 3, 3)
-        h.params_earth.calibration = h.params.calibration
-    h._allocate()                      # its own work buffers and counters
-    h.P = main.P.copy()
+    h = main.clone()
+    h.restart_counters()
     floor = earth_field_floor(main)
     if floor:
         # The copies must be free to correct the earth field (and the heading it sets) they inherit.
-        B_g = main.x[9:12]
-        h.P[9, 9] = max(h.P[9, 9], floor**2)
-        h.P[11, 11] = max(h.P[11, 11], floor**2)
+        P, B_g = h.P, main.B_g
+        for i in (B_G.start, B_G.stop - 1):            # not the gauge (y)
+            P[i, i] = max(P[i, i], floor**2)
         up = main.R_gb.T @ np.array([0.0, 0.0, 1.0])
-        yaw = up @ h.P[18:21, 18:21] @ up
-        h.P[18:21, 18:21] += max(0.0, (floor / max(abs(B_g[0]), floor)) ** 2 - yaw) * np.outer(up, up)
-    h.bank = None
+        yaw = up @ P[TH_GB, TH_GB] @ up
+        P[TH_GB, TH_GB] += max(0.0, (floor / max(abs(B_g[0]), floor)) ** 2 - yaw) * np.outer(up, up)
     h.last_attempt = np.iinfo(np.int64).max // 2     # a copy never starts a bank or a re-acquisition
     h.lost = False
     if candidate is not None:
-        h._reset_pose(candidate.p_tb, candidate.R_bt, candidate.cov_pose)
+        h.reset_pose(candidate.p_tb, candidate.R_bt, candidate.cov_pose)
     return h
-
-
-def adopt(main, h) -> None:
-    """Make the filter continue from copy ``h`` (which has already run the current sample)."""
-    main.x[:] = h.x                    # in place: the filter's model views its calibration entries
-    main.P = h.P
-    main.R_bt, main.R_gb = h.R_bt, h.R_gb
-    main.params.moment_scale = h.params.moment_scale
-    main.rejections = h.rejections.copy()
-    main.n_rejecting = h.n_rejecting
-    main.mag_status, main.mag_nis, main.disturbed = h.mag_status, h.mag_nis, h.disturbed
-    main.acc_mode, main.zupt_flag = h.acc_mode, h.zupt_flag
-    main.Phi = None                    # re-linearise the transition at the next sample
-    main.lost = False
 
 
 def magnet_stands_out(main, fit: PoseFit) -> bool:
@@ -169,15 +145,15 @@ def earth_field_floor(main) -> float:
     """
     if not main.lost or main.L > 1:
         return 0.0
-    return main.options.init.acquisition_earth_floor * float(np.linalg.norm(main.x[9:12]))
+    return main.options.init.acquisition_earth_floor * float(np.linalg.norm(main.B_g))
 
 
 def earth_field_cov_b(main, floor: float = 0.0) -> np.ndarray:
     """Covariance (3, 3) of the filter's earth field in frame b, ``R_gb^T B_g``: B_g's and the heading's,
     at least ``floor`` squared in every direction."""
-    B_b = main.R_gb.T @ main.x[9:12]
+    B_b = main.earth_field_b()
     S = skew(B_b)                      # d B_b / d dtheta_gb = [B_b]x (right perturbation)
-    C = main.R_gb.T @ main.P[9:12, 9:12] @ main.R_gb + S @ main.P[18:21, 18:21] @ S.T
+    C = main.R_gb.T @ main.P[B_G, B_G] @ main.R_gb + S @ main.P[TH_GB, TH_GB] @ S.T
     w, V = np.linalg.eigh(0.5 * (C + C.T))
     return (V * np.maximum(w, floor**2 + 1e-12)) @ V.T
 

@@ -46,7 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 from fgtrack.models.magnetic import MagneticParams, earth_field_reading, magnetometer_model
 from fgtrack.models.noise import NoiseParameters, magnetometer_sigma
@@ -433,7 +433,7 @@ class FitResult:
     def found(self, options: "InitOptions") -> bool:
         """Whether the magnet shows clearly and the fit is good enough to trust."""
         return bool(self.cost_without_magnet - self.cost >= options.min_detection
-                    and self.cost <= chi2.ppf(options.fit_quantile, max(self.dof, 1)))
+                    and self.cost <= chdtri(max(self.dof, 1), 1.0 - options.fit_quantile))
 
 
 def _solve_field_linear(fit: PoseFit, magnet_part: np.ndarray, weight: np.ndarray) -> np.ndarray:
@@ -726,7 +726,7 @@ def pose_candidates(fit: PoseFit, options: InitOptions | None = None, n_headings
     if fit.B_b is None or n_obs < 3:
         return []
     if max_cost is None:
-        max_cost = float(chi2.ppf(0.999, n_obs))
+        max_cost = float(chdtri(n_obs, 1.0 - 0.999))
     spacing = 2 * np.pi / n_headings
     out = []
     for psi in np.arange(n_headings) * spacing:

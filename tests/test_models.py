@@ -284,3 +284,117 @@ def test_glrt_false_alarm_rate_holds_with_lost_samples():
     assert 0.04 < rate < 0.06
 
 
+
+
+# --- compiled single-sample kernels (the EKF's forms): central differences of the kernel itself --
+
+
+def _mag_kernel(p, R_bt, R_gb, B, P):
+    L = P.n_mag
+    out = [np.empty((L, 3)), np.empty((L, 3))] + [np.empty((L, 3, 3)) for _ in range(4)] + [np.empty((L, 3)),
+                                                                                          np.empty((L, 3))]
+    magnetic.magnetometer_kernel(p, R_bt, R_gb, B, P.mag_position, P.mag_rotation, P.calibration,
+                                 P.magnet_rotation @ P.magnet_moment, P.magnet_position, P.field_scale,
+                                 P.moment_scale, *out)
+    return out
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_magnetometer_kernel_jacobians(seed):
+    rng = np.random.default_rng(100 + seed)
+    P = random_params(rng)
+    p = rng.uniform(-0.3, 0.3, 3) + np.array([0, 0, 0.25])
+    R_bt, R_gb, B = random_rotation(rng), random_rotation(rng), rng.normal(size=3)
+    y, earth, d_p, d_bt, d_gb, d_B, d_s, zl = _mag_kernel(p, R_bt, R_gb, B, P)
+    f = lambda p=p, R_bt=R_bt, R_gb=R_gb, B=B, P=P: _mag_kernel(p, R_bt, R_gb, B, P)[0]
+    np.testing.assert_allclose(d_p, numeric_jacobian(lambda x: f(p=x), p), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(d_bt, numeric_jacobian(lambda x: f(R_bt=x), R_bt, rot_right, 3), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(d_gb, numeric_jacobian(lambda x: f(R_gb=x), R_gb, rot_right, 3), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(d_B, numeric_jacobian(lambda x: f(B=x), B), rtol=1e-5, atol=1e-7)
+
+    def scaled(s):
+        Q = magnetic.MagneticParams(**{**{k: getattr(P, k) for k in P.__dataclass_fields__}, "moment_scale": s})
+        return f(P=Q)
+    np.testing.assert_allclose(d_s, numeric_jacobian(lambda x: scaled(x[0]), np.array([P.moment_scale]))[..., 0],
+                               rtol=1e-5, atol=1e-7)
+    for l in range(P.n_mag):
+        def f_A(x, l=l):
+            A = P.calibration.copy()
+            A[l] = x.reshape(3, 3)
+            Q = magnetic.MagneticParams(**{**{k: getattr(P, k) for k in P.__dataclass_fields__}, "calibration": A})
+            return f(P=Q)[l]
+        d_A = np.zeros((3, 9))
+        for i in range(3):
+            d_A[i, 3 * i:3 * i + 3] = zl[l]
+        np.testing.assert_allclose(d_A, numeric_jacobian(f_A, P.calibration[l].ravel()), rtol=1e-5, atol=1e-7)
+    # the far-field split: earth part plus the moment scale times the magnet's part per unit scale
+    np.testing.assert_allclose(y, earth + P.moment_scale * d_s, rtol=1e-12, atol=1e-14)
+    # and the vectorised model is the same function
+    np.testing.assert_allclose(y, magnetic.magnetometer_model(p, R_bt, R_gb, B, P), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(earth, magnetic.earth_field_reading(R_gb, B, P), rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_inclination_and_relative_accelerometer_kernel_jacobians(seed):
+    rng = np.random.default_rng(200 + seed)
+    R_gb, R_bt, b = random_rotation(rng), random_rotation(rng), rng.normal(size=3) * 0.05
+    f_b = rng.normal(size=3) * 5
+
+    def incl(R_gb, R_bt, target):
+        h, H_gb, H_bt = np.empty(3), np.empty((3, 3)), np.empty((3, 3))
+        inertial.inclination_kernel(R_gb, 9.81, R_bt, b, target, h, H_gb, H_bt)
+        return h, H_gb, H_bt
+
+    h, H_gb, _ = incl(R_gb, R_bt, False)
+    np.testing.assert_allclose(h, inertial.inclination_model(R_gb, 9.81), rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(H_gb, numeric_jacobian(lambda R: incl(R, R_bt, False)[0], R_gb, rot_right, 3), atol=1e-6)
+    h, H_gb, H_bt = incl(R_gb, R_bt, True)
+    np.testing.assert_allclose(h, inertial.inclination_model(R_gb, 9.81, R_bt, b), rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(H_gb, numeric_jacobian(lambda R: incl(R, R_bt, True)[0], R_gb, rot_right, 3), atol=1e-6)
+    np.testing.assert_allclose(H_bt, numeric_jacobian(lambda R: incl(R_gb, R, True)[0], R_bt, rot_right, 3), atol=1e-6)
+
+    def rel(R_bt):
+        h, H = np.empty(3), np.empty((3, 3))
+        inertial.relative_accelerometer_kernel(R_bt, f_b, b, h, H)
+        return h, H
+
+    h, H = rel(R_bt)
+    np.testing.assert_allclose(h, inertial.relative_accelerometer_model(R_bt, f_b, b), rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(H, numeric_jacobian(lambda R: rel(R)[0], R_bt, rot_right, 3), atol=1e-6)
+
+
+def test_volume_and_noise_kernels_match_the_models():
+    from fgtrack.models.noise import NoiseParameters, magnetometer_sigma, magnetometer_variance
+
+    vol = constraints.MeasurementVolume(center=[0, 0, 0.2], half_size=0.5)
+    for p in ([0.1, 0.1, 0.3], [0.0, 0.0, 0.8], [np.nan, 0.0, 0.0], [-0.5, 0.7, 0.2]):
+        p = np.array(p)
+        assert constraints.inside_kernel(p, vol.center, vol.half_size) == bool(vol.contains(p))
+    rng = np.random.default_rng(5)
+    e, m = rng.normal(size=3), rng.normal(size=3)
+    nz, k = NoiseParameters(), 1 / 49.0
+    var = magnetometer_variance(e @ e, m @ m, (nz.mag_noise_uT * k) ** 2, nz.mag_earth_relative**2,
+                                nz.mag_magnet_relative**2)
+    np.testing.assert_allclose(var, magnetometer_sigma(e, m, nz, k) ** 2, rtol=1e-14)
+
+
+@pytest.mark.parametrize("full", [True, False])
+def test_strapdown_kernel_integrates_a_known_motion(full):
+    # Constant rates and forces: the orientations follow Exp exactly, the position the trapezoid rule,
+    # and halving the step changes the result at second order.
+    rng = np.random.default_rng(8)
+    p, v, R_bt, R_gb = rng.normal(size=3) * 0.3, rng.normal(size=3) * 0.3, random_rotation(rng), random_rotation(rng)
+    w_b = rng.normal(size=3)
+    u = kinematics.ImuPair(f_b=rng.normal(size=3), w_b=w_b, f_t=rng.normal(size=3), w_t=rng.normal(size=3))
+    T = 0.05
+    _, _, _, R_gb1 = kinematics.strapdown_step(p, v, R_bt, R_gb, u, u, T, full)
+    np.testing.assert_allclose(R_gb1, R_gb @ exp_so3(T * w_b), atol=1e-14)
+
+    def run(n):
+        s = (p, v, R_bt, R_gb)
+        for _ in range(n):
+            s = kinematics.strapdown_step(*s, u, u, T / n, full)
+        return s
+    e1 = np.linalg.norm(run(1)[0] - run(64)[0])
+    e2 = np.linalg.norm(run(2)[0] - run(64)[0])
+    assert e2 < 0.4 * e1

@@ -1,6 +1,7 @@
 """Zero-velocity update and the measurement-volume bound (paper eq. 18).
 
-Vectorised over leading dimensions, no input checking.
+Vectorised over leading dimensions, no input checking; :func:`inside_kernel`
+is the compiled single-sample test of the volume bound (:mod:`fgtrack.models.jit`).
 """
 
 from __future__ import annotations
@@ -8,6 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from fgtrack.models.jit import njit
 
 #: Identity Jacobian, shared and read-only (np.eye per call costs more than the model).
 _EYE3 = np.eye(3)
@@ -87,3 +90,12 @@ class MeasurementVolume:
         idx = np.arange(3)
         H[..., idx, idx] = outside.astype(float)
         return e, H
+
+
+@njit
+def inside_kernel(p_tb, center, half_size):
+    """:meth:`MeasurementVolume.contains` for one (3,) position, compiled (False for NaN)."""
+    for i in range(3):
+        if not abs(p_tb[i] - center[i]) <= half_size[i]:
+            return False
+    return True

@@ -6,13 +6,16 @@ gravity ``(0, 0, -g)``, so a unit at rest with orientation ``R_gx`` reads
 The residuals are 3-D (measured minus predicted), which, unlike a 2-D
 sin(angle) residual, has no false minimum for an upside-down orientation.
 
-Vectorised over leading dimensions, no input checking.
+The numpy functions are vectorised over leading dimensions; the ``*_kernel``
+functions are their compiled single-sample forms (:mod:`fgtrack.models.jit`),
+for the EKF. No input checking.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from fgtrack.models.jit import njit, skew_into
 from fgtrack.rotations import skew
 
 #: Identity Jacobian w.r.t. a bias, shared and read-only (np.eye per call costs more than the model).
@@ -95,3 +98,40 @@ def relative_accelerometer_model(R_bt, base_acc, target_bias=None, jacobians: bo
     if not jacobians:
         return h
     return h, skew(f), _EYE3
+
+
+@njit
+def inclination_kernel(R_gb, gravity, R_bt, bias, target, h, H_gb, H_bt):
+    """:func:`inclination_model` of one sample with its Jacobians, compiled.
+
+    With ``target`` False the base unit (``R_bt``, ``bias`` and ``H_bt`` are
+    ignored, no bias); else the target unit. Fills ``h`` (3,), ``H_gb`` and
+    ``H_bt`` (3, 3); w.r.t. the bias the Jacobian is the identity.
+    """
+    g_x = np.empty(3)
+    for j in range(3):
+        g_x[j] = gravity * R_gb[2, j]                     # R_gb^T (0, 0, g): g times R_gb's last row
+    if not target:
+        h[:] = g_x
+        skew_into(g_x[0], g_x[1], g_x[2], H_gb)
+        return
+    for j in range(3):
+        h[j] = gravity * (R_gb[2, 0] * R_bt[0, j] + R_gb[2, 1] * R_bt[1, j] + R_gb[2, 2] * R_bt[2, j])
+    skew_into(h[0], h[1], h[2], H_bt)
+    # R_gb Exp(d) R_bt = R_gb R_bt Exp(R_bt^T d): the base perturbation enters rotated
+    for i in range(3):
+        for j in range(3):
+            H_gb[i, j] = H_bt[i, 0] * R_bt[j, 0] + H_bt[i, 1] * R_bt[j, 1] + H_bt[i, 2] * R_bt[j, 2]
+    for j in range(3):
+        h[j] += bias[j]
+
+
+@njit
+def relative_accelerometer_kernel(R_bt, base_acc, target_bias, h, H_bt):
+    """:func:`relative_accelerometer_model` of one sample, compiled: fills ``h`` (3,) and ``H_bt`` (3, 3)
+    (w.r.t. the bias the Jacobian is the identity)."""
+    for j in range(3):
+        h[j] = R_bt[0, j] * base_acc[0] + R_bt[1, j] * base_acc[1] + R_bt[2, j] * base_acc[2]
+    skew_into(h[0], h[1], h[2], H_bt)
+    for j in range(3):
+        h[j] += target_bias[j]

@@ -13,7 +13,10 @@ does not depend on R_gb. The bracketed terms (Coriolis, angular acceleration,
 centripetal) are what eq. 19 leaves out; ``full=False`` gives the paper's form.
 The base IMU sits at the origin of frame b.
 
-Vectorised over leading dimensions where noted, no input checking.
+The single-sample forms are compiled kernels (:mod:`fgtrack.models.jit`):
+:func:`relative_acceleration` loops :func:`relative_acceleration_kernel` over
+its (broadcast) samples and :func:`strapdown_step` calls
+:func:`strapdown_kernel`. No input checking.
 """
 
 from __future__ import annotations
@@ -22,31 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fgtrack.rotations import exp_so3, skew
-
-# Index permutations for the cross product; np.cross costs about 15 us per call on
-# 3-vectors, which dominates a per-sample filter loop, this about 1 us.
-_I1 = np.array([1, 2, 0])
-_I2 = np.array([2, 0, 1])
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``np.cross(a, b)`` for (..., 3) arrays (broadcasting), without its overhead."""
-    if a.ndim == 1 and b.ndim == 1:
-        # One pair of vectors (the filter's per-sample case): scalar arithmetic is fastest.
-        a0, a1, a2 = a.tolist()
-        b0, b1, b2 = b.tolist()
-        return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
-    return a[..., _I1] * b[..., _I2] - a[..., _I2] * b[..., _I1]
-
-
-def _rotate(R: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """``R @ x`` for (..., 3, 3) and (..., 3), broadcasting (einsum's overhead avoided)."""
-    return (R @ x[..., None])[..., 0]
-
-
-def _broadcast(x: np.ndarray, shape: tuple) -> np.ndarray:
-    return x if x.shape == shape else np.broadcast_to(x, shape)
+from fgtrack.models.jit import exp_so3_into, mat3_mul, mat3_tvec, njit
 
 
 @dataclass
@@ -94,33 +73,93 @@ def relative_acceleration(p, v, R_bt, f_t, f_b, w_b, wdot_b, full: bool = True, 
         Only when ``jacobians``; ``target_acc_bias`` is d a / d b_ta (a decreases
         with the bias), ``base_gyr_bias`` is d a / d b_gb.
     """
-    p = np.asarray(p, dtype=float)
-    v = np.asarray(v, dtype=float)
+    vecs = [np.zeros(3) if x is None else np.asarray(x, dtype=float) for x in (p, v, f_t, f_b, w_b, wdot_b)]
     R_bt = np.asarray(R_bt, dtype=float)
-    f_t, f_b = np.asarray(f_t, dtype=float), np.asarray(f_b, dtype=float)
-    f_tb = _rotate(R_bt, f_t)
-    a = f_tb - f_b
-    if full:
-        w_b, wdot_b = np.asarray(w_b, dtype=float), np.asarray(wdot_b, dtype=float)
-        wxp = _cross(w_b, p)
-        a = a - 2.0 * _cross(w_b, v) - _cross(wdot_b, p) - _cross(w_b, wxp)
+    shape = np.broadcast_shapes(R_bt.shape[:-2], *(x.shape[:-1] for x in vecs))
+    flat = [np.ascontiguousarray(np.broadcast_to(x, shape + (3,)).reshape(-1, 3)) for x in vecs]
+    R = np.broadcast_to(R_bt, shape + (3, 3))
+    n = flat[0].shape[0]
+    a = np.empty((n, 3))
+    jac = np.empty((n, 4, 3, 3))
+    _relative_acceleration_many(flat[0], flat[1], np.ascontiguousarray(R.reshape(-1, 3, 3)), *flat[2:],
+                                full, jacobians, a, jac)
+    a = a.reshape(shape + (3,))
     if not jacobians:
         return a
-    shape = a.shape + (3,)
-    d_theta = -R_bt @ skew(f_t)
-    d_ba = -R_bt
+    jac = jac.reshape(shape + (4, 3, 3))
+    return a, AccelerationJacobians(p=jac[..., 0, :, :], v=jac[..., 1, :, :], theta_bt=jac[..., 2, :, :],
+                                    target_acc_bias=-R.copy(), base_gyr_bias=jac[..., 3, :, :])
+
+
+@njit
+def relative_acceleration_kernel(p, v, R_bt, f_t, f_b, w, wd, full, jacobians, a, jac):
+    """:func:`relative_acceleration` of one sample, compiled: fills ``a`` (3,) and, with ``jacobians``,
+    ``jac`` (4, 3, 3): w.r.t. p [1/s^2], v [1/s], θ_bt [m/s^2/rad] and b_gb [m/s] (w.r.t. b_at it is -R_bt).
+
+    ``w`` is the bias-corrected base rate and ``wd`` its derivative.
+    """
+    for i in range(3):
+        a[i] = R_bt[i, 0] * f_t[0] + R_bt[i, 1] * f_t[1] + R_bt[i, 2] * f_t[2] - f_b[i]
+    w0, w1, w2 = w[0], w[1], w[2]
+    p0, p1, p2 = p[0], p[1], p[2]
+    q0, q1, q2 = w1 * p2 - w2 * p1, w2 * p0 - w0 * p2, w0 * p1 - w1 * p0          # w x p
     if full:
-        W = skew(w_b)
-        d_p = -(skew(wdot_b) + W @ W)
-        d_v = -2.0 * W
-        # a depends on w through -2 w x v - w x (w x p); w = gyro - bias.
-        d_w = skew(2.0 * v + wxp) + W @ skew(p)      # [.]x is linear: one skew for two terms
-        d_bg = -d_w
-    else:
-        d_p = d_v = d_bg = np.zeros(shape)
-    return a, AccelerationJacobians(p=_broadcast(d_p, shape), v=_broadcast(d_v, shape),
-                                    theta_bt=d_theta, target_acc_bias=_broadcast(d_ba, shape),
-                                    base_gyr_bias=_broadcast(d_bg, shape))
+        v0, v1, v2 = v[0], v[1], v[2]
+        d0, d1, d2 = wd[0], wd[1], wd[2]
+        a[0] -= 2.0 * (w1 * v2 - w2 * v1) + (d1 * p2 - d2 * p1) + (w1 * q2 - w2 * q1)
+        a[1] -= 2.0 * (w2 * v0 - w0 * v2) + (d2 * p0 - d0 * p2) + (w2 * q0 - w0 * q2)
+        a[2] -= 2.0 * (w0 * v1 - w1 * v0) + (d0 * p1 - d1 * p0) + (w0 * q1 - w1 * q0)
+    if not jacobians:
+        return
+    # d_theta = -R [f_t]x
+    f0, f1, f2 = f_t[0], f_t[1], f_t[2]
+    for i in range(3):
+        jac[2, i, 0] = R_bt[i, 2] * f1 - R_bt[i, 1] * f2
+        jac[2, i, 1] = R_bt[i, 0] * f2 - R_bt[i, 2] * f0
+        jac[2, i, 2] = R_bt[i, 1] * f0 - R_bt[i, 0] * f1
+    if not full:
+        jac[0, :, :] = 0.0
+        jac[1, :, :] = 0.0
+        jac[3, :, :] = 0.0
+        return
+    d0, d1, d2 = wd[0], wd[1], wd[2]
+    n2 = w0 * w0 + w1 * w1 + w2 * w2
+    wv = (w0, w1, w2)
+    pv = (p0, p1, p2)
+    # d_p = -([wd]x + [w]x [w]x) = -[wd]x - w w^T + |w|^2 I
+    for i in range(3):
+        for j in range(3):
+            jac[0, i, j] = -wv[i] * wv[j]
+        jac[0, i, i] += n2
+    jac[0, 0, 1] += d2
+    jac[0, 0, 2] -= d1
+    jac[0, 1, 0] -= d2
+    jac[0, 1, 2] += d0
+    jac[0, 2, 0] += d1
+    jac[0, 2, 1] -= d0
+    # d_v = -2 [w]x
+    jac[1, 0, 0], jac[1, 0, 1], jac[1, 0, 2] = 0.0, 2.0 * w2, -2.0 * w1
+    jac[1, 1, 0], jac[1, 1, 1], jac[1, 1, 2] = -2.0 * w2, 0.0, 2.0 * w0
+    jac[1, 2, 0], jac[1, 2, 1], jac[1, 2, 2] = 2.0 * w1, -2.0 * w0, 0.0
+    # d_bg = -([2 v + w x p]x + [w]x [p]x), with [w]x [p]x = p w^T - (w.p) I
+    c0, c1, c2 = 2.0 * v[0] + q0, 2.0 * v[1] + q1, 2.0 * v[2] + q2
+    wp = w0 * p0 + w1 * p1 + w2 * p2
+    for i in range(3):
+        for j in range(3):
+            jac[3, i, j] = -pv[i] * wv[j]
+        jac[3, i, i] += wp
+    jac[3, 0, 1] += c2
+    jac[3, 0, 2] -= c1
+    jac[3, 1, 0] -= c2
+    jac[3, 1, 2] += c0
+    jac[3, 2, 0] += c1
+    jac[3, 2, 1] -= c0
+
+
+@njit
+def _relative_acceleration_many(p, v, R, f_t, f_b, w, wd, full, jacobians, a, jac):
+    for i in range(p.shape[0]):
+        relative_acceleration_kernel(p[i], v[i], R[i], f_t[i], f_b[i], w[i], wd[i], full, jacobians, a[i], jac[i])
 
 
 def relative_angular_velocity(R_bt, w_t, w_b):
@@ -193,24 +232,59 @@ def strapdown_step(p, v, R_bt, R_gb, u0: ImuPair, u1: ImuPair, dt: float, full: 
     jac : AccelerationJacobians
         Only when ``jacobians``.
     """
-    wdot = (u1.w_b - u0.w_b) / dt
-    w_b_mid = 0.5 * (u0.w_b + u1.w_b)
-    w_t_mid = 0.5 * (u0.w_t + u1.w_t)
-    R_gb1 = R_gb @ exp_so3(dt * w_b_mid)
-    # Relative rate at mid-interval, with R_bt predicted to the midpoint.
-    R_mid = R_bt @ exp_so3(0.5 * dt * relative_angular_velocity(R_bt, u0.w_t, u0.w_b))
-    R_bt1 = R_bt @ exp_so3(dt * relative_angular_velocity(R_mid, w_t_mid, w_b_mid))
-    a0 = relative_acceleration(p, v, R_bt, u0.f_t, u0.f_b, u0.w_b, wdot, full, jacobians)
-    if jacobians:
-        a0, jac = a0
-    p_pred = p + dt * v + 0.5 * dt * dt * a0
-    v_pred = v + dt * a0
-    a1 = relative_acceleration(p_pred, v_pred, R_bt1, u1.f_t, u1.f_b, u1.w_b, wdot, full)
-    p1 = p + dt * v + dt * dt / 6.0 * (2.0 * a0 + a1)
-    v1 = v + 0.5 * dt * (a0 + a1)
-    if jacobians:
-        return p1, v1, R_bt1, R_gb1, jac
-    return p1, v1, R_bt1, R_gb1
+    u0 = np.concatenate([u0.f_b, u0.w_b, u0.f_t, u0.w_t]).astype(float)
+    u1 = np.concatenate([u1.f_b, u1.w_b, u1.f_t, u1.w_t]).astype(float)
+    p1, v1, R_bt1, R_gb1 = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((3, 3))
+    jac, rates = np.empty((4, 3, 3)), np.empty((2, 3))
+    strapdown_kernel(np.asarray(p, dtype=float), np.asarray(v, dtype=float), np.asarray(R_bt, dtype=float),
+                     np.asarray(R_gb, dtype=float), u0, u1, float(dt), full, p1, v1, R_bt1, R_gb1, jac, rates)
+    if not jacobians:
+        return p1, v1, R_bt1, R_gb1
+    return p1, v1, R_bt1, R_gb1, AccelerationJacobians(p=jac[0], v=jac[1], theta_bt=jac[2],
+                                                       target_acc_bias=-np.asarray(R_bt, dtype=float),
+                                                       base_gyr_bias=jac[3])
+
+
+@njit
+def strapdown_kernel(p, v, R_bt, R_gb, u0, u1, dt, full, p1, v1, R_bt1, R_gb1, jac, rates):
+    """:func:`strapdown_step` compiled, on arrays: the one implementation of the rule.
+
+    ``u0``, ``u1`` hold the bias-corrected ``f_b, w_b, f_t, w_t`` of both samples
+    (12 floats; more are ignored). Fills ``p1, v1`` (3,), ``R_bt1, R_gb1``
+    (3, 3), ``jac`` (4, 3, 3): the relative acceleration's Jacobians at the
+    start (:func:`relative_acceleration_kernel`) and ``rates`` (2, 3): the mean
+    rates ``w_t``, ``w_b`` over the interval. The outputs must not alias the inputs.
+    """
+    wd, wbm, wtm = np.empty(3), np.empty(3), np.empty(3)
+    for i in range(3):
+        wd[i] = (u1[3 + i] - u0[3 + i]) / dt
+        wbm[i] = 0.5 * (u0[3 + i] + u1[3 + i])
+        wtm[i] = 0.5 * (u0[9 + i] + u1[9 + i])
+    E, R_mid = np.empty((3, 3)), np.empty((3, 3))
+    exp_so3_into(dt * wbm[0], dt * wbm[1], dt * wbm[2], E)
+    mat3_mul(R_gb, E, R_gb1)
+    # relative rate w_t - R_bt^T w_b at the start, then at the midpoint with R_bt predicted there
+    c = np.empty(3)
+    mat3_tvec(R_bt, u0[3:6], c)
+    h = 0.5 * dt
+    exp_so3_into(h * (u0[9] - c[0]), h * (u0[10] - c[1]), h * (u0[11] - c[2]), E)
+    mat3_mul(R_bt, E, R_mid)
+    mat3_tvec(R_mid, wbm, c)
+    exp_so3_into(dt * (wtm[0] - c[0]), dt * (wtm[1] - c[1]), dt * (wtm[2] - c[2]), E)
+    mat3_mul(R_bt, E, R_bt1)
+    a0, a1 = np.empty(3), np.empty(3)
+    relative_acceleration_kernel(p, v, R_bt, u0[6:9], u0[0:3], u0[3:6], wd, full, True, a0, jac)
+    pp, vp = np.empty(3), np.empty(3)
+    for i in range(3):
+        pp[i] = p[i] + dt * v[i] + 0.5 * dt * dt * a0[i]
+        vp[i] = v[i] + dt * a0[i]
+    relative_acceleration_kernel(pp, vp, R_bt1, u1[6:9], u1[0:3], u1[3:6], wd, full, False, a1, jac)
+    c6 = dt * dt / 6.0
+    for i in range(3):
+        p1[i] = p[i] + dt * v[i] + c6 * (2.0 * a0[i] + a1[i])
+        v1[i] = v[i] + h * (a0[i] + a1[i])
+        rates[0, i] = wtm[i]
+        rates[1, i] = wbm[i]
 
 
 def integrate(p0, v0, R_bt0, R_gb0, f_b, w_b, f_t, w_t, time, full: bool = True):

@@ -13,8 +13,9 @@ calibration map (identity nominal: scale and misalignment left over after the
 magnetometer calibration). Orientation perturbations are on the right:
 ``R_bt <- R_bt Exp(dtheta_bt)``, ``R_gb <- R_gb Exp(dtheta_gb)``.
 
-All functions are vectorised over leading sample dimensions ``...`` and do no
-input checking.
+The numpy functions are vectorised over leading sample dimensions ``...``;
+:func:`magnetometer_kernel` is the compiled single-sample form with the
+Jacobians the EKF uses (:mod:`fgtrack.models.jit`). None does input checking.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fgtrack.models.jit import mat3_mul, mat3_tvec, mat3_vec, njit
 from fgtrack.rotations import quat_to_rot, skew
 
 _EYE3 = np.eye(3)
@@ -273,6 +275,97 @@ def magnetometer_model(p_tb, R_bt, R_gb, B_g, params: MagneticParams, jacobians:
         p_tb=d_p, theta_bt=d_bt, theta_gb=d_gb, earth_field=d_B, moment_scale=d_s,
         magnet_moment=d_m, magnet_position=d_pm, mag_position=d_pl, calibration=d_A,
     )
+
+
+@njit
+def magnetometer_kernel(p_tb, R_bt, R_gb, B_g, mag_position, mag_rotation, calibration, m_t, magnet_position,
+                        field_scale, moment_scale, y, earth, d_p, d_bt, d_gb, d_B, d_s, zl):
+    """:func:`magnetometer_model` for one sample, compiled, with the Jacobians a filter needs.
+
+    Parameters
+    ----------
+    p_tb : (3,) array, m
+    R_bt, R_gb : (3, 3) arrays
+    B_g : (3,) array, unit of /mag
+    mag_position : (L, 3) array, m
+        p^b_l.
+    mag_rotation : (L, 3, 3) array
+        R_bl.
+    calibration : (L, 3, 3) array
+        A_l.
+    m_t : (3,) array, A m^2
+        The moment in frame t, ``R_tm m_m``.
+    magnet_position : (3,) array, m
+        p^t_m.
+    field_scale, moment_scale : float
+        k and s.
+
+    Outputs (filled in place)
+    -------------------------
+    y : (L, 3) array
+        The readings, unit of /mag.
+    earth : (L, 3) array
+        Their earth-field part ``A_l R_bl^T R_gb^T B_g``.
+    d_p, d_bt, d_gb, d_B : (L, 3, 3) arrays
+        Jacobians w.r.t. p_tb [/m], the right perturbations of R_bt and R_gb [/rad], B_g [1].
+    d_s : (L, 3) array
+        w.r.t. the moment scale: the magnet's part per unit scale (``y = earth + s d_s``).
+    zl : (L, 3) array
+        ``R_bl^T z_l`` (z_l the field in frame b): d y_li / d A_l[i, j] = zl_j.
+    """
+    L = mag_position.shape[0]
+    k, s = field_scale, moment_scale
+    pm = np.empty(3)
+    m_bt = np.empty(3)
+    B_b = np.empty(3)
+    mat3_vec(R_bt, magnet_position, pm)                # R_bt p_tm
+    mat3_vec(R_bt, m_t, m_bt)                          # moment in b per unit scale
+    mat3_tvec(R_gb, B_g, B_b)                          # R_gb^T B_g
+    J, G, T, M, MT = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    r, Jm, z = np.empty(3), np.empty(3), np.empty(3)
+    for l in range(L):
+        for i in range(3):
+            r[i] = p_tb[i] + pm[i] - mag_position[l, i]
+        rho2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+        inv5 = k * rho2 ** -2.5
+        rm = s * (r[0] * m_bt[0] + r[1] * m_bt[1] + r[2] * m_bt[2])
+        c = 5.0 * rm / rho2
+        for i in range(3):
+            for j in range(3):
+                J[i, j] = inv5 * (3.0 * r[i] * r[j])                       # k J(r), eq. 8
+                G[i, j] = 3.0 * inv5 * (s * (r[i] * m_bt[j] + m_bt[i] * r[j]) - c * r[i] * r[j])
+            J[i, i] -= inv5 * rho2
+            G[i, i] += 3.0 * inv5 * rm                                       # d/dr [k J(r) m_b]
+        mat3_vec(J, m_bt, Jm)
+        for i in range(3):
+            z[i] = B_b[i] + s * Jm[i]
+        # M = A_l R_bl^T
+        for i in range(3):
+            for j in range(3):
+                M[i, j] = (calibration[l, i, 0] * mag_rotation[l, j, 0] + calibration[l, i, 1] * mag_rotation[l, j, 1]
+                           + calibration[l, i, 2] * mag_rotation[l, j, 2])
+        mat3_vec(M, z, y[l])
+        mat3_vec(M, B_b, earth[l])
+        mat3_vec(M, Jm, d_s[l])
+        mat3_tvec(mag_rotation[l], z, zl[l])
+        mat3_mul(M, G, d_p[l])
+        # d y / d θ_bt = -M (G [R_bt p_tm]x + J [m_b]x) R_bt  (skew(R a) R = R skew(a))
+        for i in range(3):
+            T[i, 0] = G[i, 1] * pm[2] - G[i, 2] * pm[1] + s * (J[i, 1] * m_bt[2] - J[i, 2] * m_bt[1])
+            T[i, 1] = G[i, 2] * pm[0] - G[i, 0] * pm[2] + s * (J[i, 2] * m_bt[0] - J[i, 0] * m_bt[2])
+            T[i, 2] = G[i, 0] * pm[1] - G[i, 1] * pm[0] + s * (J[i, 0] * m_bt[1] - J[i, 1] * m_bt[0])
+        mat3_mul(M, T, MT)
+        mat3_mul(MT, R_bt, d_bt[l])
+        for i in range(3):
+            for j in range(3):
+                d_bt[l, i, j] = -d_bt[l, i, j]
+            # d y / d θ_gb = M [B_b]x, d y / d B_g = M R_gb^T
+            d_gb[l, i, 0] = M[i, 1] * B_b[2] - M[i, 2] * B_b[1]
+            d_gb[l, i, 1] = M[i, 2] * B_b[0] - M[i, 0] * B_b[2]
+            d_gb[l, i, 2] = M[i, 0] * B_b[1] - M[i, 1] * B_b[0]
+        for i in range(3):
+            for j in range(3):
+                d_B[l, i, j] = M[i, 0] * R_gb[j, 0] + M[i, 1] * R_gb[j, 1] + M[i, 2] * R_gb[j, 2]
 
 
 def magnet_offsets(p_tb, R_bt, params: MagneticParams) -> np.ndarray:

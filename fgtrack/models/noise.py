@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fgtrack.models.jit import njit
+
 
 @dataclass
 class NoiseParameters:
@@ -122,6 +124,13 @@ def magnetometer_sigma(earth_part, magnet_part, noise: NoiseParameters, unit_per
     m2 = (magnet_part * magnet_part).sum(axis=-1)
     floor = noise.mag_noise_uT * unit_per_uT
     return np.sqrt(floor**2 + noise.mag_earth_relative**2 * e2 + noise.mag_magnet_relative**2 * m2)
+
+
+@njit
+def magnetometer_variance(earth_sq, magnet_sq, floor_sq, earth_relative_sq, magnet_relative_sq):
+    """:func:`magnetometer_sigma` squared for one magnetometer, compiled, from the squared norms
+    of the reading's earth and magnet parts and the squared coefficients (the EKF's form)."""
+    return floor_sq + earth_relative_sq * earth_sq + magnet_relative_sq * magnet_sq
 
 
 #: At least this many finite second differences per magnetometer for :func:`white_noise_sigma`.

@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 
 @dataclass
@@ -74,7 +74,7 @@ class GlrtOptions:
 
 def glrt_threshold(window: int, false_alarm: float) -> float:
     """Threshold on T for a design false-alarm probability on still, white-noise data."""
-    return float(chi2.isf(false_alarm, 6 * window - 2) / window)
+    return float(chdtri(6 * window - 2, false_alarm) / window)
 
 
 def glrt_statistic(acc, gyr, gravity: float, options: GlrtOptions) -> np.ndarray:

@@ -1,0 +1,166 @@
+"""The joint measurement update and the orientation update (compiled).
+
+At each sample every updater of :mod:`fgtrack.ekf.updaters` fills its rows,
+the gates drop what fails, and one Kalman update of all kept rows follows:
+with ``S = H P H^T + R = C C^T`` (Cholesky) and ``Y = C^-1 H P``,
+``dx = Y^T C^-1 r`` and ``P <- P - Y^T Y`` (symmetric by construction). Then
+the orientation update (eq. 3-4): nominal state corrected, error state reset.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from fgtrack.ekf.layout import P_TB_0, TH_BT_0, TH_GB_0, V_TB_0
+from fgtrack.ekf.state import ACC_RELATIVE, F_ACC_MODE, F_LOST, F_N_ROWS, F_N_UPDATES, MAG_UNUSED
+from fgtrack.ekf.updaters import (fill_accelerometers, fill_magnetometers, fill_zero_velocity, gate_magnetometers,
+                                  gate_relative)
+from fgtrack.models.jit import njit, rotate_right
+
+#: Every this many updates P is made exactly symmetric again (the time update's rounding drifts it slowly).
+SYMMETRIZE_EVERY = 8
+
+
+@njit
+def hold_if_lost(s):
+    """Without a fix nothing measures the position: hold it (the paper's zero start), velocity zero."""
+    if s.flags[F_LOST] != 0:
+        s.x[P_TB_0:P_TB_0 + 3] = s.p_hold
+        s.x[V_TB_0:V_TB_0 + 3] = 0.0
+
+
+@njit
+def measurement_update(model, data, s, k):
+    """Joint MAG + ACC + ZUPT update at sample k, then the orientation update."""
+    hold_if_lost(s)
+    lost = s.flags[F_LOST] != 0
+    # While lost, a visible magnet would be modelled wrongly: no MAG then.
+    use_mag = data.mag_any[k] and not (lost and data.visible[k])
+    m = 0
+    if use_mag:
+        m = fill_magnetometers(model, data, s, k, m)
+    else:
+        s.status[:] = MAG_UNUSED
+        s.nis[:] = np.nan
+    m_mag = m
+    m = fill_accelerometers(model, data, s, k, m)
+    m = fill_zero_velocity(model, data, s, k, m)
+    s.flags[F_N_ROWS] = m
+    if m == 0:
+        return
+    H = s.H[:m]
+    HP = np.dot(H, s.P)
+    S = np.dot(HP, H.T)
+    for i in range(m):
+        S[i, i] += s.Rv[i]
+    keep = np.ones(m, dtype=np.bool_)
+    if use_mag:
+        gate_magnetometers(model, data, s, k, S, keep)
+    if s.flags[F_ACC_MODE] == ACC_RELATIVE:
+        gate_relative(model, s, S, keep)
+    idx = np.flatnonzero(keep)
+    if idx.size == 0:
+        return
+    if idx.size < m:
+        S = S[idx][:, idx]
+        HP = HP[idx]
+    r = s.r[:m][idx]
+    dx = kalman_update(s.P, S, HP, r)
+    s.flags[F_N_UPDATES] += 1
+    if s.flags[F_N_UPDATES] % SYMMETRIZE_EVERY == 0:
+        P = s.P
+        P[:, :] = 0.5 * (P + P.T)
+    inject(model, s, dx)
+
+
+@njit
+def _cholesky(S):
+    """Lower Cholesky factor of S and whether S was numerically positive definite."""
+    n = S.shape[0]
+    C = np.zeros((n, n))
+    for j in range(n):
+        d = S[j, j]
+        for q in range(j):
+            d -= C[j, q] * C[j, q]
+        if not d > 0.0:
+            return C, False
+        C[j, j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            e = S[i, j]
+            for q in range(j):
+                e -= C[i, q] * C[j, q]
+            C[i, j] = e / C[j, j]
+    return C, True
+
+
+@njit
+def kalman_update(P, S, HP, r):
+    """``P <- P - HP^T S^-1 HP`` in place; returns ``dx = HP^T S^-1 r``.
+
+    Through the Cholesky factor (the rows' Y = C^-1 HP); if S is not
+    numerically positive definite, through an LU solve.
+    """
+    C, ok = _cholesky(S)
+    if not ok:
+        X = np.linalg.solve(S, HP)
+        P[:, :] -= np.dot(HP.T, X)
+        return np.dot(X.T, r)
+    m, n = HP.shape
+    Y = np.empty((m, n))
+    z = np.empty(m)
+    for i in range(m):                                 # forward substitution, all columns at once
+        Y[i] = HP[i]
+        e = r[i]
+        for q in range(i):
+            Y[i] -= C[i, q] * Y[q]
+            e -= C[i, q] * z[q]
+        Y[i] /= C[i, i]
+        z[i] = e / C[i, i]
+    P[:, :] -= np.dot(Y.T, Y)
+    return np.dot(Y.T, z)
+
+
+@njit
+def retract(x, R, dx, angle_mask):
+    """Nominal state corrected by the error ``dx``: vectors added, rotations ``R Exp(dθ)`` on the right."""
+    for i in range(x.shape[0]):
+        if angle_mask[i]:
+            continue
+        x[i] += dx[i]
+    rotate_right(R[0], dx[TH_BT_0], dx[TH_BT_0 + 1], dx[TH_BT_0 + 2], R[0])
+    rotate_right(R[1], dx[TH_GB_0], dx[TH_GB_0 + 1], dx[TH_GB_0 + 2], R[1])
+
+
+@njit
+def _angle_mask(n):
+    mask = np.zeros(n, dtype=np.bool_)
+    mask[TH_BT_0:TH_BT_0 + 3] = True
+    mask[TH_GB_0:TH_GB_0 + 3] = True
+    return mask
+
+
+@njit
+def inject(model, s, dx):
+    """Orientation update (eq. 3-4): correct the nominal state, reset the error state.
+
+    The reset ``dθ <- dθ - dθ̂`` seen from the corrected rotation has the
+    Jacobian ``I - [dθ̂]x / 2`` (first order), applied to P's angle rows
+    and columns when the correction exceeds 1 mrad (below, it changes P by
+    less than its rounding over a few samples).
+    """
+    retract(s.x, s.R, dx, _angle_mask(model.n))
+    hold_if_lost(s)
+    P = s.P
+    for i0 in (TH_BT_0, TH_GB_0):
+        d0, d1, d2 = dx[i0], dx[i0 + 1], dx[i0 + 2]
+        if d0 * d0 + d1 * d1 + d2 * d2 <= 1e-6:
+            continue
+        G = np.eye(3)
+        G[0, 1], G[0, 2], G[1, 2] = 0.5 * d2, -0.5 * d1, 0.5 * d0
+        G[1, 0], G[2, 0], G[2, 1] = -0.5 * d2, 0.5 * d1, -0.5 * d0
+        rows = np.dot(G, np.ascontiguousarray(P[i0:i0 + 3, :]))
+        P[i0:i0 + 3, :] = rows
+        cols = np.dot(np.ascontiguousarray(P[:, i0:i0 + 3]), G.T)
+        P[:, i0:i0 + 3] = cols

@@ -1,0 +1,326 @@
+"""The error-state EKF object: its state, its per-sample steps and the clone / restart API.
+
+The numbers live in one :class:`fgtrack.ekf.state.State` (changed in place):
+the compiled steps (:mod:`fgtrack.ekf.propagator`, :mod:`fgtrack.ekf.correction`)
+and the Python steps that handle rare events (:mod:`fgtrack.ekf.recovery`,
+:mod:`fgtrack.acquisition`) work on the same arrays.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from fgtrack.ekf.correction import hold_if_lost, measurement_update
+from fgtrack.ekf.inputs import prepare_inputs
+from fgtrack.ekf.layout import B_G, BA_T, BG_B, BG_T, P_TB, TH_BT, TH_GB, V_TB, StateLayout, calibration_prior
+from fgtrack.ekf.options import EkfOptions
+from fgtrack.ekf.propagator import propagate
+from fgtrack.ekf.state import (F_ACC_MODE, F_BANK, F_HAVE_LIN, F_LAST_ATTEMPT, F_LOST, F_N_REJECTING, F_N_ROWS,
+                               F_PENDING_B, F_PENDING_T, F_ZUPT, NEVER, copy_state, make_model, new_state)
+from fgtrack.initialization import initial_state
+from fgtrack.models.constraints import MeasurementVolume
+from fgtrack.models.magnetic import MagneticParams
+from fgtrack.models.noise import magnetometer_sigma
+from fgtrack.types import Recording
+
+_I3 = np.eye(3)
+
+
+def _flag(i: int, doc: str):
+    """A property reading and writing ``state.flags[i]`` (as bool or int per ``doc``'s first word)."""
+    as_bool = doc.startswith("bool")
+
+    def get(self):
+        v = int(self.state.flags[i])
+        return bool(v) if as_bool else v
+
+    def set_(self, value):
+        self.state.flags[i] = int(value)
+    return property(get, set_, doc=doc)
+
+
+class ErrorStateEkf:
+    """The filter's state and its per-sample steps (see :mod:`fgtrack.ekf`).
+
+    Built by :func:`fgtrack.ekf.run_ekf`; exposed for tests, experiments and
+    the acquisition bank. ``x`` is the nominal state laid out like the error
+    state (:mod:`fgtrack.ekf.layout`; its angle slots stay zero), the rotations
+    are ``R_bt`` and ``R_gb``; ``P`` is the error covariance. Assigning to any
+    of them copies into the state's arrays.
+
+    Parameters
+    ----------
+    rec : Recording
+        With the magnetometers already selected.
+    options : EkfOptions
+    """
+
+    def __init__(self, rec: Recording, options: EkfOptions):
+        self.options = options
+        self.setup = rec.setup
+        self.L = rec.setup.n_mag
+        self.gravity = rec.setup.gravity
+        self.unit_per_uT = 1.0 if rec.setup.mag_unit == "uT" else 1.0 / rec.setup.earth_field_uT
+        self.volume = options.volume or MeasurementVolume.around(rec.setup.mag_position, 0.8)
+        self.layout = StateLayout(self.L, options.calibrate)
+        self.inputs = prepare_inputs(rec, options, self.unit_per_uT)
+        self._params = MagneticParams.from_setup(rec.setup)
+        self.model = make_model(self.layout, options, rec.setup, self._params, self.volume, self.unit_per_uT,
+                                self._lost_variance())
+        self.state = new_state(self.model)
+        self.bank = None
+        self.n_gap_resets = 0
+        if self.layout.calibrate:
+            self.x[self.layout.cal] = self._params.calibration.ravel()
+            self.x[self.layout.moment_scale] = self._params.moment_scale
+        self._start(rec)
+
+    def _lost_variance(self) -> float:
+        """Model noise of the earth-field-only readings while lost (one magnetometer).
+
+        While lost, a reading the visibility test passes may still hold the
+        magnet's field: one magnetometer's test is on the norm, which a field m
+        perpendicular to the earth's B changes by only |m|^2 / 2|B|, so |m| up
+        to sqrt(2 snr sigma |B|) goes unseen. It is that much noise on the
+        earth-field-only model (with more magnetometers the test compares them
+        and bounds the field itself).
+        """
+        o = self.options
+        earth_norm = self.setup.earth_field_uT * self.unit_per_uT
+        sig = float(magnetometer_sigma(np.array([earth_norm, 0.0, 0.0]), np.zeros(3), o.noise, self.unit_per_uT))
+        return 2.0 * o.init.visible_snr * sig * earth_norm if self.L == 1 else 0.0
+
+    # ---------------------------------------------------------------- state access
+
+    def _array(name):
+        def get(self):
+            return getattr(self.state, name)
+
+        def set_(self, value):
+            getattr(self.state, name)[...] = value
+        return property(get, set_)
+
+    x = _array("x")
+    P = _array("P")
+    p_hold = _array("p_hold")
+    rejections = _array("rejections")
+    mag_status = _array("status")
+    mag_nis = _array("nis")
+    disturbed = _array("disturbed")
+    del _array
+
+    def _rotation(i):
+        def get(self):
+            return self.state.R[i]
+
+        def set_(self, value):
+            self.state.R[i] = value
+        return property(get, set_)
+
+    R_bt, R_gb = _rotation(0), _rotation(1)
+    del _rotation
+
+    p = property(lambda self: self.x[P_TB])
+    v = property(lambda self: self.x[V_TB])
+    B_g = property(lambda self: self.x[B_G])
+    b_gt = property(lambda self: self.x[BG_T])
+    b_at = property(lambda self: self.x[BA_T])
+    b_gb = property(lambda self: self.x[BG_B])
+
+    lost = _flag(F_LOST, "bool: no position fix (the position is held)")
+    n_rejecting = _flag(F_N_REJECTING, "int: magnetometers rejected mag_recover times or more in a row")
+    last_attempt = _flag(F_LAST_ATTEMPT, "int: sample of the last re-acquisition attempt")
+    gap_pending_b = _flag(F_PENDING_B, "bool: a long base-IMU gap ended and the reset waits for magnetometers")
+    gap_pending_t = _flag(F_PENDING_T, "bool: the same for the target IMU")
+    acc_mode = _flag(F_ACC_MODE, "int: ACC_* of the last update")
+    zupt_flag = _flag(F_ZUPT, "bool: the last update had the zero-velocity rows")
+
+    @property
+    def bank(self):
+        """The running :class:`fgtrack.acquisition.HypothesisBank`, or None."""
+        return self._bank
+
+    @bank.setter
+    def bank(self, value):
+        self._bank = value
+        self.state.flags[F_BANK] = value is not None
+
+    @property
+    def params(self) -> MagneticParams:
+        """The magnetometer model's parameters with the state's calibration maps and moment scale."""
+        p = copy.copy(self._params)
+        if self.layout.calibrate:
+            p.calibration = self.x[self.layout.cal].reshape(self.L, 3, 3).copy()
+            p.moment_scale = float(self.x[self.layout.moment_scale.start])
+        return p
+
+    @property
+    def rows_used(self) -> np.ndarray:
+        """Labels of the rows of the last joint update (``3 l + a``: magnetometer l's axis a; then
+        ``3 L + 0..2`` base accelerometer, ``3 L + 3..5`` target, ``3 L + 6..8`` zero velocity)."""
+        return self.state.row_id[: self.state.flags[F_N_ROWS]].copy()
+
+    # ---------------------------------------------------------------- start
+
+    def _start(self, rec: Recording) -> None:
+        o, inp = self.options, self.inputs
+        d = inp.data
+        n0 = min(o.init.n_samples, len(inp.time))
+        st = initial_state(rec.base_acc[:n0], rec.target_acc[:n0], rec.mag[:n0], self.params, o.noise,
+                           self.unit_per_uT, d.mag_valid[:n0], still=bool(d.zupt[n0 - 1]), options=o.init,
+                           saturated=np.where(d.mag_valid[:n0].any(axis=0), 0, inp.mag_sat[n0 - 1]),
+                           limit=inp.mag_limit)
+        self.init = st
+        # Without a fix the magnet is located when it shows (with too few axes for one sample,
+        # over a window: fgtrack.acquisition).
+        self.lost = not st.magnet_found
+        self.last_attempt = NEVER
+        self.p_hold = st.p_tb
+        x = self.x
+        x[P_TB], x[V_TB], x[B_G] = st.p_tb, st.v_tb, st.B_g
+        self.R_bt, self.R_gb = st.R_bt, st.R_gb
+        n = self.layout.n
+        P = np.zeros((n, n))
+        pose = np.r_[P_TB, TH_BT]
+        P[np.ix_(pose, pose)] = st.cov_pose
+        P[V_TB, V_TB] = st.sigma_velocity**2 * _I3
+        sB = st.sigma_earth_field * np.linalg.norm(st.B_g)
+        P[B_G.start, B_G.start] = P[B_G.stop - 1, B_G.stop - 1] = sB**2      # not the gauge (y)
+        P[BG_T, BG_T] = P[BG_B, BG_B] = o.noise.gyr_bias_initial**2 * _I3
+        P[BA_T, BA_T] = o.noise.acc_bias_initial**2 * _I3
+        P[TH_GB, TH_GB] = st.cov_gb
+        if self.layout.calibrate:
+            i = np.arange(self.layout.cal.start, n)
+            P[i, i] = calibration_prior(self.setup) ** 2
+            if not o.estimate_moment_scale:
+                P[self.layout.moment_scale, self.layout.moment_scale] = 0.0
+        self.P = P
+
+    def start_at(self, p_tb: np.ndarray, v_tb: np.ndarray, R_bt: np.ndarray, R_gb: np.ndarray,
+                 sigma_position: float, sigma_angle: float, B_g: np.ndarray | None = None) -> None:
+        """Replace the initial fix by a given pose (e.g. the truth, to separate tracking from the start).
+
+        Parameters
+        ----------
+        p_tb, v_tb : (3,) arrays, m, m/s
+        R_bt, R_gb : (3, 3) arrays
+        sigma_position : float, m
+            1-sigma of p_tb; its correlations with the other states are cleared.
+        sigma_angle : float, rad
+            1-sigma of the relative orientation (likewise).
+        B_g : (3,) array, optional
+            Earth field in frame g, unit of /mag (else the start's).
+        """
+        x, P = self.x, self.P
+        x[P_TB], x[V_TB] = p_tb, v_tb
+        if B_g is not None:
+            x[B_G] = B_g
+        self.R_bt, self.R_gb = R_bt, R_gb
+        self.lost = False
+        for sl in (P_TB, TH_BT):
+            P[sl, :] = 0.0
+            P[:, sl] = 0.0
+        P[P_TB, P_TB] = sigma_position**2 * _I3
+        P[TH_BT, TH_BT] = sigma_angle**2 * _I3
+
+    # ---------------------------------------------------------------- clone / restart API
+
+    def clone(self) -> "ErrorStateEkf":
+        """A copy with its own state (arrays copied) sharing the read-only inputs and model, no bank."""
+        h = copy.copy(self)
+        h.state = copy_state(self.state)
+        h.bank = None
+        return h
+
+    def restart_counters(self) -> None:
+        """Forget the gate history and the linearisation (a copy starting a hypothesis)."""
+        self.rejections[:] = 0
+        self.n_rejecting = 0
+        self.state.flags[F_HAVE_LIN] = 0
+
+    def reset_pose(self, p: np.ndarray, R_bt: np.ndarray, cov_pose: np.ndarray) -> None:
+        """Restart position, velocity and relative orientation with a new covariance (uncorrelated).
+
+        ``cov_pose`` (6, 6) is that of ``(p_tb [m], dθ_bt [rad])``; the
+        velocity restarts at zero with ``init.sigma_velocity_moving``.
+        """
+        self.x[P_TB], self.x[V_TB], self.R_bt = p, 0.0, R_bt
+        P = self.P
+        for sl in (P_TB, V_TB, TH_BT):
+            P[sl, :] = 0.0
+            P[:, sl] = 0.0
+        pose = np.r_[P_TB, TH_BT]
+        P[np.ix_(pose, pose)] = cov_pose
+        P[V_TB, V_TB] = self.options.init.sigma_velocity_moving**2 * _I3
+        self.rejections[:] = 0
+        self.n_rejecting = 0
+
+    def reset_orientation_gb(self, R_gb: np.ndarray, variance: float) -> None:
+        """Restart the trunk's orientation with an isotropic error variance [rad^2] (uncorrelated)."""
+        self.R_gb = R_gb
+        P = self.P
+        P[TH_GB, :] = 0.0
+        P[:, TH_GB] = 0.0
+        P[TH_GB, TH_GB] = variance * _I3
+
+    def adopt(self, h: "ErrorStateEkf") -> None:
+        """Continue from copy ``h`` (which has already run the current sample)."""
+        s, t = self.state, h.state
+        for name in ("x", "R", "P", "rejections", "status", "nis", "disturbed"):
+            getattr(s, name)[...] = getattr(t, name)
+        self.n_rejecting, self.acc_mode, self.zupt_flag = h.n_rejecting, h.acc_mode, h.zupt_flag
+        s.flags[F_HAVE_LIN] = 0                 # re-linearise the transition at the next sample
+        self.lost = False
+
+    def tilt_sigma(self, axis: np.ndarray) -> float:
+        """1-sigma [rad] of R_bt's error angle perpendicular to ``axis`` (frame t), per axis."""
+        C = self.P[TH_BT, TH_BT]
+        return float(np.sqrt(max(np.trace(C) - axis @ C @ axis, 0.0) / 2.0))
+
+    def earth_field_b(self) -> np.ndarray:
+        """The filter's earth field in frame b, ``R_gb^T B_g``."""
+        return self.R_gb.T @ self.B_g
+
+    # ---------------------------------------------------------------- per-sample steps
+
+    def propagate(self, k: int) -> None:
+        """Time update from sample k-1 to k (state and covariance)."""
+        propagate(self.model, self.inputs.data, self.state, k)
+
+    def update(self, k: int) -> None:
+        """Sample k's measurement update, with the events the compiled loop leaves to Python.
+
+        A long IMU gap that ended resets the pose (:func:`fgtrack.ekf.recovery.reset_after_gap`);
+        a visible magnet while lost or while most magnetometers keep being
+        rejected is (re)located (:func:`fgtrack.ekf.recovery.try_reacquire`);
+        a running bank of hypotheses advances and may be adopted.
+        """
+        from fgtrack.ekf import recovery
+
+        d = self.inputs.data
+        hold_if_lost(self.state)
+        if d.gap_end_b[k]:
+            self.gap_pending_b = True
+        if d.gap_end_t[k]:
+            self.gap_pending_t = True
+        if (self.gap_pending_b or self.gap_pending_t) and d.mag_any[k]:
+            recovery.reset_after_gap(self, k)
+        if d.visible[k] and (self.lost or 2 * self.n_rejecting > self.L):
+            recovery.try_reacquire(self, k)
+        if self.bank is not None and self._step_bank(k):
+            return
+        measurement_update(self.model, d, self.state, k)
+
+    def _step_bank(self, k: int) -> bool:
+        """Advance the acquisition bank through sample k; True if the filter adopted a copy (k done)."""
+        res = self.bank.step(k)
+        if res is None:
+            return False
+        self.bank, self.last_attempt = None, k
+        if res is False:
+            return False
+        self.adopt(res)
+        return True
+

@@ -1,0 +1,109 @@
+"""Running the filter over a recording: the compiled loop, the Python events, the estimate."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fgtrack.ekf.filter import ErrorStateEkf
+from fgtrack.ekf.layout import B_G, BA_T, BG_B, P_TB, V_TB
+from fgtrack.ekf.loop import Outputs, record, run_until_event
+from fgtrack.ekf.options import EkfOptions
+from fgtrack.ekf.state import MAG_UNUSED
+from fgtrack.rotations import rot_to_quat
+from fgtrack.types import Estimate, Recording
+
+
+def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate:
+    """Run the causal EKF over a recording.
+
+    Parameters
+    ----------
+    recording : Recording
+    options : EkfOptions, optional
+
+    Returns
+    -------
+    Estimate
+        ``method="ekf"``; one finite row per sample: ``p_tb``, ``v_tb`` (N, 3),
+        ``q_bt``, ``q_gb`` (N, 4), ``earth_field`` (N, 3), ``cov_p_tb``
+        (N, 3, 3). ``extra``: ``target_gyr_bias``, ``target_acc_bias``,
+        ``base_gyr_bias`` (N, 3); ``cov_diag`` (N, n) the error-state
+        variances (n = 24, plus 9 L + 1 with ``calibrate``; it and
+        ``cov_p_tb`` are views of one buffer); ``mag_status`` (N, L) int8 (0 unused, 1 accepted,
+        2 rejected, 3 inflated), ``mag_nis`` (N, L) the normalised innovation
+        squared of each magnetometer (-1 where unused); ``mag_disturbed``
+        (N, L) int8: 1 where that magnetometer failed its gate while the others
+        agreed with the state (a local disturbance: rejected, not re-admitted
+        by the recovery rule);
+        ``acc_mode`` (N,) int8 (0 none, 1 inclination, 2 relative model);
+        ``zupt``, ``still_base``, ``still_target`` (N,) int8; ``lost`` (N,) int8
+        (no position fix: start out of reach or with one magnetometer, before the magnet was
+        located; the position is then held);
+        ``visible`` (N,) int8 (the magnet's field showed in the readings).
+
+    Raises
+    ------
+    InputError
+        For bad options (e.g. a magnetometer index out of range).
+    """
+    options = options or EkfOptions()
+    options.validate(recording.setup.n_mag)
+    rec = recording
+    if options.magnetometers is not None:
+        rec = recording.select_magnetometers([int(m) for m in options.magnetometers])
+    return _run(ErrorStateEkf(rec, options), rec)
+
+
+def _outputs(ekf: ErrorStateEkf, n: int) -> Outputs:
+    L, nx = ekf.L, ekf.layout.n
+    # the state entries written out per sample: p, v, B_g, the three biases (and the moment scale)
+    cols = np.r_[P_TB, V_TB, B_G.start:BA_T.stop, BG_B, ekf.layout.moment_scale if ekf.layout.calibrate else []]
+    return Outputs(x=np.empty((n, len(cols))), cols=cols.astype(np.int64), R=np.empty((n, 2, 3, 3)),
+                   P=np.empty((n, nx + 9)), status=np.empty((n, L), dtype=np.int8), nis=np.empty((n, L)),
+                   disturbed=np.empty((n, L), dtype=np.int8), acc_mode=np.empty(n, dtype=np.int8),
+                   zupt=np.empty(n, dtype=np.int8), lost=np.empty(n, dtype=np.int8))
+
+
+def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
+    """The loop over the samples: compiled, but for the samples whose update needs Python.
+
+    Memory: the output arrays, preallocated, plus a constant.
+    """
+    n, L, nx = rec.n, ekf.L, ekf.layout.n
+    out = _outputs(ekf, n)
+    model, data, state = ekf.model, ekf.inputs.data, ekf.state
+    k = 0
+    while k < n:
+        k = run_until_event(model, data, ekf.state, out, k)
+        if k == n:
+            break
+        ekf.update(k)                    # its time update is done
+        record(model, ekf.state, out, k)
+        k += 1
+    del state
+    status, nis = out.status, out.nis
+    nis[status == MAG_UNUSED] = -1.0
+    x = out.x
+    # views of one buffer: no copies of the largest outputs
+    out_cov, cov_p = out.P[:, :nx], out.P[:, nx:].reshape(n, 3, 3)
+    inp = ekf.inputs
+    extra = {
+        "target_gyr_bias": x[:, 9:12], "target_acc_bias": x[:, 12:15], "base_gyr_bias": x[:, 15:18],
+        "cov_diag": out_cov, "mag_status": status, "mag_nis": nis, "mag_disturbed": out.disturbed,
+        "acc_mode": out.acc_mode, "zupt": out.zupt, "lost": out.lost,
+        "visible": data.visible.astype(np.int8),
+        "still_base": inp.still_b.astype(np.int8), "still_target": inp.still_t.astype(np.int8),
+    }
+    if ekf.layout.calibrate:
+        extra["mag_calibration"] = ekf.x[ekf.layout.cal].reshape(L, 3, 3).copy()     # at the last sample
+        extra["moment_scale"] = x[:, 18]
+    floor_max = max(float(np.max(data.noise_floor_sq, initial=0.0)),
+                    (ekf.options.noise.mag_noise_uT * ekf.unit_per_uT) ** 2)
+    return Estimate(
+        time=np.asarray(rec.time, dtype=float), p_tb=x[:, 0:3].copy(), v_tb=x[:, 3:6].copy(),
+        q_bt=rot_to_quat(out.R[:, 0]), q_gb=rot_to_quat(out.R[:, 1]), method="ekf",
+        earth_field=x[:, 6:9].copy(), cov_p_tb=cov_p, extra=extra,
+        attrs={"kinematics": ekf.options.kinematics, "magnet_found_at_start": int(ekf.init.magnet_found),
+               "mag_noise_uT_max": float(np.sqrt(floor_max)) / ekf.unit_per_uT,
+               "magnetometers": ",".join(str(m) for m in (ekf.options.magnetometers or range(rec.setup.n_mag)))},
+    )

@@ -1,0 +1,98 @@
+"""Compiling the single-sample model kernels, and the 3 x 3 helpers they share.
+
+The EKF runs every model once per sample on 3-vectors and 3 x 3 matrices,
+where interpreted Python or numpy spends its time on call overhead, not on
+arithmetic. The models' single-sample forms are therefore written as plain
+loops over floats and compiled with numba:
+
+- numba is well kept (NumFOCUS, releases following numpy's), installs as a
+  wheel from PyPI and needs no compiler or build step;
+- it compiles ordinary numeric Python and numpy code, so each kernel stays
+  readable beside the model's equations and is tested like any function;
+- ``cache=True`` keeps the machine code on disk beside the source, so a new
+  process loads it in milliseconds instead of compiling it again.
+
+Nothing is compiled at import: a kernel compiles, or loads from the cache, at
+its first call. ``error_model="numpy"`` gives IEEE results (inf, NaN) for a
+division by zero instead of an exception, as numpy does.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+__all__ = ["njit", "mat3_mul", "mat3_tmul", "mat3_vec", "mat3_tvec", "skew_into", "exp_so3_into"]
+
+
+def njit(func):
+    """``numba.njit`` with the project's settings (on-disk cache, IEEE division)."""
+    return numba.njit(cache=True, error_model="numpy")(func)
+
+
+@njit
+def mat3_mul(A, B, out):
+    """``out = A @ B`` for (3, 3) arrays (``out`` must not alias A or B)."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@njit
+def mat3_tmul(A, B, out):
+    """``out = A^T @ B`` for (3, 3) arrays."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[0, i] * B[0, j] + A[1, i] * B[1, j] + A[2, i] * B[2, j]
+
+
+@njit
+def mat3_vec(A, x, out):
+    """``out = A @ x`` for a (3, 3) and a (3,) array."""
+    for i in range(3):
+        out[i] = A[i, 0] * x[0] + A[i, 1] * x[1] + A[i, 2] * x[2]
+
+
+@njit
+def mat3_tvec(A, x, out):
+    """``out = A^T @ x`` for a (3, 3) and a (3,) array."""
+    for i in range(3):
+        out[i] = A[0, i] * x[0] + A[1, i] * x[1] + A[2, i] * x[2]
+
+
+@njit
+def skew_into(x, y, z, out):
+    """``out = [v]x`` of ``v = (x, y, z)`` (see :func:`fgtrack.rotations.skew`)."""
+    out[0, 0], out[0, 1], out[0, 2] = 0.0, -z, y
+    out[1, 0], out[1, 1], out[1, 2] = z, 0.0, -x
+    out[2, 0], out[2, 1], out[2, 2] = -y, x, 0.0
+
+
+@njit
+def exp_so3_into(x, y, z, out):
+    """``out = Exp((x, y, z))``, Rodrigues' formula (see :func:`fgtrack.rotations.exp_so3`)."""
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-8:
+        a = 1.0 - th2 / 6.0 + th2 * th2 / 120.0
+        b = 0.5 - th2 / 24.0 + th2 * th2 / 720.0
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    # I + a K + b K^2 with K^2 = phi phi^T - |phi|^2 I
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    out[0, 0], out[0, 1], out[0, 2] = 1.0 + b * (x * x - th2), bxy - a * z, bxz + a * y
+    out[1, 0], out[1, 1], out[1, 2] = bxy + a * z, 1.0 + b * (y * y - th2), byz - a * x
+    out[2, 0], out[2, 1], out[2, 2] = bxz - a * y, byz + a * x, 1.0 + b * (z * z - th2)
+
+
+@njit
+def rotate_right(R, x, y, z, out):
+    """``out = R @ Exp((x, y, z))`` (the right retraction on SO(3)); ``out`` may be R itself."""
+    E = np.empty((3, 3))
+    exp_so3_into(x, y, z, E)
+    T = np.empty((3, 3))
+    mat3_mul(R, E, T)
+    out[:, :] = T
