@@ -17,8 +17,17 @@ reference it is scored against.
 Targets (issue #3): mean position RMS <= 20 mm in every condition, relative
 orientation <= 3 deg, global <= 5 deg; >= 100 x real time.
 
+With ``--baseline DIR`` (a checkout of another commit with its own
+``.venv``, e.g. ``git worktree add DIR <commit>`` and a venv there) it times
+instead the whole ``fgtrack filter`` process -- start-up, imports, reading,
+filtering and writing -- of this checkout and of the baseline, alternately
+(A/B/A/B after one untimed warm-up run of each, which also fills the compile
+cache), on the same 10-minute 4-magnetometer recording, and prints every wall
+time, the medians and their ratio.
+
 Usage: ``python experiments/benchmark_ekf.py [--trials 5] [--duration 70]
-[--conditions 1 2 3] [--long-minutes 10] [--no-single] [--repeats 3] [--speed-only]``;
+[--conditions 1 2 3] [--long-minutes 10] [--no-single] [--repeats 3] [--speed-only]
+[--baseline DIR [--recording FILE]]``;
 ``--trials 1 --duration 15 --long-minutes 0`` is a quick smoke run.
 """
 
@@ -26,7 +35,11 @@ from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -126,6 +139,45 @@ def speed(duration: float, repeats: int = 3) -> tuple[float, float, float]:
     return best, duration / best, best_cpu
 
 
+def _filter_seconds(fgtrack: Path, recording: Path, out: Path) -> float:
+    """Wall time [s] of one whole ``fgtrack filter`` process."""
+    t0 = time.perf_counter()
+    subprocess.run([str(fgtrack), "filter", str(recording), "-o", str(out)], check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def compare_processes(baseline: Path, recording: Path | None, repeats: int) -> float:
+    """A/B wall times of ``fgtrack filter`` of this checkout and of ``baseline``; returns baseline / this."""
+    here = Path(__file__).resolve().parents[1]
+    exe = {"this": here / ".venv" / "bin" / "fgtrack", "baseline": Path(baseline).resolve() / ".venv" / "bin" / "fgtrack"}
+    for name, path in exe.items():
+        if not path.exists():
+            raise SystemExit(f"--baseline: {path} not found (each checkout needs its own .venv)")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        if recording is None:
+            from fgtrack.recording import write_recording
+            from fgtrack.simulation import SimulationOptions, simulate
+
+            recording = tmp / "c3_600.h5"
+            write_recording(recording, simulate(SimulationOptions(condition=3, seed=0, duration=600.0, n_mag=4)))
+        times = {name: [] for name in exe}
+        for name, path in exe.items():                 # warm-up: compile caches, file cache
+            _filter_seconds(path, recording, tmp / f"{name}.h5")
+        for i in range(repeats):
+            for name, path in exe.items():
+                t = _filter_seconds(path, recording, tmp / f"{name}.h5")
+                times[name].append(t)
+                print(f"  run {i + 1} {name:>8}: {t:6.2f} s", flush=True)
+    med = {name: float(np.median(v)) for name, v in times.items()}
+    ratio = med["baseline"] / med["this"]
+    print(f"whole `fgtrack filter` process on {recording.name}: this checkout {med['this']:.2f} s, "
+          f"baseline {med['baseline']:.2f} s (medians of {repeats}): {ratio:.1f} x faster; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    return ratio
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--trials", type=int, default=5, help="seeds per condition (default 5)")
@@ -136,7 +188,14 @@ def main(argv=None) -> int:
     parser.add_argument("--no-single", action="store_true", help="skip the single-magnetometer runs")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs of the short trial, best kept (default 3)")
     parser.add_argument("--speed-only", action="store_true", help="only the speed figures (no accuracy table)")
+    parser.add_argument("--baseline", type=Path, metavar="DIR",
+                        help="time the whole `fgtrack filter` process against the checkout DIR (with DIR/.venv)")
+    parser.add_argument("--recording", type=Path, metavar="FILE",
+                        help="with --baseline: the recording to filter (default: a simulated 10-minute one)")
     args = parser.parse_args(argv)
+    if args.baseline is not None:
+        compare_processes(args.baseline, args.recording, max(args.repeats, 1))
+        return 0
 
     print(f"EKF benchmark: {args.trials} trials x conditions {args.conditions}, {args.duration:g} s, "
           f"4 magnetometers, first {min(SKIP_S, 0.5 * args.duration):g} s skipped")

@@ -10,8 +10,8 @@ import pytest
 from scipy.stats import chi2
 
 from fgtrack.cli import main
-from fgtrack.ekf import (MAG_ACCEPTED, MAG_INFLATED, MAG_REJECTED, MAG_UNUSED, B_G, P_TB, EkfOptions,
-                         ErrorStateEkf, run_ekf)
+from fgtrack.ekf import (MAG_ACCEPTED, MAG_INFLATED, MAG_REJECTED, MAG_UNUSED, B_G, BA_T, BG_B, BG_T, P_TB, TH_BT,
+                         TH_GB, V_TB, EkfOptions, ErrorStateEkf, run_ekf)
 from fgtrack.errors import InputError
 from fgtrack.initialization import InitOptions, initial_state
 from fgtrack.models.magnetic import MagneticParams
@@ -214,7 +214,7 @@ def test_saturated_axes_are_left_out(realistic):
             ekf.propagate(i)
         ekf.update(i)
     l, a = np.argwhere(np.abs(clipped[k]) >= 0.999 * limit)[0]
-    assert not ekf.use[3 * l + a]
+    assert 3 * l + a not in ekf.rows_used and len(ekf.rows_used) > 0
 
 
 def test_a_disturbed_magnetometer_is_gated_out_and_readmitted(realistic):
@@ -273,20 +273,16 @@ def test_cli_bad_magnetometer_index_exits_2(recording_file, tmp_path, capsys, ba
     assert not (tmp_path / "x.h5").exists()
 
 
-# --------------------------------------------------------------------------- model changes made for the filter's speed
+# --------------------------------------------------------------------------- the filter's use of the model kernels
 
 
 def test_single_vector_fast_paths_match_the_vectorised_ones():
-    from fgtrack.models.kinematics import _cross
     from fgtrack.rotations import exp_so3, skew
 
     rng = np.random.default_rng(3)
     v = rng.normal(size=(20, 3)) * np.array([[1.0], [1e-5]] * 10)     # large and tiny angles
     np.testing.assert_allclose(np.stack([exp_so3(x) for x in v]), exp_so3(v), atol=1e-15)
     np.testing.assert_allclose(np.stack([skew(x) for x in v]), skew(v), atol=0)
-    w = rng.normal(size=(20, 3))
-    np.testing.assert_allclose(np.stack([_cross(a, b) for a, b in zip(v, w)]), np.cross(v, w), atol=1e-15)
-    np.testing.assert_allclose(_cross(v, w), np.cross(v, w), atol=1e-15)
 
 
 def test_strapdown_step_returns_the_start_jacobians_on_request():
@@ -316,31 +312,6 @@ def test_magnetometer_sigma_is_the_documented_formula():
     expected = np.sqrt((nz.mag_noise_uT * k) ** 2 + (nz.mag_earth_relative * np.linalg.norm(e, axis=-1)) ** 2
                        + (nz.mag_magnet_relative * np.linalg.norm(m, axis=-1)) ** 2)
     np.testing.assert_allclose(magnetometer_sigma(e, m, nz, k), expected, rtol=1e-14)
-
-
-def test_fast_magnetometer_rows_match_the_model():
-    # _mag_rows is the filter's single-sample specialisation of magnetometer_model.
-    from fgtrack.ekf import _mag_rows
-    from fgtrack.models.magnetic import MagneticParams, magnetometer_model
-    from fgtrack.rotations import exp_so3
-    from fgtrack.simulation import SimulationOptions, simulate
-
-    rec = simulate(SimulationOptions(condition=3, seed=0, duration=2.0))
-    params = MagneticParams.from_setup(rec.setup)
-    params.moment_scale = 1.02
-    rng = np.random.default_rng(3)
-    p = params.mag_position.mean(axis=0) + rng.normal(0, 0.1, 3)
-    R_bt, R_gb = exp_so3(rng.normal(0, 1, 3)), exp_so3(rng.normal(0, 1, 3))
-    B_g = np.array([20.0, 0.0, -40.0])
-    y, jac = magnetometer_model(p, R_bt, R_gb, B_g, params, jacobians=True)
-    y2, earth, d_p, d_bt, d_gb, d_B, d_s, zl = _mag_rows(p, R_bt, R_gb, B_g, params)
-    for a, b in ((y, y2), (jac.p_tb, d_p), (jac.theta_bt, d_bt), (jac.theta_gb, d_gb),
-                 (jac.earth_field, d_B), (jac.moment_scale, d_s), (jac.earth_field @ B_g, earth)):
-        np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12)
-    cal = np.zeros((len(params.mag_position), 3, 9))
-    for i in range(3):
-        cal[:, i, 3 * i:3 * i + 3] = zl
-    np.testing.assert_allclose(cal, jac.calibration, rtol=1e-10, atol=1e-12)
 
 
 def _fault_trial(seed, duration, **faults):
@@ -383,28 +354,10 @@ def test_saturated_axes_are_left_out_and_their_limit_used_by_the_start_fit():
     assert np.sqrt(np.mean(err[rec.time >= 2.0] ** 2)) < 15.0
 
 
-@pytest.mark.parametrize("full", [True, False])
-def test_scalar_strapdown_matches_the_model(full):
-    from fgtrack.ekf import _strapdown_single
-    from fgtrack.models.kinematics import ImuPair, strapdown_step
-    from fgtrack.rotations import exp_so3
-
-    rng = np.random.default_rng(7)
-    p, v = rng.normal(0, 0.3, 3), rng.normal(0, 0.5, 3)
-    R_bt, R_gb = exp_so3(rng.normal(0, 1, 3)), exp_so3(rng.normal(0, 1, 3))
-    u0 = ImuPair(*(rng.normal(0, 3, (4, 3))))
-    u1 = ImuPair(*(rng.normal(0, 3, (4, 3))))
-    a = strapdown_step(p, v, R_bt, R_gb, u0, u1, 1 / 60, full, jacobians=True)
-    b = _strapdown_single(p, v, R_bt, R_gb, u0, u1, 1 / 60, full, True)
-    for x, y in zip(a[:4], b[:4]):
-        np.testing.assert_allclose(y, x, rtol=1e-12, atol=1e-14)
-    for name in ("p", "v", "theta_bt", "target_acc_bias", "base_gyr_bias"):
-        np.testing.assert_allclose(getattr(b[4], name), getattr(a[4], name), rtol=1e-12, atol=1e-14)
-
-
 def test_filter_mag_rows_match_the_model():
-    # _fill_mag writes H, r and R from _mag_products: the same Jacobians as magnetometer_model,
-    # and the squared noise of magnetometer_sigma.
+    # The magnetometer updater writes H, r and R from the model's kernel: the same Jacobians as
+    # magnetometer_model, and the squared noise of magnetometer_sigma.
+    from fgtrack.ekf.updaters import fill_magnetometers
     from fgtrack.models.magnetic import magnetometer_model
     from fgtrack.models.noise import magnetometer_sigma
     from fgtrack.simulation import SimulationOptions, simulate
@@ -416,16 +369,19 @@ def test_filter_mag_rows_match_the_model():
             ekf.propagate(k)
         ekf.update(k)
     assert not ekf.lost
-    ekf.params.moment_scale = 1.02
     ekf.x[ekf.layout.moment_scale] = 1.02
-    k = 30
-    ekf._fill_mag(k)
+    k = next(k for k in range(30, rec.n) if ekf.inputs.data.mag_all[k])
+    assert fill_magnetometers(ekf.model, ekf.inputs.data, ekf.state, k, 0) == 3 * ekf.L
     p, B_g = ekf.x[P_TB], ekf.x[B_G]
-    y, jac = magnetometer_model(p, ekf.R_bt, ekf.R_gb, B_g, ekf.params, jacobians=True)
+    params = ekf.params
+    assert params.moment_scale == 1.02
+    y, jac = magnetometer_model(p, ekf.R_bt, ekf.R_gb, B_g, params, jacobians=True)
     earth = jac.earth_field @ B_g
-    sig = magnetometer_sigma(earth, y - earth, ekf.options.noise, ekf.unit_per_uT)
+    noise = dataclasses.replace(ekf.options.noise, mag_noise_uT=np.sqrt(ekf.inputs.data.noise_floor_sq[k])
+                                / ekf.unit_per_uT)
+    sig = magnetometer_sigma(earth, y - earth, noise, ekf.unit_per_uT)
     L, n = ekf.L, ekf.layout.n
-    H = ekf.H[: 3 * L].reshape(L, 3, n)
+    H = ekf.state.H[: 3 * L].reshape(L, 3, n)
     expect = np.zeros((L, 3, n))
     expect[:, :, 0:3] = jac.p_tb
     expect[:, :, 6:9] = jac.theta_bt
@@ -435,33 +391,16 @@ def test_filter_mag_rows_match_the_model():
         expect[l, :, 24 + 9 * l:33 + 9 * l] = jac.calibration[l]
     expect[:, :, ekf.layout.moment_scale] = jac.moment_scale
     np.testing.assert_allclose(H, expect, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(ekf.r[: 3 * L].reshape(L, 3), ekf.inputs.mag[k] - y, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(ekf.Rv[: 3 * L].reshape(L, 3), np.repeat(sig[:, None] ** 2, 3, axis=1),
+    st = ekf.state
+    np.testing.assert_allclose(st.r[: 3 * L].reshape(L, 3), ekf.inputs.data.mag[k] - y, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(st.Rv[: 3 * L].reshape(L, 3), np.repeat(sig[:, None] ** 2, 3, axis=1),
                                rtol=1e-12)
-
-
-def test_inclination_rows_match_the_model():
-    from fgtrack.ekf import _inclination_rows
-    from fgtrack.models.inertial import inclination_model
-    from fgtrack.rotations import exp_so3
-
-    rng = np.random.default_rng(5)
-    R_gb, R_bt, b = exp_so3(rng.normal(0, 1, 3)), exp_so3(rng.normal(0, 1, 3)), rng.normal(0, 0.1, 3)
-    h, H_gb, _, _ = inclination_model(R_gb, 9.81, jacobians=True)
-    h2, H_gb2, _ = _inclination_rows(R_gb, 9.81)
-    np.testing.assert_allclose(h2, h, rtol=1e-13, atol=1e-13)
-    np.testing.assert_allclose(H_gb2, H_gb, rtol=1e-13, atol=1e-13)
-    a = inclination_model(R_gb, 9.81, R_bt, b, jacobians=True)
-    c = _inclination_rows(R_gb, 9.81, R_bt, b)
-    for x, y in zip(a[:3], c):
-        np.testing.assert_allclose(y, x, rtol=1e-12, atol=1e-12)
-    np.testing.assert_array_equal(a[3], np.eye(3))
+    np.testing.assert_array_equal(st.row_id[: 3 * L], np.arange(3 * L))
 
 
 def test_transition_matrix_blocks_match_the_model():
-    # _linearize writes A and G with one put of precomputed indices: every block where the
-    # documented error dynamics put it, the relative acceleration's Jacobians from strapdown_step.
-    from fgtrack.ekf import BA_T, BG_B, BG_T, TH_BT, TH_GB, V_TB
+    # The propagator writes A and G: every block where the documented error dynamics put it,
+    # the relative acceleration's Jacobians from strapdown_step.
     from fgtrack.models.kinematics import ImuPair, strapdown_step
     from fgtrack.rotations import skew
 
@@ -475,11 +414,11 @@ def test_transition_matrix_blocks_match_the_model():
     k = 20                                              # relinearised: k % relinearize_every == 0
     p, v, R_bt, R_gb = ekf.x[P_TB].copy(), ekf.x[3:6].copy(), ekf.R_bt.copy(), ekf.R_gb.copy()
     bias = np.concatenate([np.zeros(3), ekf.x[BG_B], ekf.x[BA_T], ekf.x[BG_T]])
-    u0, u1 = (ImuPair(*(ekf.inputs.step[i, :12] - bias).reshape(4, 3)) for i in (k - 1, k))
+    u0, u1 = (ImuPair(*(ekf.inputs.data.step[i, :12] - bias).reshape(4, 3)) for i in (k - 1, k))
     dt = rec.time[k] - rec.time[k - 1]
     jac = strapdown_step(p, v, R_bt, R_gb, u0, u1, dt, True, jacobians=True)[4]
     ekf.propagate(k)
-    A, G = ekf.A, ekf.Gn
+    A, G = ekf.state.A, ekf.state.G
     expect_A = np.zeros((24, 24))
     expect_A[P_TB, V_TB] = np.eye(3)
     expect_A[V_TB, P_TB], expect_A[V_TB, V_TB], expect_A[V_TB, TH_BT] = jac.p, jac.v, jac.theta_bt
@@ -494,19 +433,77 @@ def test_transition_matrix_blocks_match_the_model():
     np.testing.assert_allclose(G, expect_G, rtol=1e-12, atol=1e-12)
 
 
-def test_diagnostics_do_not_depend_on_the_output_chunking(monkeypatch):
-    # _run copies the per-sample diagnostics into preallocated arrays every _CHUNK samples:
-    # chunk boundaries must not show (a short chunk against one chunk for the whole run).
-    import fgtrack.ekf as ekf_module
+def test_compiled_loop_matches_the_python_steps():
+    # run_ekf runs the compiled loop and leaves it only for events; stepping the filter sample by
+    # sample through its Python methods must give the same estimate (packet loss included).
     from fgtrack.simulation.faults import FaultOptions
 
     rec = simulate(SimulationOptions(condition=3, seed=1, duration=6.0, faults=FaultOptions(packet_loss=0.1)))
     whole = run_ekf(rec)
-    monkeypatch.setattr(ekf_module, "_CHUNK", 7)
-    chunked = run_ekf(rec)
-    for a, b in ((whole.q_bt, chunked.q_bt), (whole.q_gb, chunked.q_gb), (whole.cov_p_tb, chunked.cov_p_tb)):
-        np.testing.assert_array_equal(a, b)
-    for name in ("mag_status", "mag_nis", "mag_disturbed", "acc_mode", "zupt", "lost", "cov_diag"):
-        np.testing.assert_array_equal(whole.extra[name], chunked.extra[name])
+    ekf = ErrorStateEkf(rec, EkfOptions())
+    p, status = np.empty((rec.n, 3)), np.empty((rec.n, ekf.L), dtype=np.int8)
+    for k in range(rec.n):
+        if k:
+            ekf.propagate(k)
+        ekf.update(k)
+        p[k], status[k] = ekf.p, ekf.mag_status
+    np.testing.assert_allclose(p, whole.p_tb, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(status, whole.extra["mag_status"])
     assert np.any(whole.extra["mag_status"] == MAG_UNUSED)      # packet loss: unused rows are -1 in mag_nis
     assert np.all(whole.extra["mag_nis"][whole.extra["mag_status"] == MAG_UNUSED] == -1.0)
+
+
+def _state_error(a, b):
+    """Error state of filter state b relative to a: (24,) in the layout's order, rotations on the right."""
+    from fgtrack.ekf import TH_BT, TH_GB
+    from fgtrack.rotations import log_so3
+
+    d = b.x[:24] - a.x[:24]
+    d[TH_BT] = log_so3(a.R_bt.T @ b.R_bt)
+    d[TH_GB] = log_so3(a.R_gb.T @ b.R_gb)
+    return d
+
+
+@pytest.mark.parametrize("kinematics", ["full", "paper"])
+def test_transition_matrix_is_the_derivative_of_propagation_and_retraction(kinematics):
+    # Phi = I + A dt + (A dt)^2 / 2 against central differences of one time update of the
+    # nominal state, perturbed by the error state through the retraction (vectors added,
+    # rotations R Exp(d) on the right). Both are the same map to second order in dt; a wrong
+    # block of A would be off by |A| dt.
+    from fgtrack.ekf.correction import retract
+
+    rec = simulate(SimulationOptions(condition=2, seed=3, duration=3.0))
+    ekf = ErrorStateEkf(rec, EkfOptions(kinematics=kinematics))
+    for k in range(60):
+        if k:
+            ekf.propagate(k)
+        ekf.update(k)
+    ekf.x[BG_T], ekf.x[BA_T], ekf.x[BG_B] = [0.01, -0.02, 0.005], [0.05, 0.0, -0.03], [-0.004, 0.003, 0.01]
+    ekf.x[P_TB] += [0.1, -0.05, 0.2]
+    ekf.x[V_TB] = [0.3, -0.2, 0.4]                   # the Coriolis and position terms non-zero
+    k = 60                                           # relinearised: k % relinearize_every == 0
+    eps = 1e-6
+    mask = np.zeros(ekf.layout.n, dtype=bool)
+    mask[TH_BT] = mask[TH_GB] = True
+    ref = ekf.clone()
+    ref.propagate(k)
+    Phi = ref.state.Phi.copy()
+    fd = np.zeros((24, 24))
+    for j in range(24):
+        ends = []
+        for sign in (1.0, -1.0):
+            h = ekf.clone()
+            dx = np.zeros(ekf.layout.n)
+            dx[j] = sign * eps
+            retract(h.x, h.state.R, dx, mask)
+            h.propagate(k)
+            ends.append(_state_error(ref, h))
+        fd[:, j] = (ends[0] - ends[1]) / (2 * eps)
+    dt = rec.time[k] - rec.time[k - 1]
+    A = ref.state.A
+    # What Phi leaves out is of second order (the inputs' change over dt, the end-of-interval
+    # terms of the Heun step): a few percent of a block's |A| dt, or dt^2; a block of A with a
+    # wrong sign or factor would be off by its whole |A| dt.
+    tol = 0.05 * dt * np.abs(A) + 2.0 * dt**2
+    assert np.all(np.abs(fd - Phi) <= tol), np.abs(fd - Phi).max()
+    assert np.sum(np.abs(A) * dt > 10 * 2.0 * dt**2) >= 20          # the test sees A at all

@@ -9,10 +9,9 @@ the orientation update (eq. 3-4): nominal state corrected, error state reset.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from fgtrack.ekf.linalg import cholesky, forward_substitute, row_pattern, sparse_times, subtract_gram, times_sparse_t
 from fgtrack.ekf.layout import P_TB_0, TH_BT_0, TH_GB_0, V_TB_0
 from fgtrack.ekf.state import ACC_RELATIVE, F_ACC_MODE, F_LOST, F_N_ROWS, F_N_UPDATES, MAG_UNUSED
 from fgtrack.ekf.updaters import (fill_accelerometers, fill_magnetometers, fill_zero_velocity, gate_magnetometers,
@@ -50,9 +49,11 @@ def measurement_update(model, data, s, k):
     s.flags[F_N_ROWS] = m
     if m == 0:
         return
-    H = s.H[:m]
-    HP = np.dot(H, s.P)
-    S = np.dot(HP, H.T)
+    w = s.work
+    row_pattern(s.H, m, w.cols, w.counts)
+    sparse_times(s.H, m, w.cols, w.counts, s.P, w.HP)            # H P
+    S = w.S
+    times_sparse_t(w.HP, m, s.H, m, w.cols, w.counts, S)        # H P H^T
     for i in range(m):
         S[i, i] += s.Rv[i]
     keep = np.ones(m, dtype=np.bool_)
@@ -60,14 +61,10 @@ def measurement_update(model, data, s, k):
         gate_magnetometers(model, data, s, k, S, keep)
     if s.flags[F_ACC_MODE] == ACC_RELATIVE:
         gate_relative(model, s, S, keep)
-    idx = np.flatnonzero(keep)
-    if idx.size == 0:
+    mk = _compact(w, s.r, keep, m)
+    if mk == 0:
         return
-    if idx.size < m:
-        S = S[idx][:, idx]
-        HP = HP[idx]
-    r = s.r[:m][idx]
-    dx = kalman_update(s.P, S, HP, r)
+    dx = kalman_update(s.P, w, s.r, mk)
     s.flags[F_N_UPDATES] += 1
     if s.flags[F_N_UPDATES] % SYMMETRIZE_EVERY == 0:
         P = s.P
@@ -76,50 +73,51 @@ def measurement_update(model, data, s, k):
 
 
 @njit
-def _cholesky(S):
-    """Lower Cholesky factor of S and whether S was numerically positive definite."""
-    n = S.shape[0]
-    C = np.zeros((n, n))
-    for j in range(n):
-        d = S[j, j]
-        for q in range(j):
-            d -= C[j, q] * C[j, q]
-        if not d > 0.0:
-            return C, False
-        C[j, j] = math.sqrt(d)
-        for i in range(j + 1, n):
-            e = S[i, j]
-            for q in range(j):
-                e -= C[i, q] * C[j, q]
-            C[i, j] = e / C[j, j]
-    return C, True
+def _compact(w, r, keep, m):
+    """Move the kept rows of HP, r and S (rows and columns) to the front; returns their number."""
+    j = 0
+    for i in range(m):
+        if not keep[i]:
+            continue
+        if j != i:
+            w.HP[j] = w.HP[i]
+            r[j] = r[i]
+            for q in range(m):
+                w.S[j, q] = w.S[i, q]
+        j += 1
+    if j < m:
+        jj = 0
+        for i in range(m):
+            if keep[i]:
+                for q in range(j):
+                    w.S[q, jj] = w.S[q, i]
+                jj += 1
+    return j
 
 
 @njit
-def kalman_update(P, S, HP, r):
-    """``P <- P - HP^T S^-1 HP`` in place; returns ``dx = HP^T S^-1 r``.
+def kalman_update(P, w, r, m):
+    """``P <- P - HP^T S^-1 HP`` in place for the first m rows of the work buffers; returns
+    ``dx = HP^T S^-1 r``.
 
-    Through the Cholesky factor (the rows' Y = C^-1 HP); if S is not
-    numerically positive definite, through an LU solve.
+    Through the Cholesky factor (``Y = C^-1 HP``); if S is not numerically
+    positive definite, through an LU solve.
     """
-    C, ok = _cholesky(S)
-    if not ok:
+    if not cholesky(w.S, m, w.C):
+        S, HP = w.S[:m, :m].copy(), w.HP[:m].copy()
         X = np.linalg.solve(S, HP)
         P[:, :] -= np.dot(HP.T, X)
-        return np.dot(X.T, r)
-    m, n = HP.shape
-    Y = np.empty((m, n))
-    z = np.empty(m)
-    for i in range(m):                                 # forward substitution, all columns at once
-        Y[i] = HP[i]
-        e = r[i]
-        for q in range(i):
-            Y[i] -= C[i, q] * Y[q]
-            e -= C[i, q] * z[q]
-        Y[i] /= C[i, i]
-        z[i] = e / C[i, i]
-    P[:, :] -= np.dot(Y.T, Y)
-    return np.dot(Y.T, z)
+        return np.dot(X.T, r[:m].copy())
+    forward_substitute(w.C, m, w.HP, r, w.Y, w.z)
+    subtract_gram(P, w.Y, m)
+    n = P.shape[0]
+    dx = np.zeros(n)
+    for q in range(m):
+        zq = w.z[q]
+        yq = w.Y[q]
+        for j in range(n):
+            dx[j] += zq * yq[j]
+    return dx
 
 
 @njit

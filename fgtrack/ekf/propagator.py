@@ -23,6 +23,7 @@ import numpy as np
 from fgtrack.ekf.layout import (BA_T_0, BG_B_0, N_NOISE, N_STATE, NOISE_ACC_B, NOISE_ACC_T, NOISE_GYR_B,
                                 NOISE_GYR_T, P_TB_0, TH_BT_0, TH_GB_0, U_AGE_B, U_AGE_T, U_COLS, U_SIGMA, U_TIME,
                                 V_TB_0)
+from fgtrack.ekf.linalg import row_pattern, sparse_times, times_sparse_t
 from fgtrack.ekf.state import F_HAVE_LIN, F_LIN_GAP
 from fgtrack.models.jit import njit
 from fgtrack.models.kinematics import strapdown_kernel
@@ -96,14 +97,25 @@ def gap_noise(qn, sigma, dt, out):
 
 @njit
 def transition(s, model, dt, qn):
-    """Phi and Q of the interval dt from A, G and the noise densities qn."""
+    """Phi and Q of the interval dt from A, G and the noise densities qn (and Phi's row pattern)."""
+    w = s.work
     Ad = s.A * dt
-    s.Phi[:, :] = np.eye(N_STATE) + Ad + 0.5 * np.dot(Ad, Ad)
-    Gq = s.G * qn.reshape((1, N_NOISE))
-    s.Q[:, :] = np.dot(Gq, s.G.T)
+    row_pattern(Ad, N_STATE, w.cols, w.counts)
+    Phi = s.Phi
+    sparse_times(Ad, N_STATE, w.cols, w.counts, Ad, Phi)          # (A dt)^2
     for i in range(N_STATE):
-        s.Q[i, i] += model.q_walk[i]
-    s.Q[:, :] *= dt
+        for j in range(N_STATE):
+            Phi[i, j] = Ad[i, j] + 0.5 * Phi[i, j]
+        Phi[i, i] += 1.0
+    Q, G = s.Q, s.G
+    for i in range(N_STATE):
+        for j in range(i + 1):
+            acc = 0.0
+            for q in range(N_NOISE):
+                acc += G[i, q] * qn[q] * G[j, q]
+            Q[i, j] = acc * dt
+            Q[j, i] = acc * dt
+        Q[i, i] += model.q_walk[i] * dt
     s.dt_lin[0] = dt
 
 
@@ -111,13 +123,16 @@ def transition(s, model, dt, qn):
 def propagate_covariance(s, model):
     """``P <- Phi P Phi^T + Q`` on the kinematic block, ``Phi P`` on its cross-covariances."""
     c = N_STATE
-    P = s.P
-    top = np.dot(s.Phi, np.ascontiguousarray(P[:c, :]))                                 # (24, n)
-    kin = np.dot(np.ascontiguousarray(top[:, :c]), s.Phi.T) + s.Q
-    P[:c, :c] = kin
-    if model.n > c:
-        P[:c, c:] = top[:, c:]
-        P[c:, :c] = top[:, c:].T
+    P, w = s.P, s.work
+    row_pattern(s.Phi, c, w.cols, w.counts)
+    sparse_times(s.Phi, c, w.cols, w.counts, P, w.top)                # Phi P[:24], (24, n)
+    times_sparse_t(w.top, c, s.Phi, c, w.cols, w.counts, w.kin)       # (Phi P Phi^T)[:24, :24]
+    for i in range(c):
+        for j in range(c):
+            P[i, j] = w.kin[i, j] + s.Q[i, j]
+        for j in range(c, model.n):
+            P[i, j] = w.top[i, j]
+            P[j, i] = w.top[i, j]
 
 
 @njit

@@ -91,6 +91,21 @@ class State(NamedTuple):
     r: np.ndarray             # (m_max,) their innovations
     Rv: np.ndarray            # (m_max,) their variances
     row_id: np.ndarray        # (m_max,) int64: 3 l + a (magnetometer l, axis a), then 3 L + 0..8 (acc b, acc t, zupt)
+    work: Work                # scratch buffers of the compiled steps
+
+
+class Work(NamedTuple):
+    """Scratch buffers of the compiled steps (contents meaningless between calls)."""
+
+    HP: np.ndarray            # (m_max, n)
+    S: np.ndarray             # (m_max, m_max)
+    C: np.ndarray             # (m_max, m_max)
+    Y: np.ndarray             # (m_max, n)
+    z: np.ndarray             # (m_max,)
+    cols: np.ndarray          # (max(m_max, N_STATE), n) int64: non-zero columns of each row
+    counts: np.ndarray        # (max(m_max, N_STATE),) int64
+    top: np.ndarray           # (N_STATE, n): Phi P's kinematic rows
+    kin: np.ndarray           # (N_STATE, N_STATE)
 
 
 def make_model(layout: StateLayout, options: EkfOptions, setup, params: MagneticParams, volume,
@@ -152,9 +167,14 @@ def new_state(model: Model) -> State:
                  disturbed=np.zeros(L, dtype=bool), flags=flags, p_hold=np.zeros(3), A=A, G=G,
                  qn_now=model.qn.copy(), Phi=np.eye(N_STATE), Q=np.zeros((N_STATE, N_STATE)),
                  dt_lin=np.full(1, np.nan), H=np.zeros((m, n)), r=np.zeros(m), Rv=np.ones(m),
-                 row_id=np.zeros(m, dtype=np.int64))
+                 row_id=np.zeros(m, dtype=np.int64),
+                 work=Work(HP=np.zeros((m, n)), S=np.zeros((m, m)), C=np.zeros((m, m)), Y=np.zeros((m, n)),
+                           z=np.zeros(m), cols=np.zeros((max(m, N_STATE), n), dtype=np.int64),
+                           counts=np.zeros(max(m, N_STATE), dtype=np.int64), top=np.zeros((N_STATE, n)),
+                           kin=np.zeros((N_STATE, N_STATE))))
 
 
 def copy_state(s: State) -> State:
     """An independent copy (every array copied)."""
-    return State(*(a.copy() for a in s))
+    return s._replace(**{k: getattr(s, k).copy() for k in s._fields if k != "work"},
+                      work=Work(*(a.copy() for a in s.work)))
