@@ -21,7 +21,7 @@ from fgtrack.bridging import bridge_error_sigma, extrapolate_missing, hold_missi
 from fgtrack.ekf.layout import U_COLS
 from fgtrack.ekf.options import EkfOptions
 from fgtrack.models.magnetic import MagneticParams
-from fgtrack.models.noise import MIN_NOISE_SAMPLES, magnetometer_sigma, white_noise_sigma
+from fgtrack.models.noise import MIN_NOISE_SAMPLES, magnetometer_sigma, windowed_white_noise
 from fgtrack.models.stillness import GlrtOptions, detect_still
 from fgtrack.types import Recording
 
@@ -129,12 +129,13 @@ def noise_floor(mag: np.ndarray, time: np.ndarray, options: EkfOptions, unit_per
     window = max(MIN_NOISE_SAMPLES + 2, int(round(options.noise_window / dt)))
     first = -(-window // 2)                    # 2 k >= window
     first += -first % stride
+    ks = np.arange(first, n, stride)
+    sigma = windowed_white_noise(mag, ks, window)
     current = floor2
-    for k in range(first, n, stride):
-        sigma = white_noise_sigma(mag[max(0, k + 1 - window):k + 1])
-        sigma = sigma[np.isfinite(sigma)]
-        if sigma.size:
-            current = max(floor2, float(sigma.max()) ** 2)
+    for k, sig in zip(ks.tolist(), sigma):
+        sig = sig[np.isfinite(sig)]
+        if sig.size:
+            current = max(floor2, float(sig.max()) ** 2)
         out[k:k + stride] = current
     return out
 

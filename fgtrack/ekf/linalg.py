@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from fgtrack.models.jit import njit
+from fgtrack.models.jit import njit, njit_reassoc
 
 
 @njit
@@ -28,7 +28,7 @@ def row_pattern(M, n_rows, cols, counts):
         counts[i] = c
 
 
-@njit
+@njit_reassoc
 def sparse_times(M, n_rows, cols, counts, B, out):
     """``out[:n_rows] = M[:n_rows] @ B`` with M's row pattern (:func:`row_pattern`)."""
     n = B.shape[1]
@@ -43,7 +43,7 @@ def sparse_times(M, n_rows, cols, counts, B, out):
                 o[q] += a * b[q]
 
 
-@njit
+@njit_reassoc
 def times_sparse_t(B, n_rows_b, M, n_rows, cols, counts, out):
     """``out[:n_rows_b, :n_rows] = B[:n_rows_b] @ M[:n_rows].T`` with M's row pattern."""
     for i in range(n_rows_b):
@@ -75,7 +75,7 @@ def cholesky(S, m, C):
     return True
 
 
-@njit
+@njit_reassoc
 def forward_substitute(C, m, B, r, Y, z):
     """``Y = C^-1 B[:m]`` and ``z = C^-1 r[:m]`` for the lower triangular ``C[:m, :m]``."""
     n = B.shape[1]
@@ -97,7 +97,7 @@ def forward_substitute(C, m, B, r, Y, z):
         z[i] = e * inv
 
 
-@njit
+@njit_reassoc
 def subtract_gram(P, Y, m):
     """``P -= Y[:m]^T Y[:m]`` (symmetric: the lower triangle computed, then mirrored)."""
     n = P.shape[0]

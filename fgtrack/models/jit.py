@@ -24,12 +24,19 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["njit", "mat3_mul", "mat3_tmul", "mat3_vec", "mat3_tvec", "skew_into", "exp_so3_into"]
+__all__ = ["njit", "njit_reassoc", "mat3_mul", "mat3_tmul", "mat3_vec", "mat3_tvec", "skew_into", "exp_so3_into"]
 
 
 def njit(func):
     """``numba.njit`` with the project's settings (on-disk cache, IEEE division)."""
     return numba.njit(cache=True, error_model="numpy")(func)
+
+
+def njit_reassoc(func):
+    """:func:`njit` allowing floating-point reassociation and fused multiply-add, so that loops of
+    sums vectorise (results then differ from the sequential order in the last bits; NaN and inf
+    are still handled as IEEE says)."""
+    return numba.njit(cache=True, error_model="numpy", fastmath={"reassoc", "contract"})(func)
 
 
 @njit

@@ -157,13 +157,26 @@ def white_noise_sigma(y: np.ndarray) -> np.ndarray:
         NaN for a magnetometer with fewer than :data:`MIN_NOISE_SAMPLES`
         finite second differences.
     """
+    return windowed_white_noise(y, np.array([len(y) - 1]), len(y))[0]
+
+
+def windowed_white_noise(y: np.ndarray, ends: np.ndarray, window: int) -> np.ndarray:
+    """:func:`white_noise_sigma` of ``y[k + 1 - window : k + 1]`` for every ``k`` in ``ends``, (len(ends), L).
+
+    The second differences are taken once for all windows (a window then
+    holds those whose three rows it holds).
+    """
     y = np.asarray(y, dtype=float)
-    d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]                      # (N-2, L, 3)
-    out = np.full(y.shape[1], np.nan)
-    for l in range(y.shape[1]):
-        d = d2[:, l][np.all(np.isfinite(d2[:, l]), axis=1)]
-        if d.shape[0] >= MIN_NOISE_SAMPLES:
-            out[l] = 1.4826 * np.median(np.abs(d)) / np.sqrt(6.0)
+    L = y.shape[1]
+    d = np.abs(y[2:] - 2.0 * y[1:-1] + y[:-2])              # (N-2, L, 3): row i is centred on sample i + 1
+    good = np.all(np.isfinite(d), axis=2)                    # (N-2, L)
+    out = np.full((len(ends), L), np.nan)
+    for i, k in enumerate(np.asarray(ends).tolist()):
+        lo, hi = max(0, k + 1 - window), max(0, k - 1)       # rows lo+1 .. k-1 of y are centres in the window
+        for l in range(L):
+            v = d[lo:hi, l][good[lo:hi, l]]
+            if v.shape[0] >= MIN_NOISE_SAMPLES:
+                out[i, l] = 1.4826 * np.median(v) / np.sqrt(6.0)
     return out
 
 
