@@ -32,8 +32,8 @@ def skew(v: np.ndarray) -> np.ndarray:
     """
     v = np.asarray(v, dtype=float)
     if v.ndim == 1:
-        # Single vector: the filter calls this per sample, where numpy's per-call
-        # overhead, not arithmetic, is the cost (about 1 us instead of 3 us).
+        # Single vector: scalar arithmetic, where numpy's per-call overhead, not
+        # arithmetic, would be the cost.
         x, y, z = v.tolist()
         return np.array([0.0, -z, y, z, 0.0, -x, -y, x, 0.0]).reshape(3, 3)
     out = np.zeros(v.shape[:-1] + (3, 3))

@@ -43,7 +43,6 @@ def measurement_update(model, data, s, k):
     else:
         s.status[:] = MAG_UNUSED
         s.nis[:] = np.nan
-    m_mag = m
     m = fill_accelerometers(model, data, s, k, m)
     m = fill_zero_velocity(model, data, s, k, m)
     s.flags[F_N_ROWS] = m

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from fgtrack.models.jit import njit, njit_reassoc
 
 
@@ -30,17 +28,30 @@ def row_pattern(M, n_rows, cols, counts):
 
 @njit_reassoc
 def sparse_times(M, n_rows, cols, counts, B, out):
-    """``out[:n_rows] = M[:n_rows] @ B`` with M's row pattern (:func:`row_pattern`)."""
+    """``out[:n_rows] = M[:n_rows] @ B`` with M's row pattern (:func:`row_pattern`).
+
+    Four of M's entries at a time: each pass over a row of ``out`` does four
+    multiply-adds per load and store.
+    """
     n = B.shape[1]
     for i in range(n_rows):
         o = out[i]
         o[:] = 0.0
-        for c in range(counts[i]):
+        c, cnt = 0, counts[i]
+        while c + 4 <= cnt:
+            j0, j1, j2, j3 = cols[i, c], cols[i, c + 1], cols[i, c + 2], cols[i, c + 3]
+            a0, a1, a2, a3 = M[i, j0], M[i, j1], M[i, j2], M[i, j3]
+            b0, b1, b2, b3 = B[j0], B[j1], B[j2], B[j3]
+            for q in range(n):
+                o[q] += a0 * b0[q] + a1 * b1[q] + a2 * b2[q] + a3 * b3[q]
+            c += 4
+        while c < cnt:
             j = cols[i, c]
             a = M[i, j]
             b = B[j]
             for q in range(n):
                 o[q] += a * b[q]
+            c += 1
 
 
 @njit_reassoc
@@ -99,17 +110,29 @@ def forward_substitute(C, m, B, r, Y, z):
 
 @njit_reassoc
 def subtract_gram(P, Y, m):
-    """``P -= Y[:m]^T Y[:m]`` (symmetric: the lower triangle computed, then mirrored)."""
+    """``P -= Y[:m]^T Y[:m]`` (symmetric: the lower triangle computed, then mirrored).
+
+    Four rows of Y at a time: each pass over a row of P does four
+    multiply-adds per load and store.
+    """
     n = P.shape[0]
-    for q in range(m):
+    q = 0
+    while q + 4 <= m:
+        y0, y1, y2, y3 = Y[q], Y[q + 1], Y[q + 2], Y[q + 3]
+        for i in range(n):
+            a0, a1, a2, a3 = y0[i], y1[i], y2[i], y3[i]
+            p = P[i]
+            for j in range(i + 1):
+                p[j] -= a0 * y0[j] + a1 * y1[j] + a2 * y2[j] + a3 * y3[j]
+        q += 4
+    while q < m:
         yq = Y[q]
         for i in range(n):
             a = yq[i]
-            if a == 0.0:
-                continue
             p = P[i]
             for j in range(i + 1):
                 p[j] -= a * yq[j]
+        q += 1
     for i in range(n):
         for j in range(i):
             P[j, i] = P[i, j]
