@@ -1,7 +1,9 @@
 """Measurement and process models shared by the EKF and the smoother.
 
-Pure, vectorised numpy functions with analytic Jacobians; they know nothing of
-either estimator. Orientation perturbations are on the right (GTSAM's
+Pure functions with analytic Jacobians; they know nothing of either estimator.
+Each model has a vectorised numpy form (the smoother, the simulator) and, where
+the EKF needs it per sample, a compiled single-sample kernel
+(:mod:`fgtrack.models.jit`), tested against central differences and the numpy form. Orientation perturbations are on the right (GTSAM's
 convention): ``R <- R Exp(dtheta)``.
 
 - :mod:`fgtrack.models.magnetic` -- earth field + magnet dipole (eq. 7-15);

@@ -13,7 +13,9 @@ loops over floats and compiled with numba:
   process loads it in milliseconds instead of compiling it again.
 
 Nothing is compiled at import: a kernel compiles, or loads from the cache, at
-its first call. ``error_model="numpy"`` gives IEEE results (inf, NaN) for a
+its first call. numba checks a cached function against its own source file
+only, not against the kernels it calls: after editing a kernel, delete the
+``*.nbi`` and ``*.nbc`` files in the ``__pycache__`` folders of ``fgtrack``. ``error_model="numpy"`` gives IEEE results (inf, NaN) for a
 division by zero instead of an exception, as numpy does.
 """
 
