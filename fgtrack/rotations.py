@@ -12,9 +12,9 @@ input checking; the I/O layer validates.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+
+from fgtrack.models.jit import rodrigues
 
 _EPS = 1e-8
 
@@ -159,23 +159,10 @@ def exp_so3_floats(x: float, y: float, z: float) -> np.ndarray:
 def exp_so3_list(x: float, y: float, z: float) -> list:
     """:func:`exp_so3_floats` as a row-major list of nine floats (no numpy call at all).
 
-    For loops that go on computing with the entries as Python floats.
+    For loops that go on computing with the entries as Python floats; the
+    formula is :func:`fgtrack.models.jit.rodrigues` (run as plain Python).
     """
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-8:
-        a = 1 - th2 / 6 + th2 * th2 / 120
-        b = 0.5 - th2 / 24 + th2 * th2 / 720
-    else:
-        th = math.sqrt(th2)
-        a = math.sin(th) / th
-        b = (1 - math.cos(th)) / th2
-    # I + a K + b K^2 with K^2 = phi phi^T - |phi|^2 I.
-    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
-    return [
-        1.0 + b * (x * x - th2), bxy - a * z, bxz + a * y,
-        bxy + a * z, 1.0 + b * (y * y - th2), byz - a * x,
-        bxz - a * y, byz + a * x, 1.0 + b * (z * z - th2),
-    ]
+    return list(rodrigues.py_func(x, y, z))
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:

@@ -26,7 +26,8 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["njit", "njit_reassoc", "mat3_mul", "mat3_tmul", "mat3_vec", "mat3_tvec", "skew_into", "exp_so3_into"]
+__all__ = ["njit", "njit_reassoc", "mat3_mul", "mat3_tmul", "mat3_vec", "mat3_tvec", "skew_into", "rodrigues",
+           "exp_so3_into", "rotate_right"]
 
 
 def njit(func):
@@ -80,8 +81,13 @@ def skew_into(x, y, z, out):
 
 
 @njit
-def exp_so3_into(x, y, z, out):
-    """``out = Exp((x, y, z))``, Rodrigues' formula (see :func:`fgtrack.rotations.exp_so3`)."""
+def rodrigues(x, y, z):
+    """The entries of ``Exp((x, y, z))`` [rad], Rodrigues' formula, as a row-major 9-tuple of floats.
+
+    The one implementation of the exponential map on single vectors: compiled
+    for the kernels (:func:`exp_so3_into`), and as plain Python
+    (``rodrigues.py_func``) behind :func:`fgtrack.rotations.exp_so3_list`.
+    """
     th2 = x * x + y * y + z * z
     if th2 < 1e-8:
         a = 1.0 - th2 / 6.0 + th2 * th2 / 120.0
@@ -92,9 +98,18 @@ def exp_so3_into(x, y, z, out):
         b = (1.0 - math.cos(th)) / th2
     # I + a K + b K^2 with K^2 = phi phi^T - |phi|^2 I
     bxy, bxz, byz = b * x * y, b * x * z, b * y * z
-    out[0, 0], out[0, 1], out[0, 2] = 1.0 + b * (x * x - th2), bxy - a * z, bxz + a * y
-    out[1, 0], out[1, 1], out[1, 2] = bxy + a * z, 1.0 + b * (y * y - th2), byz - a * x
-    out[2, 0], out[2, 1], out[2, 2] = bxz - a * y, byz + a * x, 1.0 + b * (z * z - th2)
+    return (1.0 + b * (x * x - th2), bxy - a * z, bxz + a * y,
+            bxy + a * z, 1.0 + b * (y * y - th2), byz - a * x,
+            bxz - a * y, byz + a * x, 1.0 + b * (z * z - th2))
+
+
+@njit
+def exp_so3_into(x, y, z, out):
+    """``out = Exp((x, y, z))`` (see :func:`fgtrack.rotations.exp_so3`)."""
+    e = rodrigues(x, y, z)
+    out[0, 0], out[0, 1], out[0, 2] = e[0], e[1], e[2]
+    out[1, 0], out[1, 1], out[1, 2] = e[3], e[4], e[5]
+    out[2, 0], out[2, 1], out[2, 2] = e[6], e[7], e[8]
 
 
 @njit

@@ -122,38 +122,21 @@ def relative_acceleration_kernel(p, v, R_bt, f_t, f_b, w, wd, full, jacobians, a
         jac[1, :, :] = 0.0
         jac[3, :, :] = 0.0
         return
-    d0, d1, d2 = wd[0], wd[1], wd[2]
-    n2 = w0 * w0 + w1 * w1 + w2 * w2
-    wv = (w0, w1, w2)
-    pv = (p0, p1, p2)
     # d_p = -([wd]x + [w]x [w]x) = -[wd]x - w w^T + |w|^2 I
-    for i in range(3):
-        for j in range(3):
-            jac[0, i, j] = -wv[i] * wv[j]
-        jac[0, i, i] += n2
-    jac[0, 0, 1] += d2
-    jac[0, 0, 2] -= d1
-    jac[0, 1, 0] -= d2
-    jac[0, 1, 2] += d0
-    jac[0, 2, 0] += d1
-    jac[0, 2, 1] -= d0
+    _minus_skew_minus_outer(wd[0], wd[1], wd[2], w0, w1, w2, w0, w1, w2, w0 * w0 + w1 * w1 + w2 * w2, jac[0])
     # d_v = -2 [w]x
-    jac[1, 0, 0], jac[1, 0, 1], jac[1, 0, 2] = 0.0, 2.0 * w2, -2.0 * w1
-    jac[1, 1, 0], jac[1, 1, 1], jac[1, 1, 2] = -2.0 * w2, 0.0, 2.0 * w0
-    jac[1, 2, 0], jac[1, 2, 1], jac[1, 2, 2] = 2.0 * w1, -2.0 * w0, 0.0
+    _minus_skew_minus_outer(2.0 * w0, 2.0 * w1, 2.0 * w2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, jac[1])
     # d_bg = -([2 v + w x p]x + [w]x [p]x), with [w]x [p]x = p w^T - (w.p) I
-    c0, c1, c2 = 2.0 * v[0] + q0, 2.0 * v[1] + q1, 2.0 * v[2] + q2
-    wp = w0 * p0 + w1 * p1 + w2 * p2
-    for i in range(3):
-        for j in range(3):
-            jac[3, i, j] = -pv[i] * wv[j]
-        jac[3, i, i] += wp
-    jac[3, 0, 1] += c2
-    jac[3, 0, 2] -= c1
-    jac[3, 1, 0] -= c2
-    jac[3, 1, 2] += c0
-    jac[3, 2, 0] += c1
-    jac[3, 2, 1] -= c0
+    _minus_skew_minus_outer(2.0 * v[0] + q0, 2.0 * v[1] + q1, 2.0 * v[2] + q2, p0, p1, p2, w0, w1, w2,
+                            w0 * p0 + w1 * p1 + w2 * p2, jac[3])
+
+
+@njit
+def _minus_skew_minus_outer(c0, c1, c2, u0, u1, u2, w0, w1, w2, d, out):
+    """``out = -[c]x - u w^T + d I`` (3, 3)."""
+    out[0, 0], out[0, 1], out[0, 2] = d - u0 * w0, c2 - u0 * w1, -c1 - u0 * w2
+    out[1, 0], out[1, 1], out[1, 2] = -c2 - u1 * w0, d - u1 * w1, c0 - u1 * w2
+    out[2, 0], out[2, 1], out[2, 2] = c1 - u2 * w0, -c0 - u2 * w1, d - u2 * w2
 
 
 @njit
