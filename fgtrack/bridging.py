@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from fgtrack.models.jit import njit
+
 
 def _last_valid(ok: np.ndarray) -> np.ndarray:
     """Index of the last valid row at or before each row, -1 before the first, (N,) int."""
@@ -126,6 +128,27 @@ def extrapolate_missing(x: np.ndarray, time: np.ndarray, horizon: float, fit_spa
     return out
 
 
+@njit
+def _continuation_errors(xv, ok, fit, tm, xm, slope, time, horizon, max_age, s2, cnt):
+    """Cumulative sums over k of the squared error (mean over axes) of the line ending ``a`` rows
+    before each valid row k, continued to it (:func:`_continue`), and of their count:
+    ``s2[a, k + 1]``, ``cnt[a, k + 1]`` for ages ``a = 1 .. max_age``."""
+    n = xv.shape[0]
+    for a in range(1, max_age + 1):
+        for k in range(n):
+            e2, c = 0.0, 0.0
+            j = k - a
+            if j >= 0 and ok[k] and fit[j]:
+                dtj = min(time[k], time[j] + horizon) - tm[j]
+                for q in range(3):
+                    d = xv[k, q] - (xm[j, q] + slope[j, q] * dtj)
+                    e2 += d * d
+                e2 /= 3.0
+                c = 1.0
+            s2[a, k + 1] = s2[a, k] + e2
+            cnt[a, k + 1] = cnt[a, k] + c
+
+
 def bridge_error_sigma(x: np.ndarray, time: np.ndarray, horizon: float, fit_span: float, max_age: int,
                        window: float, prior_rate: float, prior_count: float = 5.0) -> np.ndarray:
     """Per-axis 1-sigma of :func:`extrapolate_missing`'s error at each lost sample, measured causally.
@@ -177,22 +200,14 @@ def bridge_error_sigma(x: np.ndarray, time: np.ndarray, horizon: float, fit_span
     idx = np.arange(n)
     lo = np.maximum(idx + 1 - w, 0)
     hi = idx + 1
+    s2, cnt = np.zeros((max_age + 1, n + 1)), np.zeros((max_age + 1, n + 1))
+    _continuation_errors(xv, ok, fit, lines[1], lines[2], lines[3], np.asarray(time, dtype=float), float(horizon),
+                         max_age, s2, cnt)
     for a in range(1, max_age + 1):
-        k = np.arange(a, n)
-        j = k - a
-        good = ok[k] & fit[j]
-        k, j = k[good], j[good]
-        pred = _continue(lines, time, j, k, horizon)
-        e2 = np.zeros(n)
-        e2[k] = np.mean((xv[k] - pred) ** 2, axis=1)
-        cnt = np.zeros(n)
-        cnt[k] = 1.0
-        s2 = np.concatenate([[0.0], np.cumsum(e2)])
-        c = np.concatenate([[0.0], np.cumsum(cnt)])
         sel = a_lost == a
         at = last[lost[sel]]
         prior2 = (prior_rate * a * dt) ** 2
-        var = (s2[hi[at]] - s2[lo[at]] + prior_count * prior2) / (c[hi[at]] - c[lo[at]] + prior_count)
+        var = (s2[a, hi[at]] - s2[a, lo[at]] + prior_count * prior2) / (cnt[a, hi[at]] - cnt[a, lo[at]] + prior_count)
         sigma[lost[sel]] = np.sqrt(var)
     beyond = age[lost] > max_age
     sigma[lost[beyond]] *= age[lost[beyond]] / max_age
