@@ -66,9 +66,18 @@ def measurement_update(model, data, s, k):
     dx = kalman_update(s.P, w, s.r, mk)
     s.flags[F_N_UPDATES] += 1
     if s.flags[F_N_UPDATES] % SYMMETRIZE_EVERY == 0:
-        P = s.P
-        P[:, :] = 0.5 * (P + P.T)
+        symmetrize(s.P)
     inject(model, s, dx)
+
+
+@njit
+def symmetrize(P):
+    """``P <- (P + P^T) / 2`` in place."""
+    for i in range(P.shape[0]):
+        for j in range(i):
+            a = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = a
+            P[j, i] = a
 
 
 @njit

@@ -23,7 +23,7 @@ import numpy as np
 from fgtrack.ekf.layout import (BA_T_0, BG_B_0, N_NOISE, N_STATE, NOISE_ACC_B, NOISE_ACC_T, NOISE_GYR_B,
                                 NOISE_GYR_T, P_TB_0, TH_BT_0, TH_GB_0, U_AGE_B, U_AGE_T, U_COLS, U_SIGMA, U_TIME,
                                 V_TB_0)
-from fgtrack.ekf.linalg import row_pattern, sparse_times, times_sparse_t
+from fgtrack.ekf.linalg import row_pattern, sparse_times
 from fgtrack.ekf.state import F_HAVE_LIN, F_LIN_GAP
 from fgtrack.models.jit import njit
 from fgtrack.models.kinematics import strapdown_kernel
@@ -108,13 +108,19 @@ def transition(s, model, dt, qn):
             Phi[i, j] = Ad[i, j] + 0.5 * Phi[i, j]
         Phi[i, i] += 1.0
     Q, G = s.Q, s.G
+    row_pattern(G, N_STATE, w.cols, w.counts)
+    Q[:, :] = 0.0
     for i in range(N_STATE):
+        if w.counts[i] == 0:
+            continue
         for j in range(i + 1):
             acc = 0.0
-            for q in range(N_NOISE):
+            for c in range(w.counts[i]):
+                q = w.cols[i, c]
                 acc += G[i, q] * qn[q] * G[j, q]
             Q[i, j] = acc * dt
             Q[j, i] = acc * dt
+    for i in range(N_STATE):
         Q[i, i] += model.q_walk[i] * dt
     s.dt_lin[0] = dt
 
@@ -126,7 +132,10 @@ def propagate_covariance(s, model):
     P, w = s.P, s.work
     row_pattern(s.Phi, c, w.cols, w.counts)
     sparse_times(s.Phi, c, w.cols, w.counts, P, w.top)                # Phi P[:24], (24, n)
-    times_sparse_t(w.top, c, s.Phi, c, w.cols, w.counts, w.kin)       # (Phi P Phi^T)[:24, :24]
+    for i in range(c):                                                # (Phi P[:24, :24])^T = P[:24, :24] Phi^T
+        for j in range(c):
+            w.kinT[j, i] = w.top[i, j]
+    sparse_times(s.Phi, c, w.cols, w.counts, w.kinT, w.kin)           # Phi P Phi^T on the kinematic block
     for i in range(c):
         for j in range(c):
             P[i, j] = w.kin[i, j] + s.Q[i, j]

@@ -106,6 +106,7 @@ class Work(NamedTuple):
     counts: np.ndarray        # (max(m_max, N_STATE),) int64
     top: np.ndarray           # (N_STATE, n): Phi P's kinematic rows
     kin: np.ndarray           # (N_STATE, N_STATE)
+    kinT: np.ndarray          # (N_STATE, N_STATE)
 
 
 def make_model(layout: StateLayout, options: EkfOptions, setup, params: MagneticParams, volume,
@@ -171,7 +172,7 @@ def new_state(model: Model) -> State:
                  work=Work(HP=np.zeros((m, n)), S=np.zeros((m, m)), C=np.zeros((m, m)), Y=np.zeros((m, n)),
                            z=np.zeros(m), cols=np.zeros((max(m, N_STATE), n), dtype=np.int64),
                            counts=np.zeros(max(m, N_STATE), dtype=np.int64), top=np.zeros((N_STATE, n)),
-                           kin=np.zeros((N_STATE, N_STATE))))
+                           kin=np.zeros((N_STATE, N_STATE)), kinT=np.zeros((N_STATE, N_STATE))))
 
 
 def copy_state(s: State) -> State:
