@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from fgtrack.bridging import bridge_error_sigma, extrapolate_missing, hold_missing, samples_since_valid
-from fgtrack.ekf.layout import U_COLS
+from fgtrack.ekf.layout import U_COLS, U_FB, U_FT, U_TIME
 from fgtrack.ekf.options import EkfOptions
 from fgtrack.models.magnetic import MagneticParams
 from fgtrack.models.noise import MIN_NOISE_SAMPLES, magnetometer_sigma, windowed_white_noise
@@ -58,11 +58,11 @@ class Inputs:
 
     @property
     def f_b(self) -> np.ndarray:
-        return self.data.step[:, 0:3]
+        return self.data.step[:, U_FB:U_FB + 3]
 
     @property
     def f_t(self) -> np.ndarray:
-        return self.data.step[:, 6:9]
+        return self.data.step[:, U_FT:U_FT + 3]
 
     def saturation(self, k: int) -> dict:
         """:class:`fgtrack.initialization.PoseFit` keywords for sample k's saturated axes."""
@@ -258,7 +258,7 @@ def prepare_inputs(rec: Recording, options: EkfOptions, unit_per_uT: float) -> I
     sigma = float(magnetometer_sigma(np.array([earth_norm, 0.0, 0.0]), np.zeros(3), options.noise, unit_per_uT))
     visible = magnet_visible(rec.mag, mag_valid, MagneticParams.from_setup(rec.setup), earth_norm, sigma,
                              options.init.visible_snr)
-    time = step[:, 12]
+    time = step[:, U_TIME]
     data = Data(step=step, mag=np.ascontiguousarray(np.where(mag_valid, rec.mag, 0.0)), mag_valid=mag_valid,
                 mag_any=mag_valid.any(axis=(1, 2)), mag_all=mag_valid.all(axis=(1, 2)), visible=visible,
                 sigma_inc_b=sigma_inc_b, sigma_inc_t=sigma_inc_t, relative=relative, zupt=still_b & still_t,

@@ -167,7 +167,7 @@ def propagate(model, data, s, k):
     p1, v1, R_bt1, R_gb1 = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((3, 3))
     jac, rates = np.empty((4, 3, 3)), np.empty((2, 3))
     R_bt0 = s.R[0].copy()
-    strapdown_kernel(x[0:3], x[3:6], R_bt0, s.R[1], u0, u1, dt, model.full, p1, v1, R_bt1, R_gb1, jac, rates)
+    strapdown_kernel(x[P_TB_0:P_TB_0 + 3], x[V_TB_0:V_TB_0 + 3], R_bt0, s.R[1], u0, u1, dt, model.full, p1, v1, R_bt1, R_gb1, jac, rates)
     if coast_b or coast_t:
         # Held inputs no longer trusted: coast (see GapOptions.hold_s).
         decay = math.exp(-dt / model.velocity_tau)
@@ -177,8 +177,8 @@ def propagate(model, data, s, k):
         if not coast_b:
             s.R[1, :, :] = R_gb1
     else:
-        x[0:3] = p1
-        x[3:6] = v1
+        x[P_TB_0:P_TB_0 + 3] = p1
+        x[V_TB_0:V_TB_0 + 3] = v1
         s.R[0, :, :] = R_bt1
         s.R[1, :, :] = R_gb1
     if relin:

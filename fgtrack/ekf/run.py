@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from fgtrack.ekf.filter import ErrorStateEkf
-from fgtrack.ekf.layout import B_G, BA_T, BG_B, P_TB, V_TB
+from fgtrack.ekf.layout import B_G, BA_T, BG_B, BG_T, P_TB, V_TB
 from fgtrack.ekf.loop import Outputs, record, run_until_event
 from fgtrack.ekf.options import EkfOptions
 from fgtrack.ekf.state import MAG_UNUSED
@@ -84,11 +84,14 @@ def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
     status, nis = out.status, out.nis
     nis[status == MAG_UNUSED] = -1.0
     x = out.x
+    col = {name: np.flatnonzero(np.isin(out.cols, np.arange(sl.start, sl.stop))) for name, sl in
+           (("p", P_TB), ("v", V_TB), ("B_g", B_G), ("b_gt", BG_T), ("b_at", BA_T), ("b_gb", BG_B),
+            ("s", ekf.layout.moment_scale))}
     # views of one buffer: no copies of the largest outputs
     out_cov, cov_p = out.P[:, :nx], out.P[:, nx:].reshape(n, 3, 3)
     inp = ekf.inputs
     extra = {
-        "target_gyr_bias": x[:, 9:12], "target_acc_bias": x[:, 12:15], "base_gyr_bias": x[:, 15:18],
+        "target_gyr_bias": x[:, col["b_gt"]], "target_acc_bias": x[:, col["b_at"]], "base_gyr_bias": x[:, col["b_gb"]],
         "cov_diag": out_cov, "mag_status": status, "mag_nis": nis, "mag_disturbed": out.disturbed,
         "acc_mode": out.acc_mode, "zupt": out.zupt, "lost": out.lost,
         "visible": data.visible.astype(np.int8),
@@ -96,13 +99,13 @@ def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
     }
     if ekf.layout.calibrate:
         extra["mag_calibration"] = ekf.x[ekf.layout.cal].reshape(L, 3, 3).copy()     # at the last sample
-        extra["moment_scale"] = x[:, 18]
+        extra["moment_scale"] = x[:, col["s"][0]]
     floor_max = max(float(np.max(data.noise_floor_sq, initial=0.0)),
                     (ekf.options.noise.mag_noise_uT * ekf.unit_per_uT) ** 2)
     return Estimate(
-        time=np.asarray(rec.time, dtype=float), p_tb=x[:, 0:3].copy(), v_tb=x[:, 3:6].copy(),
+        time=np.asarray(rec.time, dtype=float), p_tb=x[:, col["p"]], v_tb=x[:, col["v"]],
         q_bt=rot_to_quat(out.R[:, 0]), q_gb=rot_to_quat(out.R[:, 1]), method="ekf",
-        earth_field=x[:, 6:9].copy(), cov_p_tb=cov_p, extra=extra,
+        earth_field=x[:, col["B_g"]], cov_p_tb=cov_p, extra=extra,
         attrs={"kinematics": ekf.options.kinematics, "magnet_found_at_start": int(ekf.init.magnet_found),
                "mag_noise_uT_max": float(np.sqrt(floor_max)) / ekf.unit_per_uT,
                "magnetometers": ",".join(str(m) for m in (ekf.options.magnetometers or range(rec.setup.n_mag)))},

@@ -14,7 +14,7 @@ import numpy as np
 from scipy.special import chdtri
 
 from fgtrack.ekf.layout import (B_G_0, BA_T_0, BG_B_0, BG_T_0, N_NOISE, N_STATE, TH_BT_0, TH_GB_0, U_COLS,
-                                U_SIGMA, StateLayout)
+                                U_FT, U_SIGMA, U_WB, U_WT, StateLayout)
 from fgtrack.ekf.options import EkfOptions
 from fgtrack.models.magnetic import MagneticParams
 from fgtrack.models.noise import turn_noise_density
@@ -120,9 +120,9 @@ def make_model(layout: StateLayout, options: EkfOptions, setup, params: Magnetic
     walk = nz.earth_field_walk_uT * unit_per_uT
     q[B_G_0], q[B_G_0 + 2] = walk**2, walk**2          # B_g y: no process noise (the heading gauge)
     step_bias = np.full(U_COLS, TH_BT_0)
-    step_bias[3:6] = np.arange(BG_B_0, BG_B_0 + 3)
-    step_bias[6:9] = np.arange(BA_T_0, BA_T_0 + 3)
-    step_bias[9:12] = np.arange(BG_T_0, BG_T_0 + 3)
+    step_bias[U_WB:U_WB + 3] = np.arange(BG_B_0, BG_B_0 + 3)
+    step_bias[U_FT:U_FT + 3] = np.arange(BA_T_0, BA_T_0 + 3)
+    step_bias[U_WT:U_WT + 3] = np.arange(BG_T_0, BG_T_0 + 3)
     assert U_SIGMA + 4 == U_COLS
     return Model(
         n=layout.n, n_mag=L, calibrate=bool(layout.calibrate), full=options.kinematics == "full",

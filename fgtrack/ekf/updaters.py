@@ -53,7 +53,7 @@ def fill_magnetometers(model, data, s, k, m):
         scale = 0.0
     y, earth, d_s, zl = np.empty((L, 3)), np.empty((L, 3)), np.empty((L, 3)), np.empty((L, 3))
     d_p, d_bt, d_gb, d_B = np.empty((L, 3, 3)), np.empty((L, 3, 3)), np.empty((L, 3, 3)), np.empty((L, 3, 3))
-    magnetometer_kernel(x[0:3], s.R[0], s.R[1], x[B_G_0:B_G_0 + 3], model.mag_position, model.mag_rotation, A,
+    magnetometer_kernel(x[P_TB_0:P_TB_0 + 3], s.R[0], s.R[1], x[B_G_0:B_G_0 + 3], model.mag_position, model.mag_rotation, A,
                         model.m_t, model.magnet_position, model.field_scale, scale,
                         y, earth, d_p, d_bt, d_gb, d_B, d_s, zl)
     H = s.H
@@ -133,7 +133,7 @@ def fill_accelerometers(model, data, s, k, m):
 def fill_zero_velocity(model, data, s, k, m):
     """ZUPT rows: ``v_tb = 0`` while both units are still or the hand is outside the measurement volume."""
     x = s.x
-    flag = data.zupt[k] or not inside_kernel(x[0:3], model.volume_center, model.volume_half)
+    flag = data.zupt[k] or not inside_kernel(x[P_TB_0:P_TB_0 + 3], model.volume_center, model.volume_half)
     s.flags[F_ZUPT] = 1 if flag else 0
     if not flag:
         return m
