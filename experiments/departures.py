@@ -19,10 +19,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 import numpy as np
 
+from common import ESTIMATORS, log, run_estimator, timed
 from fgtrack.evaluation import evaluate
 from fgtrack.simulation import SimulationOptions, simulate
 from fgtrack.simulation.sensors import ImuErrorOptions, MagnetometerErrorOptions
@@ -52,22 +52,12 @@ def cases() -> dict[str, dict]:
     }
 
 
-def run(estimator: str, rec, initial=None):
-    if estimator == "ekf":
-        from fgtrack.ekf import run_ekf
-
-        return run_ekf(rec)
-    from fgtrack.smoother import run_smoother
-
-    return run_smoother(rec, initial=initial)
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--conditions", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--duration", type=float, default=40.0)
-    parser.add_argument("--estimators", nargs="+", choices=["ekf", "smoother"], default=["ekf", "smoother"])
+    parser.add_argument("--estimators", nargs="+", choices=ESTIMATORS, default=list(ESTIMATORS))
     parser.add_argument("--cases", nargs="+", choices=list(cases()), default=list(cases()))
     args = parser.parse_args(argv)
     head = f"{'case':<34}{'cond':>5}{'seed':>5}  " + "  ".join(f"{e + ' pos/rel/glob':>26}" for e in args.estimators)
@@ -79,14 +69,13 @@ def main(argv=None) -> int:
                 rec = simulate(SimulationOptions(condition=cond, seed=seed, duration=args.duration, **cases()[name]))
                 cells, ekf = [], None
                 for est_name in args.estimators:
-                    t0 = time.perf_counter()
-                    est = run(est_name, rec, initial=ekf)
+                    run = timed(run_estimator, est_name, rec, initial=ekf)
+                    est = run.value
                     if est_name == "ekf":
                         ekf = est
                     r = evaluate(rec, est, skip=SKIP_S)
                     cells.append(f"{r.pos_rms_mm:7.1f} mm {r.rel_rms_deg:5.2f} {r.glob_rms_deg:5.2f} deg")
-                    print(f"  {name} c{cond} s{seed} {est_name}: {time.perf_counter() - t0:.1f} s", file=sys.stderr,
-                          flush=True)
+                    log(f"  {name} c{cond} s{seed} {est_name}: {run.wall_s:.1f} s")
                 print(f"{name:<34}{cond:>5}{seed:>5}  " + "  ".join(f"{c:>26}" for c in cells), flush=True)
     print(f"(RMS after the first {SKIP_S:g} s; the smoother starts from the EKF of the same recording)")
     return 0

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common import ESTIMATORS, log, rms as _rms, run_estimator as estimate
 from fgtrack.evaluation import evaluate, gap_oracle_error_mm
 from fgtrack.models.constraints import MeasurementVolume
 from fgtrack.simulation import SimulationOptions, simulate
@@ -61,20 +62,6 @@ def scenarios(duration: float = 30.0) -> dict[str, Scenario]:
                                  reach_duration, window=(reach_start, reach_start + reach_len)),
         "disturbance": Scenario("disturbance", FaultOptions(disturbance=(1, duration / 3, 10.0)), duration),
     }
-
-
-def estimate(name: str, rec):
-    if name == "ekf":
-        from fgtrack.ekf import run_ekf
-
-        return run_ekf(rec)
-    from fgtrack.smoother import run_smoother
-
-    return run_smoother(rec)
-
-
-def _rms(x: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
 
 
 def errors_mm(rec, est) -> tuple[np.ndarray, np.ndarray]:
@@ -163,7 +150,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--duration", type=float, default=30.0, help="trial length in s (default 30)")
     parser.add_argument("--faults", nargs="+", choices=list(scenarios()), default=list(scenarios()))
-    parser.add_argument("--estimators", nargs="+", choices=["ekf", "smoother"], default=["ekf", "smoother"])
+    parser.add_argument("--estimators", nargs="+", choices=ESTIMATORS, default=list(ESTIMATORS))
     parser.add_argument("--json", metavar="FILE", help="also write every case as JSON")
     args = parser.parse_args(argv)
     scs = scenarios(args.duration)
@@ -173,8 +160,8 @@ def main(argv=None) -> int:
             for seed in args.seeds:
                 row = run_case(scs[fault], est, seed)
                 rows.append(row)
-                print(f"  {fault} {est} seed {seed}: {row['rms_clean']:.1f} -> {row['rms_fault']:.1f} mm "
-                      f"({row['seconds']:.0f} s)", file=sys.stderr, flush=True)
+                log(f"  {fault} {est} seed {seed}: {row['rms_clean']:.1f} -> {row['rms_fault']:.1f} mm "
+                    f"({row['seconds']:.0f} s)")
     print(table(rows))
     if args.json:
         with open(args.json, "w") as fh:

@@ -51,6 +51,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from fgtrack.errors import InputError
+from fgtrack.progress import progress_bar
 
 CONDITIONS = (1, 2, 3)
 CONDITION_NAMES = {1: "static trunk, varying hand", 2: "varying trunk, static hand", 3: "varying trunk and hand"}
@@ -228,60 +229,6 @@ def run_result(recording, estimate, method: str, n_mag: int, runtime_s: float, s
     return RunResult(n_mag=n_mag, method=method, runtime_s=float(runtime_s), evaluation=ev.to_dict(), series=series)
 
 
-# --------------------------------------------------------------------------- progress
-
-
-class Progress:
-    """A one-line progress bar on a stream (stderr): redrawn in place on a terminal, a line per step otherwise."""
-
-    def __init__(self, total: int, label: str = "trials", stream=None, enabled: bool = True, width: int = 24):
-        self.total, self.label, self.width = total, label, width
-        self.stream = sys.stderr if stream is None else stream
-        self.enabled = enabled and total > 0
-        self.done = 0
-        self.start = time.monotonic()
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        if self.enabled:
-            self._draw("")
-
-    def update(self, n: int = 1, note: str = "") -> None:
-        self.done += n
-        if self.enabled:
-            self._draw(note)
-
-    def close(self) -> None:
-        if self.enabled and self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
-
-    def write(self, message: str) -> None:
-        """A message that does not garble the bar."""
-        if self.enabled and self.tty:
-            self.stream.write("\r\033[K")
-        self.stream.write(message.rstrip("\n") + "\n")
-        if self.enabled and self.tty:
-            self._draw("")
-        self.stream.flush()
-
-    def _draw(self, note: str) -> None:
-        frac = self.done / self.total
-        fill = int(round(self.width * frac))
-        elapsed = time.monotonic() - self.start
-        eta = f", ~{_clock(elapsed / self.done * (self.total - self.done))} left" if 0 < self.done < self.total else ""
-        line = (f"[{'#' * fill}{'.' * (self.width - fill)}] {self.done}/{self.total} {self.label}, "
-                f"{_clock(elapsed)} elapsed{eta}" + (f"  {note}" if note else ""))
-        if self.tty:
-            self.stream.write("\r\033[K" + line)
-        else:
-            self.stream.write(line + "\n")
-        self.stream.flush()
-
-
-def _clock(seconds: float) -> str:
-    s = int(round(seconds))
-    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
-
-
 # --------------------------------------------------------------------------- the runner
 
 
@@ -332,7 +279,7 @@ def reproduce(
     figures : bool
         Draw the box plots and the time-series figures.
     progress : bool
-        Progress bar on stderr.
+        Progress bar on stderr, drawn on a terminal only (:func:`fgtrack.progress.progress_bar`).
     trial_fn : callable, optional
         ``TrialSpec -> TrialOutcome``, default :func:`run_trial`; must be
         importable by reference for the process pool or Dask (a module-level function).
@@ -363,15 +310,16 @@ def reproduce(
         else:
             pending.append(spec)
 
-    bar = Progress(len(pending), stream=log, enabled=progress)
+    bar = progress_bar(len(pending), "reproduce", unit="trial", enabled=progress, stream=log)
+    say = bar.message
     if resumed:
-        bar.write(f"resuming: {len(resumed)} of {len(specs)} trials already in {trials_dir}")
+        say(f"resuming: {len(resumed)} of {len(specs)} trials already in {trials_dir}")
     ran, failed = [], {}
 
     def handle(spec: TrialSpec, outcome: TrialOutcome | None, error: str | None) -> None:
         if error is None:
             try:
-                store_outcome(outcome, trials_dir, runs_dir, log=bar.write)
+                store_outcome(outcome, trials_dir, runs_dir, log=say)
                 ran.append(spec.name)
             except InputError as exc:
                 error = str(exc)
@@ -380,10 +328,11 @@ def reproduce(
             failed[spec.name] = error
             _write_text_atomically(error_path, error)
             last = error.strip().splitlines()[-1] if error.strip() else "unknown error"
-            bar.write(f"{spec.name}: failed: {last} (details in {error_path})")
+            say(f"{spec.name}: failed: {last} (details in {error_path})")
         elif os.path.exists(error_path):
             os.remove(error_path)
-        bar.update(1, spec.name)
+        bar.set_postfix_str(spec.name, refresh=False)
+        bar.update(1)
 
     try:
         if pending:

@@ -1,6 +1,7 @@
 """The reproduce runner: specs, resume, failures, table, process pool, Dask, and a tiny real run."""
 
 import csv
+import io
 import json
 import os
 
@@ -10,7 +11,7 @@ from synthetic_data import make_recording, truth_estimate
 
 from fgtrack.cli import main
 from fgtrack.errors import InputError
-from fgtrack.experiment import (METHODS, Progress, TrialOutcome, TrialSpec, aggregate, load_series, make_specs,
+from fgtrack.experiment import (METHODS, TrialOutcome, TrialSpec, aggregate, load_series, make_specs,
                                 reproduce, run_result)
 
 CALLS = []
@@ -148,17 +149,26 @@ def test_dask_unreachable_scheduler_is_an_input_error(tmp_path, monkeypatch):
                   figures=False, **TINY)
 
 
-def test_progress_bar_counts(capsys):
-    import io
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
 
-    buf = io.StringIO()
-    p = Progress(3, stream=buf)
-    p.update(1, "a")
-    p.update(2, "b")
-    p.close()
-    lines = buf.getvalue().splitlines()
-    assert lines[0].startswith("[") and "0/3 trials" in lines[0]
-    assert "3/3 trials" in lines[-1] and lines[-1].endswith("b")
+
+def test_progress_bar_draws_on_a_terminal_only():
+    from fgtrack.progress import progress_bar
+
+    tty, pipe = _Terminal(), io.StringIO()
+    for stream in (tty, pipe):
+        with progress_bar(3, "reproduce", unit="trial", stream=stream) as bar:
+            bar.update(1)
+            bar.message("a message")
+            bar.update(2)
+    assert "0/3" in tty.getvalue() and "a message" in tty.getvalue()
+    assert pipe.getvalue() == "a message\n"        # no bar in a pipe or a log; messages still shown
+    quiet = _Terminal()
+    with progress_bar(3, "reproduce", enabled=False, stream=quiet) as bar:
+        bar.update(3)
+    assert quiet.getvalue() == ""
 
 
 def test_aggregate_single_trial_has_zero_std():
