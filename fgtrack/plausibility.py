@@ -41,7 +41,7 @@ def unit_problems(rec: Recording) -> list[str]:
     """
     problems = []
     g = rec.setup.gravity
-    for unit in ("base", "target"):
+    for unit in ("base",) if rec.trunk_only else ("base", "target"):
         gyr = _median_norm(getattr(rec, f"{unit}_gyr"))
         if gyr > MAX_MEDIAN_GYR:
             problems.append(f"/{unit}/gyr: median rate {gyr:.3g} rad/s is implausible for body motion; "

@@ -48,20 +48,25 @@ DEFAULT_SIGMA = {
 }
 
 # (name, shape, kind, required in /setup). Shapes use N, L, M for the sizes
-# set by /time, /setup/mag_position and /reference/time.
+# set by /time, /setup/mag_position and /reference/time. "magnet": required
+# when the recording has a /target, absent in a trunk-only recording.
 _SETUP_SPEC = (
     ("mag_position", ("L", 3), "finite", True),
     ("mag_orientation", ("L", 4), "quaternion", False),
-    ("magnet_position", (3,), "finite", True),
-    ("magnet_orientation", (4,), "quaternion", False),
-    ("magnet_moment", (3,), "finite", True),
+    ("magnet_position", (3,), "finite", "magnet"),
+    ("magnet_orientation", (4,), "quaternion", "magnet-optional"),
+    ("magnet_moment", (3,), "finite", "magnet"),
     ("earth_field_uT", (), "positive", True),
     ("gravity", (), "positive", False),
     ("mag_range", (), "positive", False),
 )
 _SENSOR_PATHS = ("/base/acc", "/base/gyr", "/target/acc", "/target/gyr")
-_REFERENCE_CORE = ("time", "p_tb", "q_bt", "q_gb")
-_ESTIMATE_CORE = ("time", "p_tb", "v_tb", "q_bt", "q_gb", "earth_field", "cov/p_tb")
+_REFERENCE_CORE = ("time", "p_tb", "q_bt", "q_gb", "valid")
+#: What a trunk-only recording's reference and estimate lack.
+_RELATIVE_REFERENCE = ("p_tb", "q_bt")
+_RELATIVE_ESTIMATE = ("p_tb", "v_tb", "q_bt")
+_ESTIMATE_CORE = ("time", "p_tb", "v_tb", "q_bt", "q_gb", "earth_field", "cov/p_tb", "cov/q_gb")
+_TRUNK_ONLY = "a trunk-only recording (no /target)"
 _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 
 
@@ -102,7 +107,10 @@ def read_recording(path, check_units: bool = True) -> Recording:
     -------
     Recording
         ``setup.sigma`` holds every key of :data:`DEFAULT_SIGMA` (the file's
-        value or the default); ``reference`` is None if the file has none.
+        value or the default); ``reference`` is None if the file has none. A
+        file without ``/target`` is a trunk-only recording
+        (``rec.trunk_only``): no target arrays, no magnet in the setup, no
+        ``p_tb``/``q_bt`` in the reference.
 
     Raises
     ------
@@ -137,6 +145,10 @@ def write_recording(path, rec: Recording) -> None:
 
 def read_estimate(path) -> Estimate:
     """Read and validate an estimate file (finite everywhere, unit quaternions).
+
+    An estimate without ``/p_tb``, ``/v_tb`` and ``/q_bt`` is a trunk-only
+    estimate (``est.trunk_only``); ``/cov/p_tb`` and ``/cov/q_gb`` are
+    optional, finite, symmetric covariances with non-negative variances.
 
     Raises
     ------
@@ -443,32 +455,40 @@ def _read_extra(group: h5py.Group, skip) -> dict:
 
 def _recording_from_file(f: h5py.File) -> Recording:
     _check_format(f, RECORDING_FORMAT)
+    trunk_only = _group(f, "/target", required=False) is None
     sizes = _Sizes()
     time = _read_numeric(f, "/time", ("N",), sizes)
     _check_time("/time", time, min_samples=2)
-    values = _read_setup_values(f, "/setup", sizes, required=True)
+    values = _read_setup_values(f, "/setup", sizes, required=True, trunk_only=trunk_only)
     values["sigma"] = _read_sigma(f, sizes)
-    imu = _read_imus(f, sizes)
+    imu = _read_imus(f, sizes, trunk_only)
     mag, unit = _read_mag(f, sizes)
-    setup = Setup(mag_unit=unit, **values)
+    setup = Setup(mag_unit=unit, **{"magnet_position": None, "magnet_moment": None, **values})
     return Recording(
         time=time, mag=mag, setup=setup, **imu,
-        reference=_read_reference(f, sizes, setup),
+        reference=_read_reference(f, sizes, setup, trunk_only),
         attrs=_other_attrs(f, ("format", "format_version")),
     )
 
 
-def _read_setup_values(f, group: str, sizes: _Sizes, required: bool) -> dict:
+def _read_setup_values(f, group: str, sizes: _Sizes, required: bool, trunk_only: bool) -> dict:
     """Setup entries under ``group`` as Setup keyword arguments; absent optional entries are left out.
 
-    ``required=False`` (``/reference/setup``) makes every entry optional.
+    ``required=False`` (``/reference/setup``) makes every entry optional. In a
+    trunk-only recording the magnet entries must be absent.
     """
     _group(f, group, required=True)
     allowed = [name for name, *_ in _SETUP_SPEC] + (["sigma"] if group == "/setup" else [])
     _check_members(f, group, allowed)
     values = {}
     for name, spec, kind, needed in _SETUP_SPEC:
-        value = _read_checked(f, f"{group}/{name}", spec, kind, sizes, required and needed)
+        path = f"{group}/{name}"
+        if isinstance(needed, str) and trunk_only:
+            if path.lstrip("/") in f:
+                raise InputError(f"{path}: present in {_TRUNK_ONLY}; a magnet needs a hand unit")
+            continue
+        value = _read_checked(f, path, spec, kind, sizes, required and needed is not False
+                              and needed != "magnet-optional")
         if value is not None:
             values[name] = value
     if "L" in sizes.value and sizes.value["L"] < 1:
@@ -493,13 +513,17 @@ def _read_sigma(f, sizes: _Sizes) -> dict:
     return sigma
 
 
-def _read_imus(f, sizes: _Sizes) -> dict:
-    """The four IMU arrays as Recording keyword arguments, with each unit's missing rows consistent."""
-    arrays, missing = {}, {}
-    for path in _SENSOR_PATHS:
+def _read_imus(f, sizes: _Sizes, trunk_only: bool) -> dict:
+    """The IMU arrays as Recording keyword arguments, with each unit's missing rows consistent.
+
+    A trunk-only recording has ``target_acc = target_gyr = None``.
+    """
+    arrays, missing = {"/target/acc": None, "/target/gyr": None}, {}
+    units = (("/base/acc", "/base/gyr"),) + (() if trunk_only else (("/target/acc", "/target/gyr"),))
+    for path in sum(units, ()):
         arrays[path] = _read_numeric(f, path, ("N", 3), sizes)
         missing[path] = _missing_rows(path, arrays[path])
-    for acc, gyr in (("/base/acc", "/base/gyr"), ("/target/acc", "/target/gyr")):
+    for acc, gyr in units:
         differ = np.flatnonzero(missing[acc] != missing[gyr])
         if differ.size:
             i = int(differ[0])
@@ -536,24 +560,47 @@ def _read_reference_quaternions(f, path: str, sizes: _Sizes) -> np.ndarray:
     return q
 
 
-def _read_reference(f, sizes: _Sizes, setup: Setup) -> Reference | None:
+def _read_reference(f, sizes: _Sizes, setup: Setup, trunk_only: bool) -> Reference | None:
     if _group(f, "/reference", required=False) is None:
         return None
     time = _read_numeric(f, "/reference/time", ("M",), sizes)
     _check_time("/reference/time", time, min_samples=1)
     # An optical reference loses markers: a missing sample is a row of NaN, as for the sensors.
-    p_tb = _read_numeric(f, "/reference/p_tb", ("M", 3), sizes)
-    _missing_rows("/reference/p_tb", p_tb)
-    q_bt = _read_reference_quaternions(f, "/reference/q_bt", sizes)
+    p_tb = q_bt = None
+    if trunk_only:
+        for name in _RELATIVE_REFERENCE:
+            if f"reference/{name}" in f:
+                raise InputError(f"/reference/{name}: present in {_TRUNK_ONLY}, expected only /reference/q_gb")
+    else:
+        p_tb = _read_numeric(f, "/reference/p_tb", ("M", 3), sizes)
+        _missing_rows("/reference/p_tb", p_tb)
+        q_bt = _read_reference_quaternions(f, "/reference/q_bt", sizes)
     q_gb = _read_reference_quaternions(f, "/reference/q_gb", sizes)
     true_setup = None
     if _group(f, "/reference/setup", required=False) is not None:
-        values = _read_setup_values(f, "/reference/setup", sizes, required=False)
+        values = _read_setup_values(f, "/reference/setup", sizes, required=False, trunk_only=trunk_only)
         true_setup = dataclasses.replace(setup, sigma=dict(setup.sigma), **values)
     return Reference(
         time=time, p_tb=p_tb, q_bt=q_bt, q_gb=q_gb, setup=true_setup,
         extra=_read_extra(f["/reference"], skip=_REFERENCE_CORE + ("setup",)),
+        valid=_read_valid(f, "/reference/valid", sizes),
     )
+
+
+def _read_valid(f, path: str, sizes: _Sizes) -> np.ndarray | None:
+    """An optional (M,) mask: booleans, or integers 0 and 1 (as MATLAB and some tools write them)."""
+    ds = _dataset(f, path, required=False)
+    if ds is None:
+        return None
+    if ds.dtype.kind not in "biu":
+        raise InputError(f"{path}: dtype {ds.dtype}, expected booleans")
+    _check_shape(path, ds.shape, [("M",)], sizes)
+    a = np.asarray(ds[()])
+    if a.dtype.kind != "b":
+        bad = np.flatnonzero((a != 0) & (a != 1))
+        if bad.size:
+            raise InputError(f"{path}: {a[bad[0]]} at index {bad[0]}, expected booleans (0 or 1)")
+    return a.astype(bool)
 
 
 # --------------------------------------------------------------------------- estimate reader
@@ -568,18 +615,41 @@ def _estimate_from_file(f: h5py.File) -> Estimate:
     sizes = _Sizes()
     time = _read_numeric(f, "/time", ("N",), sizes)
     _check_time("/time", time, min_samples=1)
+    # A trunk-only estimate has none of /p_tb, /v_tb, /q_bt; any other has all three.
+    relative = any(name in f for name in _RELATIVE_ESTIMATE)
+    if not relative and "cov/p_tb" in f:
+        raise InputError("/cov/p_tb: present without /p_tb (a trunk-only estimate has no relative position)")
     return Estimate(
         time=time,
-        p_tb=_read_checked(f, "/p_tb", ("N", 3), "finite", sizes),
-        v_tb=_read_checked(f, "/v_tb", ("N", 3), "finite", sizes),
-        q_bt=_read_checked(f, "/q_bt", ("N", 4), "quaternion", sizes),
+        p_tb=_read_checked(f, "/p_tb", ("N", 3), "finite", sizes, required=relative),
+        v_tb=_read_checked(f, "/v_tb", ("N", 3), "finite", sizes, required=relative),
+        q_bt=_read_checked(f, "/q_bt", ("N", 4), "quaternion", sizes, required=relative),
         q_gb=_read_checked(f, "/q_gb", ("N", 4), "quaternion", sizes),
         method=method,
         earth_field=_read_checked(f, "/earth_field", [("N", 3), (3,)], "finite", sizes),
-        cov_p_tb=_read_checked(f, "/cov/p_tb", ("N", 3, 3), "finite", sizes, required=False),
+        cov_p_tb=_read_covariance(f, "/cov/p_tb", sizes),
+        cov_q_gb=_read_covariance(f, "/cov/q_gb", sizes),
         extra=_read_extra(f, skip=_ESTIMATE_CORE),
         attrs=_other_attrs(f, ("format", "format_version", "method")),
     )
+
+
+def _read_covariance(f, path: str, sizes: _Sizes) -> np.ndarray | None:
+    """An optional (N, 3, 3) covariance: finite, symmetric, non-negative diagonal."""
+    cov = _read_checked(f, path, ("N", 3, 3), "finite", sizes, required=False)
+    if cov is None:
+        return None
+    diag = np.diagonal(cov, axis1=-2, axis2=-1)
+    if (diag < 0).any():
+        index = np.argwhere(diag < 0)[0]
+        raise InputError(f"{path}: variance {diag[tuple(index)]:.9g} at index {_index_str(index)}, "
+                         "expected non-negative values")
+    asym = np.abs(cov - np.swapaxes(cov, -1, -2)).max(axis=(-2, -1))
+    scale = np.abs(cov).max(axis=(-2, -1))
+    bad = np.flatnonzero(asym > 1e-6 * np.maximum(scale, np.finfo(float).tiny))
+    if bad.size:
+        raise InputError(f"{path}: not symmetric at index {bad[0]}")
+    return cov
 
 
 # --------------------------------------------------------------------------- writers
@@ -627,8 +697,9 @@ def _fill_recording(f: h5py.File, rec: Recording) -> None:
     _put(f, "time", rec.time)
     _put(f, "base/acc", rec.base_acc)
     _put(f, "base/gyr", rec.base_gyr)
-    _put(f, "target/acc", rec.target_acc)
-    _put(f, "target/gyr", rec.target_gyr)
+    if not rec.trunk_only:
+        _put(f, "target/acc", rec.target_acc)
+        _put(f, "target/gyr", rec.target_gyr)
     _put(f, "mag", rec.mag)
     f["mag"].attrs["unit"] = rec.setup.mag_unit
     _fill_setup(f, "setup", rec.setup)
@@ -649,7 +720,11 @@ def _fill_setup(f: h5py.File, group: str, setup: Setup) -> None:
 def _fill_reference(f: h5py.File, ref: Reference) -> None:
     f.require_group("reference")
     for name in _REFERENCE_CORE:
-        _put(f, f"reference/{name}", getattr(ref, name))
+        value = getattr(ref, name)
+        if name == "valid" and value is not None:
+            f.create_dataset("reference/valid", data=np.asarray(value, dtype=bool))
+        elif value is not None:
+            _put(f, f"reference/{name}", value)
     if ref.setup is not None:
         _fill_setup(f, "reference/setup", ref.setup)
     for name, value in ref.extra.items():
@@ -664,9 +739,11 @@ def _fill_estimate(f: h5py.File, est: Estimate) -> None:
     f.attrs["method"] = est.method
     _put_attrs(f, est.attrs, reserved=("format", "format_version", "method"))
     for name in ("time", "p_tb", "v_tb", "q_bt", "q_gb", "earth_field"):
-        _put(f, name, getattr(est, name))
-    if est.cov_p_tb is not None:
-        _put(f, "cov/p_tb", est.cov_p_tb)
+        if getattr(est, name) is not None:
+            _put(f, name, getattr(est, name))
+    for name in ("p_tb", "q_gb"):
+        if getattr(est, f"cov_{name}") is not None:
+            _put(f, f"cov/{name}", getattr(est, f"cov_{name}"))
     for name, value in est.extra.items():
         if any(name == s or name.startswith(s + "/") for s in _ESTIMATE_CORE):
             raise InputError(f"/{name}: Estimate.extra entry clashes with a format entry")

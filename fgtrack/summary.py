@@ -30,12 +30,15 @@ def summarize(rec: Recording, snr_threshold_db: float = SNR_THRESHOLD_DB) -> dic
     dict
         ``n_samples``, ``n_mag``, ``duration_s``, ``sample_period_s``,
         ``sample_rate_hz``, ``time_gaps``, ``mag_unit``, ``earth_field_uT``,
-        ``attrs``, ``dropouts`` (``base``, ``target``: one dict each; ``mag``:
-        a list over magnetometers; see :func:`dropout_stats`), ``saturation``
-        (None without ``mag_range``), ``snr`` and ``reference`` (None without one).
+        ``attrs``, ``trunk_only``, ``dropouts`` (``base``, ``target``: one
+        dict each, ``target`` None for a trunk-only recording; ``mag``: a list
+        over magnetometers; see :func:`dropout_stats`), ``saturation`` (None
+        without ``mag_range``), ``snr`` (None for a trunk-only recording: no
+        magnet) and ``reference`` (None without one).
     """
     dt = rec.dt
     return {
+        "trunk_only": rec.trunk_only,
         "n_samples": rec.n,
         "n_mag": rec.setup.n_mag,
         "duration_s": float(rec.time[-1] - rec.time[0]),
@@ -47,11 +50,12 @@ def summarize(rec: Recording, snr_threshold_db: float = SNR_THRESHOLD_DB) -> dic
         "attrs": {k: _jsonable(v) for k, v in rec.attrs.items()},
         "dropouts": {
             "base": dropout_stats(missing_rows(rec.base_acc) | missing_rows(rec.base_gyr), dt),
-            "target": dropout_stats(missing_rows(rec.target_acc) | missing_rows(rec.target_gyr), dt),
+            "target": (None if rec.trunk_only
+                       else dropout_stats(missing_rows(rec.target_acc) | missing_rows(rec.target_gyr), dt)),
             "mag": [dropout_stats(m, dt) for m in missing_rows(rec.mag).T],
         },
         "saturation": _saturation_summary(rec.mag, rec.setup.mag_range),
-        "snr": _snr_summary(snr_db(rec.mag, rec.setup), snr_threshold_db),
+        "snr": None if rec.trunk_only else _snr_summary(snr_db(rec.mag, rec.setup), snr_threshold_db),
         "reference": _reference_summary(rec.reference, rec.setup),
     }
 
@@ -171,21 +175,23 @@ def _saturation_summary(mag: np.ndarray, mag_range: float | None) -> dict | None
 
 
 def _reference_summary(ref: Reference | None, setup: Setup) -> dict | None:
+    """Reference statistics; a trunk-only reference (no magnet) has ``distance_m`` None."""
     if ref is None:
         return None
-    dist = magnet_distances(ref, setup)
-    return {
+    summary = {
         "n_samples": int(ref.time.shape[0]),
         "duration_s": float(ref.time[-1] - ref.time[0]),
         "true_setup": ref.setup is not None,
         "extra": sorted(ref.extra),
-        "distance_m": {
-            "mag": [_stats(d) for d in dist.T],
-            "nearest": _stats(np.min(dist, axis=1)),
-        },
+        "distance_m": None,
         # An optical reference drops markers: NaN rows are allowed and left out of the statistics.
-        "missing_samples": int(np.sum(~np.all(np.isfinite(ref.p_tb), axis=1))),
+        "missing_samples": int(np.sum(~np.all(np.isfinite(ref.q_gb if ref.p_tb is None else ref.p_tb), axis=1))),
+        "valid_samples": None if ref.valid is None else int(np.sum(ref.valid)),
     }
+    if ref.p_tb is not None:
+        dist = magnet_distances(ref, setup)
+        summary["distance_m"] = {"mag": [_stats(d) for d in dist.T], "nearest": _stats(np.min(dist, axis=1))}
+    return summary
 
 
 def _stats(x: np.ndarray) -> dict:

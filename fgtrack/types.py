@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fgtrack.errors import InputError
+
 #: Standard gravity [m/s^2], the default of ``/setup/gravity``.
 GRAVITY = 9.81
 
@@ -25,12 +27,13 @@ class Setup:
         p^b_l, magnetometer l's position in the base frame.
     mag_orientation : (L, 4) array
         q_bl, magnetometer l's orientation w.r.t. the base (identity if absent in the file).
-    magnet_position : (3,) array, m
-        p^t_m, the magnet's centre in the target frame.
-    magnet_orientation : (4,) array
-        q_tm (identity if absent in the file).
-    magnet_moment : (3,) array, A m^2
-        Dipole moment in the magnet frame.
+    magnet_position : (3,) array or None, m
+        p^t_m, the magnet's centre in the target frame; None in a trunk-only
+        recording (no hand unit, no magnet).
+    magnet_orientation : (4,) array or None
+        q_tm (identity if absent in the file; None when there is no magnet).
+    magnet_moment : (3,) array or None, A m^2
+        Dipole moment in the magnet frame; None when there is no magnet.
     earth_field_uT : float, uT
         Norm of the local earth field.
     mag_unit : str
@@ -45,8 +48,8 @@ class Setup:
     """
 
     mag_position: np.ndarray
-    magnet_position: np.ndarray
-    magnet_moment: np.ndarray
+    magnet_position: np.ndarray | None
+    magnet_moment: np.ndarray | None
     earth_field_uT: float
     mag_unit: str = "normalized"
     mag_orientation: np.ndarray | None = None
@@ -61,13 +64,23 @@ class Setup:
         if self.mag_orientation is None:
             self.mag_orientation = np.tile([1.0, 0.0, 0.0, 0.0], (L, 1))
         self.mag_orientation = np.asarray(self.mag_orientation, dtype=float).reshape(L, 4)
-        if self.magnet_orientation is None:
-            self.magnet_orientation = np.array([1.0, 0.0, 0.0, 0.0])
-        self.magnet_orientation = np.asarray(self.magnet_orientation, dtype=float).reshape(4)
-        self.magnet_position = np.asarray(self.magnet_position, dtype=float).reshape(3)
-        self.magnet_moment = np.asarray(self.magnet_moment, dtype=float).reshape(3)
+        if (self.magnet_position is None) != (self.magnet_moment is None):
+            raise InputError("setup: magnet_position and magnet_moment must both be given or both be None")
+        if self.has_magnet:
+            if self.magnet_orientation is None:
+                self.magnet_orientation = np.array([1.0, 0.0, 0.0, 0.0])
+            self.magnet_orientation = np.asarray(self.magnet_orientation, dtype=float).reshape(4)
+            self.magnet_position = np.asarray(self.magnet_position, dtype=float).reshape(3)
+            self.magnet_moment = np.asarray(self.magnet_moment, dtype=float).reshape(3)
+        else:
+            self.magnet_orientation = None
         self.earth_field_uT = float(self.earth_field_uT)
         self.gravity = float(self.gravity)
+
+    @property
+    def has_magnet(self) -> bool:
+        """True when the setup has a magnet on a hand unit (False for a trunk-only recording)."""
+        return self.magnet_position is not None
 
     @property
     def n_mag(self) -> int:
@@ -106,24 +119,31 @@ class Setup:
 class Reference:
     """Reference trajectory (``/reference``): optical system or simulation truth.
 
+    A missing sample is a row of NaN. A trunk-only recording's reference has
+    ``p_tb = q_bt = None``.
+
     Attributes
     ----------
     time : (M,) array, s
-    p_tb : (M, 3) array, m
-    q_bt : (M, 4) array
+    p_tb : (M, 3) array or None, m
+    q_bt : (M, 4) array or None
     q_gb : (M, 4) array
     setup : Setup or None
         True setup values (simulations only, ``/reference/setup``).
     extra : dict
         Further truth datasets a simulator may add (e.g. ``v_tb``, biases).
+    valid : (M,) bool array or None
+        ``/reference/valid``: the samples that count for error metrics (e.g. a
+        dataset's movement phases); None means every sample counts.
     """
 
     time: np.ndarray
-    p_tb: np.ndarray
-    q_bt: np.ndarray
+    p_tb: np.ndarray | None
+    q_bt: np.ndarray | None
     q_gb: np.ndarray
     setup: Setup | None = None
     extra: dict = field(default_factory=dict)
+    valid: np.ndarray | None = None
 
 
 @dataclass
@@ -135,6 +155,8 @@ class Recording:
     time : (N,) array, s
     base_acc, target_acc : (N, 3) arrays, m/s^2, specific force in the IMU's frame
     base_gyr, target_gyr : (N, 3) arrays, rad/s
+        ``target_acc = target_gyr = None`` in a trunk-only recording (no
+        ``/target``: the base unit alone, e.g. a 9-axis IMU).
     mag : (N, L, 3) array, unit ``setup.mag_unit``, in each magnetometer's frame
     setup : Setup
     reference : Reference or None
@@ -145,8 +167,8 @@ class Recording:
     time: np.ndarray
     base_acc: np.ndarray
     base_gyr: np.ndarray
-    target_acc: np.ndarray
-    target_gyr: np.ndarray
+    target_acc: np.ndarray | None
+    target_gyr: np.ndarray | None
     mag: np.ndarray
     setup: Setup
     reference: Reference | None = None
@@ -155,6 +177,11 @@ class Recording:
     @property
     def n(self) -> int:
         return self.time.shape[0]
+
+    @property
+    def trunk_only(self) -> bool:
+        """True when the recording holds the base unit alone (no ``/target``, no magnet)."""
+        return self.target_acc is None
 
     @property
     def dt(self) -> float:
@@ -179,12 +206,18 @@ class Estimate:
     Attributes
     ----------
     time : (N,) array, s
-    p_tb, v_tb : (N, 3) arrays, m and m/s, in frame b
-    q_bt, q_gb : (N, 4) arrays
+    p_tb, v_tb : (N, 3) arrays or None, m and m/s, in frame b
+        None in an estimate of a trunk-only recording.
+    q_bt : (N, 4) array or None
+        None in an estimate of a trunk-only recording.
+    q_gb : (N, 4) array
     method : str
         ``"ekf"``, ``"smoother"``, ...
     earth_field : (N, 3) or (3,) array, unit of the recording's /mag
     cov_p_tb : (N, 3, 3) array or None, m^2
+    cov_q_gb : (N, 3, 3) array or None, rad^2
+        Covariance of the error angle of R_gb as a right perturbation
+        (R_gb,true = R_gb Exp(delta), delta in frame b).
     extra : dict
         Further named datasets (biases, calibration, diagnostics) written as they are.
     attrs : dict
@@ -192,12 +225,18 @@ class Estimate:
     """
 
     time: np.ndarray
-    p_tb: np.ndarray
-    v_tb: np.ndarray
-    q_bt: np.ndarray
+    p_tb: np.ndarray | None
+    v_tb: np.ndarray | None
+    q_bt: np.ndarray | None
     q_gb: np.ndarray
     method: str
     earth_field: np.ndarray
     cov_p_tb: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
     attrs: dict = field(default_factory=dict)
+    cov_q_gb: np.ndarray | None = None
+
+    @property
+    def trunk_only(self) -> bool:
+        """True for an estimate of the trunk's orientation alone (no ``/p_tb``, ``/v_tb``, ``/q_bt``)."""
+        return self.p_tb is None

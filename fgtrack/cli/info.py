@@ -38,11 +38,13 @@ def run(args) -> int:
 
 def format_summary(s: dict, path: str) -> list[str]:
     """The human-readable summary, one string per line."""
-    lines = [f"{path}: valid fgtrack recording"]
+    kind = "trunk only (base unit alone: no /target, no magnet)" if s["trunk_only"] else "base, target and magnet"
+    lines = [f"{path}: valid fgtrack recording, {kind}"]
     lines += _format_overview(s)
     lines += _format_dropouts(s)
     lines += _format_saturation(s["saturation"])
-    lines += _format_snr(s["snr"])
+    if s["snr"] is not None:
+        lines += _format_snr(s["snr"])
     lines += _format_reference(s["reference"])
     return lines
 
@@ -64,7 +66,9 @@ def _format_overview(s: dict) -> list[str]:
 
 
 def _format_dropouts(s: dict) -> list[str]:
-    rows = [("base IMU", s["dropouts"]["base"]), ("target IMU", s["dropouts"]["target"])]
+    rows = [("base IMU", s["dropouts"]["base"])]
+    if s["dropouts"]["target"] is not None:
+        rows.append(("target IMU", s["dropouts"]["target"]))
     rows += [(_mag_name(l), d) for l, d in enumerate(s["dropouts"]["mag"])]
     lines = [f"dropouts         {'missing':>8} {'%':>7} {'longest gap':>12}"]
     for name, d in rows:
@@ -97,11 +101,17 @@ def _format_reference(ref: dict | None) -> list[str]:
     if ref is None:
         return ["reference        none"]
     setup = "true setup values" if ref["true_setup"] else "setup values"
-    lines = [f"reference        M = {ref['n_samples']} over {ref['duration_s']:.3f} s (distances use the {setup})"]
+    what = "q_gb only" if ref["distance_m"] is None else f"distances use the {setup}"
+    lines = [f"reference        M = {ref['n_samples']} over {ref['duration_s']:.3f} s ({what})"]
     if ref.get("missing_samples"):
-        lines.append(f"  missing        {ref['missing_samples']} samples (NaN rows, left out of the distances)")
+        left_out = "error metrics" if ref["distance_m"] is None else "distances"
+        lines.append(f"  missing        {ref['missing_samples']} samples (NaN rows, left out of the {left_out})")
+    if ref.get("valid_samples") is not None:
+        lines.append(f"  valid          {ref['valid_samples']} samples count for error metrics (/reference/valid)")
     if ref["extra"]:
         lines.append("  extra          " + ", ".join(ref["extra"]))
+    if ref["distance_m"] is None:
+        return lines
     lines.append(f"distance magnet to magnetometer [m] {'min':>8} {'median':>8} {'max':>8}")
     rows = [(_mag_name(l), d) for l, d in enumerate(ref["distance_m"]["mag"])]
     rows.append(("nearest", ref["distance_m"]["nearest"]))
