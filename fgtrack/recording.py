@@ -100,8 +100,10 @@ def read_recording(path, check_units: bool = True) -> Recording:
     ----------
     path : str or os.PathLike
     check_units : bool
-        Also refuse likely unit mistakes (gyroscope in deg/s, accelerometer in
-        g, mislabelled magnetometer unit; see :mod:`fgtrack.plausibility`).
+        Also refuse values that cannot be in their stated unit (gyroscope in
+        deg/s, accelerometer in g, mislabelled magnetometer unit) and warn
+        (:class:`fgtrack.plausibility.UnitWarning`) about merely unusual ones;
+        see :mod:`fgtrack.plausibility`. False turns the check off.
 
     Returns
     -------
@@ -116,7 +118,7 @@ def read_recording(path, check_units: bool = True) -> Recording:
     ------
     InputError
         If the file is missing, not HDF5, anything in it breaks the format, or
-        (with ``check_units``) its values look recorded in the wrong units.
+        (with ``check_units``) its values cannot be in their stated units.
     """
     rec = _read_file(path, _recording_from_file)
     if check_units:

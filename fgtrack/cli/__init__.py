@@ -3,7 +3,9 @@
 Each subcommand lives in its own module of this package with two functions,
 ``register(subparsers)`` (adds its parser and sets ``func``) and the function it
 sets. A user error (``InputError``, a missing file, a bad option) exits with
-status 2 and one line on stderr; Ctrl-C exits with status 130 and no traceback.
+status 2 and one line on stderr; a warning (e.g. an unusual value for its unit)
+is one line ``fgtrack COMMAND: warning: ...`` on stderr; Ctrl-C exits with status
+130 and no traceback.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import warnings
 
 from fgtrack.errors import InputError
 
@@ -40,14 +43,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def add_unit_check_option(parser) -> None:
+    """The ``--no-unit-check`` flag of every command that reads a recording (``args.no_unit_check``)."""
+    parser.add_argument("--no-unit-check", action="store_true",
+                        help="skip the check for unit mistakes (gyroscope in deg/s, accelerometer in g, "
+                             "mislabelled magnetometer unit); see fgtrack.plausibility")
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+
+    def show(message, category, *_args, **_kwargs):
+        print(f"fgtrack {args.command}: warning: {message}", file=sys.stderr)
+
     try:
-        return int(args.func(args) or 0)
+        with warnings.catch_warnings():
+            warnings.showwarning = show
+            return int(args.func(args) or 0)
     except InputError as exc:
         print(f"fgtrack {args.command}: error: {exc}", file=sys.stderr)
         return 2

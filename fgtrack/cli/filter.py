@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 
+from fgtrack.cli import add_unit_check_option
 from fgtrack.ekf import EkfOptions, run_ekf
 from fgtrack.errors import InputError
 from fgtrack.recording import read_recording, write_estimate
@@ -30,6 +31,7 @@ def register(subparsers) -> None:
     parser.add_argument("--kinematics", choices=("full", "paper"), default="full",
                         help="relative acceleration with the rotating-frame terms (full, default) or as "
                              "the paper's eq. 19 (paper)")
+    add_unit_check_option(parser)
     parser.set_defaults(func=run)
 
 
@@ -52,7 +54,10 @@ def parse_indices(text: str | None) -> tuple | None:
 def run(args) -> int:
     """Read ``args.recording``, filter it, write ``args.output``; 0 on success."""
     mags = parse_indices(args.magnetometers)
-    rec = read_recording(args.recording)
+    rec = read_recording(args.recording, check_units=not args.no_unit_check)
+    if rec.trunk_only:
+        raise InputError(f"{args.recording}: a trunk-only recording (no /target); the EKF estimates the hand's "
+                         "pose and needs the hand unit and its magnet")
     if mags is not None and any(m >= rec.setup.n_mag for m in mags):
         raise InputError(f"--magnetometers {args.magnetometers}: the recording has magnetometers "
                          f"0..{rec.setup.n_mag - 1}")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 
+from fgtrack.cli import add_unit_check_option
 from fgtrack.recording import read_recording
 from fgtrack.summary import summarize
 
@@ -23,12 +24,13 @@ def register(subparsers) -> None:
     )
     parser.add_argument("recording", metavar="RECORDING", help="recording file (.h5)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_unit_check_option(parser)
     parser.set_defaults(func=run)
 
 
 def run(args) -> int:
     """Read and validate ``args.recording``, print its summary; 0 on success."""
-    summary = summarize(read_recording(args.recording))
+    summary = summarize(read_recording(args.recording, check_units=not args.no_unit_check))
     if args.json:
         print(json.dumps(summary, indent=2, allow_nan=False))
     else:

@@ -29,6 +29,9 @@ def register(subparsers) -> None:
     parser.add_argument("--skip", type=float, default=0.0, metavar="S",
                         help="start the plot this many seconds after the start (default 0)")
     parser.add_argument("--title", default=None, help="figure title (default: the recording's file name)")
+    from fgtrack.cli import add_unit_check_option
+
+    add_unit_check_option(parser)
     parser.set_defaults(func=run)
 
 
@@ -49,7 +52,7 @@ def run(args) -> int:
         raise InputError(f"{args.output}: unknown figure format {ext or '(none)'!r}, expected .png, .pdf or .svg")
     if args.skip < 0:
         raise InputError(f"--skip: {args.skip:g}, expected >= 0")
-    rec = read_recording(args.recording)
+    rec = read_recording(args.recording, check_units=not args.no_unit_check)
     if rec.time[-1] - rec.time[0] <= args.skip:
         raise InputError(f"--skip {args.skip:g}: longer than the recording ({rec.time[-1] - rec.time[0]:.3g} s)")
     ests = [read_estimate(p) for p in args.estimates]

@@ -36,6 +36,9 @@ def register(subparsers) -> None:
                         help="carry over the calibration of an earlier smoothed trial of the same setup (an estimate "
                         "written with --covariance): its posterior replaces the /setup/sigma priors")
     parser.add_argument("--verbose", action="store_true", help="print one line per iteration")
+    from fgtrack.cli import add_unit_check_option
+
+    add_unit_check_option(parser)
     parser.set_defaults(func=run)
 
 
@@ -66,7 +69,12 @@ def run(args) -> int:
     options = SmootherOptions(magnetometers=parse_magnetometers(args.magnetometers), lag=args.lag,
                               covariance=args.covariance, calibrate=args.calibrate, verbose=args.verbose,
                               calibration_prior=prior, **spacing)
-    rec = read_recording(args.recording)
+    rec = read_recording(args.recording, check_units=not args.no_unit_check)
+    if rec.trunk_only:
+        from fgtrack.errors import InputError
+
+        raise InputError(f"{args.recording}: a trunk-only recording (no /target); the smoother estimates the "
+                         "hand's pose and needs the hand unit and its magnet")
     est = run_smoother(rec, options)
     write_estimate(args.output, est)
     a = est.attrs
