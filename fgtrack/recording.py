@@ -463,6 +463,8 @@ def _recording_from_file(f: h5py.File) -> Recording:
     _check_time("/time", time, min_samples=2)
     values = _read_setup_values(f, "/setup", sizes, required=True, trunk_only=trunk_only)
     values["sigma"] = _read_sigma(f, sizes)
+    if trunk_only:  # no magnet, so no uncertainty of one
+        values["sigma"] = {k: v for k, v in values["sigma"].items() if not k.startswith("magnet_")}
     imu = _read_imus(f, sizes, trunk_only)
     mag, unit = _read_mag(f, sizes)
     setup = Setup(mag_unit=unit, **{"magnet_position": None, "magnet_moment": None, **values})
@@ -706,7 +708,8 @@ def _fill_recording(f: h5py.File, rec: Recording) -> None:
     f["mag"].attrs["unit"] = rec.setup.mag_unit
     _fill_setup(f, "setup", rec.setup)
     for key, value in rec.setup.sigma.items():
-        _put(f, f"setup/sigma/{key}", value)
+        if rec.setup.has_magnet or not key.startswith("magnet_"):
+            _put(f, f"setup/sigma/{key}", value)
     if rec.reference is not None:
         _fill_reference(f, rec.reference)
 

@@ -227,3 +227,50 @@ def test_info_says_trunk_only(rec_file, capsys):
     s = json.loads(capsys.readouterr().out)
     assert s["trunk_only"] is True and s["dropouts"]["target"] is None and s["snr"] is None
     assert s["reference"]["distance_m"] is None and s["reference"]["valid_samples"] == 250
+
+
+# --------------------------------------------------------------------------- simulator
+
+
+def test_simulated_trunk_only_is_the_base_unit_of_the_full_trial():
+    from fgtrack.simulation import SimulationOptions, simulate, simulate_trunk_only
+
+    options = SimulationOptions(condition=2, seed=4, duration=6.0, rate=2000 / 7)
+    full, trunk = simulate(options), simulate_trunk_only(options)
+    assert trunk.trunk_only and not trunk.setup.has_magnet and trunk.reference.p_tb is None
+    assert trunk.dt == pytest.approx(0.0035)
+    for name in ("time", "base_acc", "base_gyr"):
+        np.testing.assert_array_equal(getattr(trunk, name), getattr(full, name), err_msg=name)
+    np.testing.assert_array_equal(trunk.reference.q_gb, full.reference.q_gb)
+    np.testing.assert_array_equal(np.isnan(trunk.mag), np.isnan(full.mag))
+    assert sorted(trunk.reference.extra) == ["base_acc_bias", "base_gyr_bias", "earth_field", "mag_calibration"]
+    assert not any(k.startswith("magnet_") for k in trunk.setup.sigma)
+
+
+def test_ideal_trunk_only_magnetometer_reads_the_earth_field_in_frame_b():
+    from fgtrack.simulation import SimulationOptions, simulate_trunk_only
+
+    rec = simulate_trunk_only(SimulationOptions(condition=3, seed=2, duration=4.0, rate=2000 / 7, n_mag=1,
+                                                mag_unit="uT", ideal=True))
+    R_bg = np.swapaxes(quat_to_rot(rec.reference.q_gb), -1, -2)
+    expected = np.einsum("nij,nj->ni", R_bg, rec.reference.extra["earth_field"])
+    np.testing.assert_allclose(rec.mag[:, 0], expected, atol=1e-9)
+    assert np.linalg.norm(rec.mag[0, 0]) == pytest.approx(rec.setup.earth_field_uT)
+
+
+def test_simulate_cli_trunk_only_at_any_rate(tmp_path, capsys):
+    path = tmp_path / "t.h5"
+    assert main(["simulate", "--condition", "2", "--seed", "1", "--duration", "3", "--trunk-only",
+                 "--rate", "285.7142857", "--magnetometers", "1", "--unit", "uT", "-o", str(path)]) == 0
+    assert "285.7 Hz" in capsys.readouterr().out
+    rec = read_recording(path)
+    assert rec.trunk_only and rec.n == 857 and rec.dt == pytest.approx(0.0035, rel=1e-6)
+    assert rec.setup.n_mag == 1 and np.all(rec.setup.mag_position == 0)
+    assert main(["simulate", "--condition", "1", "--seed", "1", "--trunk-only", "--out-of-reach", "1:1",
+                 "-o", str(tmp_path / "x.h5")]) == 2
+    assert "out-of-reach fault" in capsys.readouterr().err
+
+
+def test_filter_refuses_a_trunk_only_recording(rec_file, tmp_path, capsys):
+    assert main(["filter", str(rec_file), "-o", str(tmp_path / "e.h5")]) == 2
+    assert "trunk-only recording (no /target)" in capsys.readouterr().err

@@ -38,6 +38,11 @@ def register(subparsers) -> None:
     parser.add_argument("--ideal", action="store_true",
                         help="no sensor errors, dipole field, exact setup (for testing estimators)")
     parser.add_argument("--unit", default="normalized", help="unit of /mag: normalized (default) or uT")
+    parser.add_argument("--rate", type=float, default=60.0, metavar="HZ",
+                        help="sample rate in Hz (default 60; any rate, e.g. 285.714 for a 2000/7 Hz IMU)")
+    parser.add_argument("--trunk-only", action="store_true",
+                        help="the base unit alone (its IMU and magnetometers; no hand unit, no magnet), "
+                        "with the truth /reference/q_gb; --magnetometers 1 is a 9-axis IMU")
     faults = parser.add_argument_group("faults", "inject sensor faults and disturbances (times in s, inside the trial)")
     faults.add_argument("--packet-loss", metavar="RATE", help="share of samples each unit loses, 0 <= RATE < 0.5 "
                         "(replaces the default 0.01)")
@@ -55,12 +60,12 @@ def register(subparsers) -> None:
 def run(args) -> int:
     """Simulate, write ``args.output`` and print a one-line summary; 0 on success."""
     from fgtrack.recording import write_recording
-    from fgtrack.simulation import SimulationOptions, simulate
+    from fgtrack.simulation import SimulationOptions, simulate, simulate_trunk_only
 
     options = SimulationOptions(condition=args.condition, seed=args.seed, duration=args.duration,
-                                n_mag=args.magnetometers, mag_unit=args.unit, ideal=args.ideal,
+                                rate=args.rate, n_mag=args.magnetometers, mag_unit=args.unit, ideal=args.ideal,
                                 faults=fault_options(args), lab_seed=args.lab_seed)
-    rec = simulate(options)
+    rec = simulate_trunk_only(options) if args.trunk_only else simulate(options)
     write_recording(args.output, rec)
     print(summary_line(args.output, rec))
     return 0
@@ -103,16 +108,22 @@ def summary_line(path: str, rec) -> str:
     """One line describing a simulated recording: what, how long, signal and dropouts."""
     from fgtrack.models.magnetic import snr_db
 
-    y = rec.mag if rec.setup.mag_unit == "normalized" else rec.mag / rec.setup.earth_field_uT
-    with np.errstate(invalid="ignore"):
-        best = np.nanmax(np.where(np.isnan(y[..., 0]), -np.inf, snr_db(y)), axis=1)
     lost = np.mean(np.isnan(rec.base_gyr[:, 0]))
     a = rec.attrs
     kind = "ideal" if a["ideal"] else "realistic"
+    if rec.trunk_only:
+        signal = "trunk only (no hand unit, no magnet)"
+    else:
+        y = rec.mag if rec.setup.mag_unit == "normalized" else rec.mag / rec.setup.earth_field_uT
+        with np.errstate(invalid="ignore"):
+            best = np.nanmax(np.where(np.isnan(y[..., 0]), -np.inf, snr_db(y)), axis=1)
+        signal = f"best SNR above 0.5 dB {100 * np.mean(best > 0.5):.1f}% of samples"
+    rate = 1.0 / rec.dt
+    digits = 0 if abs(rate - round(rate)) < 1e-6 * rate else 1
     return (f"{path}: condition {a['condition']}, seed {a['seed']}, {kind}, {rec.n} samples "
-            f"({rec.time[-1] - rec.time[0] + rec.dt:.1f} s at {1.0 / rec.dt:.0f} Hz), L={rec.setup.n_mag} "
-            f"magnetometers ({rec.setup.mag_unit}), best SNR above 0.5 dB {100 * np.mean(best > 0.5):.1f}% "
-            f"of samples, base IMU lost {100 * lost:.1f}%" + _fault_summary(a))
+            f"({rec.time[-1] - rec.time[0] + rec.dt:.1f} s at {rate:.{digits}f} Hz), "
+            f"L={rec.setup.n_mag} magnetometers ({rec.setup.mag_unit}), {signal}, "
+            f"base IMU lost {100 * lost:.1f}%" + _fault_summary(a))
 
 
 def _fault_summary(attrs: dict) -> str:

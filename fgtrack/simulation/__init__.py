@@ -212,12 +212,13 @@ def _mag_data(truth: MotionTruth, setup: Setup, options: SimulationOptions, stre
     G = field_gradient(o, streams.gradient)
     B_g = _earth_field_at(truth, setup, lab, G)                                   # (N, L, 3) uT
     earth_b = np.einsum("nji,nlj->nli", truth.R_gb, B_g)                          # R_gb^T B_g
-    R_tm = quat_to_rot(setup.magnet_orientation)
-    R_bm = truth.R_bt @ R_tm
-    p_mb = truth.p_tb + truth.R_bt @ setup.magnet_position
-    magnet_b = magnet_field_b(setup.mag_position, p_mb, R_bm, setup.magnet_moment, o.field_model,
-                              lab.magnet_diameter, lab.magnet_height, lab.magnet_polarization)
-    total = earth_b + magnet_b
+    total = earth_b
+    if setup.has_magnet:
+        R_tm = quat_to_rot(setup.magnet_orientation)
+        R_bm = truth.R_bt @ R_tm
+        p_mb = truth.p_tb + truth.R_bt @ setup.magnet_position
+        total = total + magnet_field_b(setup.mag_position, p_mb, R_bm, setup.magnet_moment, o.field_model,
+                                       lab.magnet_diameter, lab.magnet_height, lab.magnet_polarization)
     disturbance = None
     faults = options.faults
     if faults.disturbance is not None:
@@ -239,6 +240,8 @@ def _apply_packet_loss(arrays: dict, mag: np.ndarray, opts: PacketLossOptions, r
     """NaN rows where a unit lost a sample: base IMU with magnetometer 0, hand IMU, magnetometers 1..L-1.
 
     ``gap`` (N,) bool: samples every unit lost (the gap fault), on top of the packet loss.
+    Without target arrays (trunk-only) the hand's losses are drawn all the same,
+    so the base unit loses the same samples as in the full trial.
     """
     n, L = mag.shape[:2]
     gap = np.zeros(n, dtype=bool) if gap is None else gap
@@ -249,7 +252,8 @@ def _apply_packet_loss(arrays: dict, mag: np.ndarray, opts: PacketLossOptions, r
     for name in ("base_acc", "base_gyr"):
         arrays[name] = np.where(base[:, None], np.nan, arrays[name])
     for name in ("target_acc", "target_gyr"):
-        arrays[name] = np.where(target[:, None], np.nan, arrays[name])
+        if name in arrays:
+            arrays[name] = np.where(target[:, None], np.nan, arrays[name])
     lost = np.stack(mags, axis=1)                                                 # (N, L)
     arrays["mag"] = np.where(lost[:, :, None], np.nan, mag)
     return arrays
@@ -293,6 +297,45 @@ def simulate(options: SimulationOptions) -> Recording:
     InputError
         For invalid options.
     """
+    return _simulate(options, trunk_only=False)
+
+
+def simulate_trunk_only(options: SimulationOptions) -> Recording:
+    """Simulate the base unit of a trial alone: its IMU and magnetometers, no hand unit, no magnet.
+
+    The trunk's motion, the base IMU's errors, the magnetometers' calibration
+    residuals, noise and packet loss are those of :func:`simulate` for the same
+    options; the magnetometers read the earth field (and an injected
+    disturbance) without the magnet's field. Any ``options.rate`` works (e.g.
+    2000/7 Hz, the rate of a 9-axis IMU); ``options.n_mag = 1`` is a 9-axis
+    IMU (magnetometer 0 at the origin of frame b).
+
+    Returns
+    -------
+    Recording
+        A trunk-only recording (``rec.trunk_only``): ``target_acc =
+        target_gyr = None``, no magnet in ``setup`` (nor its sigmas), and the
+        truth in ``reference``: ``q_gb``, ``setup`` (true), ``extra`` with
+        ``base_gyr_bias``, ``base_acc_bias``, ``earth_field`` and
+        ``mag_calibration`` (as in :func:`simulate`, and ``mag_disturbance``
+        with the disturbance fault). ``attrs`` as in :func:`simulate`.
+
+    Raises
+    ------
+    InputError
+        For invalid options, and for the out-of-reach fault (it moves the hand).
+    """
+    if options.faults.out_of_reach is not None:
+        raise InputError("out-of-reach fault: moves the hand, which a trunk-only simulation does not have")
+    return _simulate(options, trunk_only=True)
+
+
+def _without_magnet(setup: Setup) -> Setup:
+    sigma = {k: v for k, v in setup.sigma.items() if not k.startswith("magnet_")}
+    return dataclasses.replace(setup, magnet_position=None, magnet_moment=None, magnet_orientation=None, sigma=sigma)
+
+
+def _simulate(options: SimulationOptions, trunk_only: bool) -> Recording:
     options.validate()
     if options.ideal:
         options = options.ideal_copy()
@@ -321,17 +364,19 @@ def simulate(options: SimulationOptions) -> Recording:
     range_uT = mag_opts.range_uT if faults.mag_range is None else float(faults.mag_range)
     mag_range = None if range_uT is None else k * range_uT
     setup_true = true_setup(options.n_mag, lab, options.mag_unit, streams.mag_build, mag_range)
-    if _min_magnet_distance(truth, setup_true) < MIN_MAGNET_DISTANCE:
+    if not trunk_only and _min_magnet_distance(truth, setup_true) < MIN_MAGNET_DISTANCE:
         raise InputError(f"motion options put the magnet closer than {MIN_MAGNET_DISTANCE} m to a magnetometer")
     setup_file = measured_setup(setup_true, options.setup_errors, streams.setup_errors, mag_opts.gain_sigma)
+    if trunk_only:  # after the draws of the full trial, so that everything else stays as it is there
+        setup_true, setup_file = _without_magnet(setup_true), _without_magnet(setup_file)
 
     imu = _imu_data(truth, options.imu, options.rate, streams.imu, streams.imu_scale)
     mag, earth_field, A, disturbance = _mag_data(truth, setup_true, options, streams, fault_rng)
     loss = options.packet_loss
     if faults.packet_loss is not None:
         loss = dataclasses.replace(loss, enabled=True, rate=float(faults.packet_loss))
-    data = _apply_packet_loss({key: imu[key] for key in ("base_acc", "base_gyr", "target_acc", "target_gyr")},
-                              mag, loss, streams.loss, gap_mask(time, faults.gap))
+    units = ("base_acc", "base_gyr") if trunk_only else ("base_acc", "base_gyr", "target_acc", "target_gyr")
+    data = _apply_packet_loss({key: imu[key] for key in units}, mag, loss, streams.loss, gap_mask(time, faults.gap))
 
     reference = Reference(
         time=time, p_tb=truth.p_tb, q_bt=rot_to_quat(truth.R_bt), q_gb=rot_to_quat(truth.R_gb),
@@ -346,6 +391,11 @@ def simulate(options: SimulationOptions) -> Recording:
     )
     if disturbance is not None:
         reference.extra["mag_disturbance"] = disturbance
+    if trunk_only:
+        reference.p_tb = reference.q_bt = None
+        for key in ("v_tb", "target_gyr_bias", "target_acc_bias"):
+            del reference.extra[key]
+        data.update(target_acc=None, target_gyr=None)
     attrs = {
         "condition": int(options.condition), "seed": int(options.seed),
         **({} if options.lab_seed is None else {"lab_seed": int(options.lab_seed)}), "simulator": SIMULATOR_NAME,
@@ -357,5 +407,5 @@ def simulate(options: SimulationOptions) -> Recording:
 
 __all__ = [
     "FaultOptions", "ImuErrorOptions", "LabSetup", "MagnetometerErrorOptions", "MotionOptions", "PacketLossOptions",
-    "SetupErrorOptions", "SimulationOptions", "simulate",
+    "SetupErrorOptions", "SimulationOptions", "simulate", "simulate_trunk_only",
 ]
