@@ -18,7 +18,7 @@ import warnings
 from fgtrack.errors import InputError
 
 #: Subcommand modules, in the order ``fgtrack --help`` lists them.
-COMMANDS = ["demo", "simulate", "info", "filter", "smooth", "evaluate", "plot", "reproduce"]
+COMMANDS = ["demo", "simulate", "import_data", "info", "filter", "smooth", "evaluate", "plot", "reproduce"]
 
 
 class _Parser(argparse.ArgumentParser):

@@ -63,8 +63,15 @@ def _format_overview(s: dict) -> list[str]:
         f"  magnetometers  L = {s['n_mag']}, unit {s['mag_unit']}, earth field {s['earth_field_uT']:g} uT",
     ]
     if s["attrs"]:
-        lines.append("  attributes     " + ", ".join(f"{k}={v}" for k, v in s["attrs"].items()))
+        lines.append("  attributes     " + ", ".join(f"{k}={_short(v)}" for k, v in s["attrs"].items()))
     return lines
+
+
+def _short(value, width: int = 60) -> str:
+    """An attribute's value on one line: its first line, cut to ``width`` characters."""
+    text = str(value)
+    first = text.splitlines()[0] if text else text
+    return first[:width] + "..." if len(first) > width or first != text else first
 
 
 def _format_dropouts(s: dict) -> list[str]:
