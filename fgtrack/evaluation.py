@@ -7,6 +7,10 @@ Error definitions follow Kortier et al. (Experimental methods / Results):
 - **relative orientation error**: the smallest angle about which the estimated
   ``q_bt`` has to be rotated to coincide with the reference ``q_bt``, in degrees;
 - **global orientation error**: the same for ``q_gb`` (trunk in the global frame);
+  with the BROAD paper (Laidig et al. 2021), of the error quaternion in frame g
+  ``q_err = q_gb_est q_gb_ref^-1``: total angle, **heading** error
+  ``2 atan(|z / w|)`` (about the vertical) and **inclination** error
+  ``2 acos(sqrt(w^2 + z^2))`` (the rest), with no heading offset removed;
 - **SNR** of magnetometer l (eq. 23): ``20 log10 ||y_l||`` of the normalized reading;
   the magnet's signal counts as usable above :data:`SNR_THRESHOLD_DB` (0.5 dB).
 
@@ -14,21 +18,27 @@ The estimate is interpolated onto the reference's times (linear for positions an
 covariances, slerp for quaternions); a reference sample outside the estimate's time
 range, or next to a non-finite estimate sample, is *not covered* and left out of the
 error statistics. The first ``skip`` seconds after the recording's first sample are
-left out of everything (the paper discards 10 s).
+left out of everything (the paper discards 10 s). Where the reference has
+``valid`` (``/reference/valid``, e.g. BROAD's movement phases), only its valid
+samples count.
+
+A trunk-only recording (or estimate) has global orientation errors only; the
+position, relative orientation, SNR and NEES statistics are None there.
 
 Alignment for real optical data (both optional, both applied to the *reference*):
 
 - time: :func:`estimate_time_offset` finds the offset ``dt`` to add to the
   reference's times that maximises the correlation between the hand gyroscope's
   angular speed ``|omega_t|`` and the angular speed of the reference's
-  ``q_gt = q_gb q_bt``, with sub-sample (parabolic) precision;
+  ``q_gt = q_gb q_bt`` (trunk-only: the base gyroscope and ``q_gb``), with
+  sub-sample (parabolic) precision;
 - rotation: :func:`estimate_rotation_alignment` finds constant rotations
   ``X = q_{t t'}`` (hand sensor frame t to the reference's hand body frame t', on the
   right of ``q_bt``) and ``Y = q_{g' g}`` (the reference's global frame g' from the
   magnetic global frame g, on the left of ``q_gb``) such that
   ``q_bt_ref ~ q_bt X`` and ``q_gb_ref ~ Y q_gb``; they are the quaternion averages
-  (Markley's eigenvector method) of ``q_bt_est^-1 q_bt_ref`` and
-  ``q_gb_ref q_gb_est^-1``. The reference's trunk body frame is assumed to be the
+  (Markley's eigenvector method, scipy's ``Rotation.mean``) of ``q_bt_est^-1 q_bt_ref``
+  and ``q_gb_ref q_gb_est^-1`` (trunk-only: Y alone). The reference's trunk body frame is assumed to be the
   base IMU frame (positions are not rotated).
 
 Note that the rotation alignment is estimated from the estimate itself, so it also
@@ -38,16 +48,18 @@ frames really differ (optical data), never on simulations.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field, fields
 from typing import Mapping
 
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
 from fgtrack.errors import InputError
 from fgtrack.interpolation import cubic_hermite
 from fgtrack.models.magnetic import snr_db as _snr_db_normalized
-from fgtrack.rotations import quat_angle, quat_conj, quat_mul, quat_normalize, quat_to_rotvec, rotvec_to_quat
+from fgtrack.rotations import quat_angle, quat_conj, quat_mul, quat_to_rotvec
 from fgtrack.types import Estimate, Recording, Reference
 
 #: The paper's threshold [dB] above which the magnet's signal counts as usable
@@ -71,19 +83,27 @@ _IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 class ErrorSeries:
     """Estimate and reference on the reference's times, and the errors between them.
 
-    Every array has one row per reference sample at or after ``t_min``; rows that
-    are not covered (``covered`` False) hold NaN in the estimate and error arrays.
+    Every array has one row per finite reference sample at or after ``t_min``;
+    rows that are not covered (``covered`` False) hold NaN in the estimate and
+    error arrays. Without relative quantities (a trunk-only recording or
+    estimate) the position and ``q_bt`` arrays are None.
 
     Attributes
     ----------
     time : (M,) array, s
     covered : (M,) bool array
-    p_est, p_ref : (M, 3) arrays, m
-    q_bt_est, q_bt_ref, q_gb_est, q_gb_ref : (M, 4) arrays
+    p_est, p_ref : (M, 3) arrays, m, or None
+    q_bt_est, q_bt_ref : (M, 4) arrays or None
+    q_gb_est, q_gb_ref : (M, 4) arrays
     cov_p_tb : (M, 3, 3) array, m^2, or None
-    pos_err_mm : (M,) array, ``|p_est - p_ref|``
-    dist_err_mm : (M,) array, ``|p_est| - |p_ref|`` (the paper's distance difference)
-    rel_err_deg, glob_err_deg : (M,) arrays
+    pos_err_mm : (M,) array, ``|p_est - p_ref|``, or None
+    dist_err_mm : (M,) array, ``|p_est| - |p_ref|`` (the paper's distance difference), or None
+    rel_err_deg : (M,) array or None
+    glob_err_deg : (M,) array, total angle of ``q_err = q_gb_est q_gb_ref^-1``
+    heading_err_deg, incl_err_deg : (M,) arrays
+        Its heading ``2 atan(|z/w|)`` and inclination ``2 acos(sqrt(w^2 + z^2))`` parts.
+    valid : (M,) bool array
+        The reference's ``valid`` (all True without one): the samples that count.
     """
 
     time: np.ndarray
@@ -99,6 +119,14 @@ class ErrorSeries:
     dist_err_mm: np.ndarray
     rel_err_deg: np.ndarray
     glob_err_deg: np.ndarray
+    heading_err_deg: np.ndarray | None = None
+    incl_err_deg: np.ndarray | None = None
+    valid: np.ndarray | None = None
+
+    @property
+    def counted(self) -> np.ndarray:
+        """Samples in the statistics: covered and valid, (M,) bool."""
+        return self.covered & (True if self.valid is None else self.valid)
 
 
 @dataclass
@@ -112,7 +140,8 @@ class EvaluationResult:
     - ``method``: the estimate's method attribute (``"ekf"``, ``"smoother"``)
     - ``n_mag``: magnetometers of the recording evaluated against (their SNR is reported)
     - ``skip_s``: seconds left out after the recording's first sample
-    - ``n_reference``: reference samples after the skip
+    - ``n_reference``: finite reference samples after the skip (and valid, with
+      ``/reference/valid``)
     - ``n_covered``: of those, the samples with a finite (interpolated) estimate
     - ``coverage``: ``n_covered / n_reference`` (fraction 0..1)
     - ``pos_rms_mm``: RMS of the 3-D position error ``|p_est - p_ref|``
@@ -137,8 +166,14 @@ class EvaluationResult:
       with q_bt_ref ~ q_bt X; else None
     - ``glob_alignment_q``, ``glob_alignment_deg``: Y = q_g'g and its angle, with
       q_gb_ref ~ Y q_gb; else None
+    - ``glob_ori_rms_deg``, ``heading_rms_deg``, ``inclination_rms_deg``: the BROAD
+      paper's metrics: RMS of the total angle (equal to ``glob_rms_deg``), the heading
+      ``2 atan(|z/w|)`` and the inclination ``2 acos(sqrt(w^2 + z^2))`` of
+      ``q_err = q_gb_est q_gb_ref^-1``, no heading offset removed
 
-    ``series`` (the error time series) is not part of the dictionary.
+    Position, relative orientation, SNR and NEES values are None (SNR lists empty)
+    for a trunk-only recording or estimate. ``series`` (the error time series) is not
+    part of the dictionary.
     """
 
     method: str | None
@@ -171,6 +206,9 @@ class EvaluationResult:
     rel_alignment_deg: float | None = None
     glob_alignment_q: list | None = None
     glob_alignment_deg: float | None = None
+    glob_ori_rms_deg: float | None = None
+    heading_rms_deg: float | None = None
+    inclination_rms_deg: float | None = None
     series: ErrorSeries | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict:
@@ -244,11 +282,17 @@ def evaluate(
         ref = apply_rotation_alignment(ref, X, Y)
     s = error_series(ref, estimate, t_min=t_min)
 
-    c = s.covered
-    n_ref, n_cov = int(c.size), int(np.sum(c))
-    pe = s.pos_err_mm[c]
-    snr = recording_snr_db(recording)[recording.time >= t_min]
-    below_all, below_per, median_per = _snr_stats(snr, SNR_THRESHOLD_DB)
+    c = s.counted
+    n_ref, n_cov = int(np.sum(s.valid)), int(np.sum(c))
+    relative = s.p_est is not None
+    empty = np.zeros(0)
+    pe = s.pos_err_mm[c] if relative else empty
+    rel = s.rel_err_deg[c] if relative else empty
+    if recording.setup.has_magnet:
+        snr = recording_snr_db(recording)[recording.time >= t_min]
+        below_all, below_per, median_per = _snr_stats(snr, SNR_THRESHOLD_DB)
+    else:  # no magnet, no signal to speak of
+        below_all, below_per, median_per = None, [], []
     nees = _nees_stats(s) if s.cov_p_tb is not None else (None, None, None)
     return EvaluationResult(
         method=estimate.method,
@@ -261,11 +305,12 @@ def evaluate(
         pos_mean_mm=_stat(np.mean, pe),
         pos_p95_mm=_stat(lambda x: np.percentile(x, 95), pe),
         pos_max_mm=_stat(np.max, pe),
-        pos_rms_xyz_mm=[_rms(1e3 * (s.p_est[c, i] - s.p_ref[c, i])) for i in range(3)] if n_cov else None,
-        dist_rms_mm=_rms(s.dist_err_mm[c]),
-        rel_rms_deg=_rms(s.rel_err_deg[c]),
-        rel_p95_deg=_stat(lambda x: np.percentile(x, 95), s.rel_err_deg[c]),
-        rel_max_deg=_stat(np.max, s.rel_err_deg[c]),
+        pos_rms_xyz_mm=([_rms(1e3 * (s.p_est[c, i] - s.p_ref[c, i])) for i in range(3)]
+                        if n_cov and relative else None),
+        dist_rms_mm=_rms(s.dist_err_mm[c]) if relative else None,
+        rel_rms_deg=_rms(rel),
+        rel_p95_deg=_stat(lambda x: np.percentile(x, 95), rel),
+        rel_max_deg=_stat(np.max, rel),
         glob_rms_deg=_rms(s.glob_err_deg[c]),
         glob_p95_deg=_stat(lambda x: np.percentile(x, 95), s.glob_err_deg[c]),
         glob_max_deg=_stat(np.max, s.glob_err_deg[c]),
@@ -281,6 +326,9 @@ def evaluate(
         rel_alignment_deg=None if X is None else float(np.degrees(quat_angle(_IDENTITY, X))),
         glob_alignment_q=None if Y is None else Y.tolist(),
         glob_alignment_deg=None if Y is None else float(np.degrees(quat_angle(_IDENTITY, Y))),
+        glob_ori_rms_deg=_rms(s.glob_err_deg[c]),
+        heading_rms_deg=_rms(s.heading_err_deg[c]),
+        inclination_rms_deg=_rms(s.incl_err_deg[c]),
         series=s,
     )
 
@@ -300,34 +348,70 @@ def error_series(ref: Reference, estimate: Estimate, t_min: float = -np.inf) -> 
     """
     keep = ref.time >= t_min
     t = ref.time[keep]
-    p_ref, q_bt_ref, q_gb_ref = ref.p_tb[keep], ref.q_bt[keep], ref.q_gb[keep]
-    p_est = interpolate_linear(estimate.time, estimate.p_tb, t)
-    q_bt_est = interpolate_slerp(estimate.time, estimate.q_bt, t)
+    relative = ref.p_tb is not None and estimate.p_tb is not None
+    q_gb_ref = ref.q_gb[keep]
     q_gb_est = interpolate_slerp(estimate.time, estimate.q_gb, t)
+    valid = np.ones(t.shape, dtype=bool) if ref.valid is None else np.asarray(ref.valid, dtype=bool)[keep]
+    finite_ref = _finite_rows(q_gb_ref)
+    covered = _finite_rows(q_gb_est)
+    rel = {}
+    if relative:
+        rel = {"p_ref": ref.p_tb[keep], "q_bt_ref": ref.q_bt[keep],
+               "p_est": interpolate_linear(estimate.time, estimate.p_tb, t),
+               "q_bt_est": interpolate_slerp(estimate.time, estimate.q_bt, t)}
+        finite_ref &= _finite_rows(rel["p_ref"]) & _finite_rows(rel["q_bt_ref"])
+        covered &= _finite_rows(rel["p_est"]) & _finite_rows(rel["q_bt_est"])
     cov = None
-    if estimate.cov_p_tb is not None:
-        cov = interpolate_linear(estimate.time, estimate.cov_p_tb.reshape(-1, 9), t).reshape(-1, 3, 3)
-    finite_ref = _finite_rows(p_ref) & _finite_rows(q_bt_ref) & _finite_rows(q_gb_ref)
-    covered = finite_ref & _finite_rows(p_est) & _finite_rows(q_bt_est) & _finite_rows(q_gb_est)
+    if relative and estimate.cov_p_tb is not None:
+        cov = interpolate_linear(estimate.time, estimate.cov_p_tb.reshape(-1, 9), t).reshape(-1, 3, 3)[finite_ref]
     # Non-finite reference rows are not reference samples at all.
-    t, covered = t[finite_ref], covered[finite_ref]
-    p_ref, q_bt_ref, q_gb_ref = p_ref[finite_ref], q_bt_ref[finite_ref], q_gb_ref[finite_ref]
-    p_est, q_bt_est, q_gb_est = p_est[finite_ref], q_bt_est[finite_ref], q_gb_est[finite_ref]
-    if cov is not None:
-        cov = cov[finite_ref]
-    with np.errstate(invalid="ignore"):
-        pos_err = 1e3 * np.linalg.norm(p_est - p_ref, axis=-1)
-        dist_err = 1e3 * (np.linalg.norm(p_est, axis=-1) - np.linalg.norm(p_ref, axis=-1))
-        rel = np.degrees(quat_angle(q_bt_est, q_bt_ref))
-        glob = np.degrees(quat_angle(q_gb_est, q_gb_ref))
+    covered = (finite_ref & covered)[finite_ref]
+    t, valid, q_gb_ref, q_gb_est = t[finite_ref], valid[finite_ref], q_gb_ref[finite_ref], q_gb_est[finite_ref]
+    rel = {k: v[finite_ref] for k, v in rel.items()}
     nan = ~covered
-    for a in (pos_err, dist_err, rel, glob):
+    with np.errstate(invalid="ignore"):
+        glob, heading, incl = orientation_errors_deg(q_gb_est, q_gb_ref)
+        errors = {}
+        if relative:
+            errors = {
+                "pos_err_mm": 1e3 * np.linalg.norm(rel["p_est"] - rel["p_ref"], axis=-1),
+                "dist_err_mm": 1e3 * (np.linalg.norm(rel["p_est"], axis=-1) - np.linalg.norm(rel["p_ref"], axis=-1)),
+                "rel_err_deg": np.degrees(quat_angle(rel["q_bt_est"], rel["q_bt_ref"])),
+            }
+    for a in (glob, heading, incl, *errors.values()):
         a[nan] = np.nan
     return ErrorSeries(
-        time=t, covered=covered, p_est=p_est, p_ref=p_ref, q_bt_est=q_bt_est, q_bt_ref=q_bt_ref,
-        q_gb_est=q_gb_est, q_gb_ref=q_gb_ref, cov_p_tb=cov, pos_err_mm=pos_err, dist_err_mm=dist_err,
-        rel_err_deg=rel, glob_err_deg=glob,
+        time=t, covered=covered, p_est=rel.get("p_est"), p_ref=rel.get("p_ref"), q_bt_est=rel.get("q_bt_est"),
+        q_bt_ref=rel.get("q_bt_ref"), q_gb_est=q_gb_est, q_gb_ref=q_gb_ref, cov_p_tb=cov,
+        pos_err_mm=errors.get("pos_err_mm"), dist_err_mm=errors.get("dist_err_mm"),
+        rel_err_deg=errors.get("rel_err_deg"), glob_err_deg=glob, heading_err_deg=heading, incl_err_deg=incl,
+        valid=valid,
     )
+
+
+def orientation_errors_deg(q_est: np.ndarray, q_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The BROAD paper's errors of ``q_err = q_est q_ref^-1`` (in the global frame), degrees.
+
+    Parameters
+    ----------
+    q_est, q_ref : (..., 4) arrays
+        Global orientations q_gb (w, x, y, z).
+
+    Returns
+    -------
+    total, heading, inclination : (...) arrays, deg
+        The rotation angle of ``q_err``; its heading part ``2 atan(|z / w|)``
+        (rotation about the vertical); its inclination part
+        ``2 acos(sqrt(w^2 + z^2))``. All invariant to the quaternions' signs
+        and accurate for small angles.
+    """
+    q = quat_mul(q_est, quat_conj(q_ref))
+    w, z = q[..., 0], q[..., 3]
+    total = 2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), np.abs(w))
+    heading = 2.0 * np.arctan2(np.abs(z), np.abs(w))
+    # 2 acos(sqrt(w^2 + z^2)) written with atan2: acos loses half the digits near 1.
+    inclination = 2.0 * np.arctan2(np.hypot(q[..., 1], q[..., 2]), np.hypot(w, z))
+    return np.degrees(total), np.degrees(heading), np.degrees(inclination)
 
 
 def gap_oracle_error_mm(ref: Reference, t: np.ndarray, start: float, length: float,
@@ -445,19 +529,26 @@ def interpolate_linear(t: np.ndarray, x: np.ndarray, tq: np.ndarray) -> np.ndarr
 
 
 def interpolate_slerp(t: np.ndarray, q: np.ndarray, tq: np.ndarray) -> np.ndarray:
-    """Spherical linear interpolation of unit quaternions (N, 4) at ``t`` onto ``tq``.
+    """Spherical linear interpolation of unit quaternions (N, 4) at ``t`` onto ``tq`` (scipy's ``Slerp``).
 
-    Takes the shorter arc; NaN rules as :func:`interpolate_linear`.
+    Takes the shorter arc; NaN rules as :func:`interpolate_linear`; a query
+    that hits a sample exactly takes that sample.
     """
     q = np.asarray(q, dtype=float)
     i0, w, inside = _bracket(t, tq)
     i1 = np.minimum(i0 + 1, q.shape[0] - 1)
-    q0, q1 = q[i0], q[i1]
-    with np.errstate(invalid="ignore"):
-        phi = quat_to_rotvec(quat_mul(quat_conj(q0), q1))
-        mid = quat_mul(q0, rotvec_to_quat(w[:, None] * phi))
-    wb = w[:, None]
-    out = np.where(wb == 0.0, q0, np.where(wb == 1.0, q1, mid))
+    finite = _finite_rows(q)
+    out = np.full(i0.shape + (4,), np.nan)
+    between = inside & (w > 0.0) & (w < 1.0) & finite[i0] & finite[i1]
+    if between.any() and q.shape[0] > 1:
+        # Slerp needs finite rotations: missing rows become the identity, and no query uses them.
+        rots = Rotation.from_quat(np.where(finite[:, None], q, _IDENTITY), scalar_first=True)
+        times = np.asarray(t, dtype=float)
+        mid = Slerp(times, rots)(np.asarray(tq, dtype=float)[between]).as_quat(scalar_first=True)
+        # Keep the sign of the left sample, as the interpolated path starts from it.
+        flip = np.sum(mid * q[i0[between]], axis=-1) < 0
+        out[between] = np.where(flip[:, None], -mid, mid)
+    out = np.where((w == 0.0)[:, None], q[i0], np.where((w == 1.0)[:, None], q[i1], out))
     out[~inside] = np.nan
     return out
 
@@ -466,7 +557,7 @@ def interpolate_slerp(t: np.ndarray, q: np.ndarray, tq: np.ndarray) -> np.ndarra
 
 
 def reference_angular_speed(ref: Reference) -> tuple[np.ndarray, np.ndarray]:
-    """Angular speed of the hand from the reference, ``|omega|`` of ``q_gt = q_gb q_bt``.
+    """Angular speed of the hand from the reference, ``|omega|`` of ``q_gt = q_gb q_bt`` (trunk-only: of ``q_gb``).
 
     Differentiates consecutive samples, ``|Log(q_gt[k]^-1 q_gt[k+1])| / dt``, and
     assigns each value to the midpoint time (no half-sample bias).
@@ -476,7 +567,7 @@ def reference_angular_speed(ref: Reference) -> tuple[np.ndarray, np.ndarray]:
     t_mid : (M-1,) array, s
     speed : (M-1,) array, rad/s
     """
-    q_gt = quat_mul(ref.q_gb, ref.q_bt)
+    q_gt = ref.q_gb if ref.q_bt is None else quat_mul(ref.q_gb, ref.q_bt)
     dq = quat_mul(quat_conj(q_gt[:-1]), q_gt[1:])
     with np.errstate(invalid="ignore"):
         ang = np.linalg.norm(quat_to_rotvec(dq), axis=-1)
@@ -492,7 +583,7 @@ def estimate_time_offset(
     """Offset [s] to add to the reference's times to put them on the recording's clock.
 
     Maximises the Pearson correlation between the hand gyroscope's angular speed
-    ``|recording.target_gyr|`` at the recording's times and the reference's angular
+    ``|recording.target_gyr|`` (trunk-only: ``|recording.base_gyr|``) at the recording's times and the reference's angular
     speed (:func:`reference_angular_speed`) shifted by the candidate offset, over
     offsets ``k * dt`` with ``|k dt| <= max_offset`` (dt the recording's median
     period), then refines the peak by parabolic interpolation, twice (on the sample
@@ -514,7 +605,7 @@ def estimate_time_offset(
     ref = recording.reference if reference is None else reference
     if ref is None:
         raise InputError("/reference: missing, cannot align")
-    gyro = np.linalg.norm(recording.target_gyr, axis=-1)
+    gyro = np.linalg.norm(recording.base_gyr if ref.q_bt is None else recording.target_gyr, axis=-1)
     t_mid, speed = reference_angular_speed(ref)
     dt = recording.dt
     k_max = max(1, int(math.floor(max_offset / dt)))
@@ -553,20 +644,16 @@ def _parabola_peak(cm: float, c0: float, cp: float) -> float:
 
 def shift_reference(ref: Reference, offset: float) -> Reference:
     """The reference with ``offset`` [s] added to its times."""
-    return Reference(time=ref.time + offset, p_tb=ref.p_tb, q_bt=ref.q_bt, q_gb=ref.q_gb,
-                     setup=ref.setup, extra=ref.extra)
+    return dataclasses.replace(ref, time=ref.time + offset)
 
 
 def average_quaternion(q: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """Mean rotation of unit quaternions (K, 4), sign-invariant (Markley et al. 2007).
+    """Mean rotation of unit quaternions (K, 4), sign-invariant (Markley et al. 2007; scipy's ``Rotation.mean``).
 
     The eigenvector of the largest eigenvalue of ``sum w_k q_k q_k^T``; returned with w >= 0.
     """
-    q = np.asarray(q, dtype=float)
-    w = np.ones(q.shape[0]) if weights is None else np.asarray(weights, dtype=float)
-    M = np.einsum("k,ki,kj->ij", w, q, q)
-    vals, vecs = np.linalg.eigh(M)
-    return quat_normalize(vecs[:, -1])
+    rots = Rotation.from_quat(np.asarray(q, dtype=float), scalar_first=True)
+    return rots.mean(weights=weights).as_quat(canonical=True, scalar_first=True)
 
 
 def estimate_rotation_alignment(ref: Reference, estimate: Estimate, t_min: float = -np.inf):
@@ -574,8 +661,9 @@ def estimate_rotation_alignment(ref: Reference, estimate: Estimate, t_min: float
 
     Returns
     -------
-    X : (4,) array
-        ``q_tt'``, with ``q_bt_ref ~ q_bt_est X``: average of ``q_bt_est^-1 q_bt_ref``.
+    X : (4,) array or None
+        ``q_tt'``, with ``q_bt_ref ~ q_bt_est X``: average of ``q_bt_est^-1 q_bt_ref``
+        (None without relative orientations: trunk-only).
     Y : (4,) array
         ``q_g'g``, with ``q_gb_ref ~ Y q_gb_est``: average of ``q_gb_ref q_gb_est^-1``.
 
@@ -585,19 +673,18 @@ def estimate_rotation_alignment(ref: Reference, estimate: Estimate, t_min: float
         If no reference sample at or after ``t_min`` is covered by the estimate.
     """
     s = error_series(ref, estimate, t_min=t_min)
-    c = s.covered
+    c = s.counted
     if not np.any(c):
         raise InputError("rotation alignment: no reference sample is covered by the estimate")
-    X = average_quaternion(quat_mul(quat_conj(s.q_bt_est[c]), s.q_bt_ref[c]))
+    X = None if s.q_bt_est is None else average_quaternion(quat_mul(quat_conj(s.q_bt_est[c]), s.q_bt_ref[c]))
     Y = average_quaternion(quat_mul(s.q_gb_ref[c], quat_conj(s.q_gb_est[c])))
     return X, Y
 
 
-def apply_rotation_alignment(ref: Reference, X: np.ndarray, Y: np.ndarray) -> Reference:
-    """The reference expressed in the sensor frames: ``q_bt_ref X^-1`` and ``Y^-1 q_gb_ref``."""
-    return Reference(time=ref.time, p_tb=ref.p_tb,
-                     q_bt=quat_mul(ref.q_bt, quat_conj(X)), q_gb=quat_mul(quat_conj(Y), ref.q_gb),
-                     setup=ref.setup, extra=ref.extra)
+def apply_rotation_alignment(ref: Reference, X: np.ndarray | None, Y: np.ndarray) -> Reference:
+    """The reference expressed in the sensor frames: ``q_bt_ref X^-1`` (if X) and ``Y^-1 q_gb_ref``."""
+    q_bt = ref.q_bt if X is None else quat_mul(ref.q_bt, quat_conj(X))
+    return dataclasses.replace(ref, q_bt=q_bt, q_gb=quat_mul(quat_conj(Y), ref.q_gb))
 
 
 # --------------------------------------------------------------------------- formatting
@@ -610,6 +697,8 @@ TABLE_ROWS = (
     ("distance RMS [mm]", "dist_rms_mm", "{:.1f}"),
     ("relative orientation RMS [deg]", "rel_rms_deg", "{:.2f}"),
     ("global orientation RMS [deg]", "glob_rms_deg", "{:.2f}"),
+    ("  heading RMS [deg]", "heading_rms_deg", "{:.2f}"),
+    ("  inclination RMS [deg]", "inclination_rms_deg", "{:.2f}"),
     ("coverage [%]", "coverage", "pct"),
     ("SNR < 0.5 dB [% of time]", "snr_below_fraction", "pct"),
     ("NEES mean (3 dof)", "nees_mean", "{:.2f}"),

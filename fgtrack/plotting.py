@@ -104,12 +104,17 @@ def plot_timeseries(
         Start the plot this long after the recording's first sample.
     title : str, optional
 
+    A trunk-only recording, or estimates that are all trunk-only, get
+    :func:`plot_orientation_timeseries` instead.
+
     Returns
     -------
     matplotlib.figure.Figure
     """
     import matplotlib
 
+    if recording.trunk_only or (estimates and all(e.trunk_only for e in estimates)):
+        return plot_orientation_timeseries(recording, estimates, labels=labels, skip=skip, title=title)
     labels = list(labels) if labels is not None else [e.method for e in estimates]
     t_min = float(recording.time[0]) + skip
     ref = recording.reference
@@ -194,6 +199,98 @@ def plot_timeseries(
         handles.append(Patch(facecolor=SHADE_STYLE["color"], alpha=SHADE_STYLE["alpha"]))
         names.append(f"SNR > {snr_threshold_db:g} dB")
         fig.legend(handles, names, loc="outside lower center", ncols=len(names), frameon=False)
+        if title:
+            fig.suptitle(title)
+    return fig
+
+
+def _with_breaks(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``t, y`` with a NaN after every step longer than 1.5 median periods, so lines break at gaps."""
+    if t.size < 2:
+        return t, y
+    cut = np.flatnonzero(np.diff(t) > 1.5 * np.median(np.diff(t))) + 1
+    return np.insert(t, cut, np.nan), np.insert(np.asarray(y, dtype=float), cut, np.nan)
+
+
+def plot_orientation_timeseries(
+    recording: Recording,
+    estimates: Sequence[Estimate],
+    labels: Sequence[str] | None = None,
+    skip: float = 0.0,
+    title: str | None = None,
+):
+    """Global orientation errors over time (trunk-only recordings), several estimates overlaid.
+
+    Rows: the total error angle of ``q_err = q_gb_est q_gb_ref^-1``, its heading
+    part ``2 atan(|z/w|)`` and its inclination part ``2 acos(sqrt(w^2 + z^2))``
+    (degrees; the BROAD paper's metrics), and the base gyroscope's rate
+    ``|omega_b|`` [rad/s] for context. Where the reference has ``valid``, the
+    samples that do not count are shaded grey; lines break where the reference
+    has no sample (markers lost).
+
+    Parameters
+    ----------
+    recording : Recording
+    estimates : sequence of Estimate
+    labels : sequence of str, optional
+        Legend entries; default each estimate's ``method``.
+    skip : float, s
+        Start the plot this long after the recording's first sample.
+    title : str, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    import matplotlib
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    labels = list(labels) if labels is not None else [e.method for e in estimates]
+    t_min = float(recording.time[0]) + skip
+    ref = recording.reference
+    with matplotlib.rc_context(_FONT):
+        fig = new_figure(11.0, 8.0)
+        axes = fig.subplots(4, 1, sharex=True)
+        names = ["global orientation error [deg]", "heading error [deg]", "inclination error [deg]",
+                 "|gyroscope| [rad/s]"]
+        for ax, name in zip(axes, names):
+            ax.set_ylabel(name)
+            ax.grid(True, linewidth=0.4, alpha=0.5)
+        axes[0].set_title("trunk orientation in frame g: error of q_gb against the reference")
+        shade = []
+        if ref is not None and ref.valid is not None:
+            kr = ref.time >= t_min
+            shade = intervals(ref.time[kr], ~ref.valid[kr])
+        for ax in axes:
+            for a, b in shade:
+                ax.axvspan(a, b, **SHADE_STYLE)
+        for k, (est, lab) in enumerate(zip(estimates, labels)):
+            if ref is None:
+                break
+            style = dict(color=COLORS[k % len(COLORS)], linewidth=0.9)
+            s = error_series(ref, est, t_min=t_min)
+            for ax, y in zip(axes, (s.glob_err_deg, s.heading_err_deg, s.incl_err_deg)):
+                ax.plot(*_with_breaks(s.time, y), **style)
+        if ref is None or not estimates:
+            for ax in axes[:3]:
+                ax.text(0.5, 0.5, "no reference" if ref is None else "no estimate", transform=ax.transAxes,
+                        ha="center", va="center", color="0.4")
+        for ax in axes[:3]:
+            ax.set_ylim(bottom=0)
+        keep = recording.time >= t_min
+        tk = recording.time[keep]
+        axes[3].plot(tk, np.linalg.norm(recording.base_gyr[keep], axis=-1), color="0.3", linewidth=0.7)
+        axes[3].set_xlabel("time [s]")
+        if tk.size:
+            axes[0].set_xlim(tk[0], tk[-1])
+        handles = [Line2D([], [], color=COLORS[k % len(COLORS)], linewidth=1.5) for k in range(len(estimates))]
+        legend = list(labels)
+        if shade:
+            handles.append(Patch(facecolor=SHADE_STYLE["color"], alpha=SHADE_STYLE["alpha"]))
+            legend.append("not counted (outside /reference/valid)")
+        if handles:
+            fig.legend(handles, legend, loc="outside lower center", ncols=len(legend), frameon=False)
         if title:
             fig.suptitle(title)
     return fig

@@ -21,6 +21,7 @@ STABLE_KEYS = [
     "snr_threshold_db", "snr_below_fraction", "snr_below_fraction_per_mag", "snr_median_db_per_mag",
     "nees_mean", "nees_interval_95", "nees_in_interval_fraction", "time_offset_s",
     "rel_alignment_q", "rel_alignment_deg", "glob_alignment_q", "glob_alignment_deg",
+    "glob_ori_rms_deg", "heading_rms_deg", "inclination_rms_deg",
 ]
 
 

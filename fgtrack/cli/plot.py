@@ -1,7 +1,9 @@
 """``fgtrack plot RECORDING ESTIMATE... -o FIG``: the time-series figure of a run (paper Figs. 4-7).
 
 Distance, position error and components; relative and global orientation angles
-and errors; the SNR, with the periods above 0.5 dB shaded. Several estimates are
+and errors; the SNR, with the periods above 0.5 dB shaded. A trunk-only recording
+gets the global orientation error over time with its heading and inclination
+parts apart (:func:`fgtrack.plotting.plot_orientation_timeseries`). Several estimates are
 overlaid, labelled by their ``method`` attribute (and file name where two share one).
 The SNR is that of the magnetometers the estimates used (attribute ``magnetometers``)
 if they all used the same ones, else of all magnetometers.
