@@ -104,7 +104,7 @@ def plot_timeseries(
         Start the plot this long after the recording's first sample.
     title : str, optional
 
-    A trunk-only recording, or estimates that are all trunk-only, get
+    A trunk-only recording, or a trunk-only estimate among ``estimates``, gets
     :func:`plot_orientation_timeseries` instead.
 
     Returns
@@ -113,7 +113,7 @@ def plot_timeseries(
     """
     import matplotlib
 
-    if recording.trunk_only or (estimates and all(e.trunk_only for e in estimates)):
+    if recording.trunk_only or any(e.trunk_only for e in estimates):
         return plot_orientation_timeseries(recording, estimates, labels=labels, skip=skip, title=title)
     labels = list(labels) if labels is not None else [e.method for e in estimates]
     t_min = float(recording.time[0]) + skip
@@ -188,20 +188,27 @@ def plot_timeseries(
         if tk.size:
             axes[0, 0].set_xlim(tk[0], tk[-1])
 
-        from matplotlib.lines import Line2D
-        from matplotlib.patches import Patch
-
-        handles = [Line2D([], [], color=COLORS[k % len(COLORS)], linewidth=1.5) for k in range(len(estimates))]
-        names = list(labels)
-        if ref is not None:
-            handles.append(Line2D([], [], **REFERENCE_STYLE))
-            names.append("reference")
-        handles.append(Patch(facecolor=SHADE_STYLE["color"], alpha=SHADE_STYLE["alpha"]))
-        names.append(f"SNR > {snr_threshold_db:g} dB")
-        fig.legend(handles, names, loc="outside lower center", ncols=len(names), frameon=False)
+        _legend(fig, labels, reference=ref is not None, shade=f"SNR > {snr_threshold_db:g} dB")
         if title:
             fig.suptitle(title)
     return fig
+
+
+def _legend(fig, labels: Sequence[str], reference: bool, shade: str | None) -> None:
+    """One legend below the axes: the estimates' colours, the reference's style, the shaded periods."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [Line2D([], [], color=COLORS[k % len(COLORS)], linewidth=1.5) for k in range(len(labels))]
+    names = list(labels)
+    if reference:
+        handles.append(Line2D([], [], **REFERENCE_STYLE))
+        names.append("reference")
+    if shade is not None:
+        handles.append(Patch(facecolor=SHADE_STYLE["color"], alpha=SHADE_STYLE["alpha"]))
+        names.append(shade)
+    if handles:
+        fig.legend(handles, names, loc="outside lower center", ncols=len(names), frameon=False)
 
 
 def _with_breaks(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -243,8 +250,6 @@ def plot_orientation_timeseries(
     matplotlib.figure.Figure
     """
     import matplotlib
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
 
     labels = list(labels) if labels is not None else [e.method for e in estimates]
     t_min = float(recording.time[0]) + skip
@@ -284,13 +289,7 @@ def plot_orientation_timeseries(
         axes[3].set_xlabel("time [s]")
         if tk.size:
             axes[0].set_xlim(tk[0], tk[-1])
-        handles = [Line2D([], [], color=COLORS[k % len(COLORS)], linewidth=1.5) for k in range(len(estimates))]
-        legend = list(labels)
-        if shade:
-            handles.append(Patch(facecolor=SHADE_STYLE["color"], alpha=SHADE_STYLE["alpha"]))
-            legend.append("not counted (outside /reference/valid)")
-        if handles:
-            fig.legend(handles, legend, loc="outside lower center", ncols=len(legend), frameon=False)
+        _legend(fig, labels, reference=False, shade="not counted (outside /reference/valid)" if shade else None)
         if title:
             fig.suptitle(title)
     return fig
