@@ -1,5 +1,8 @@
 """Import a trial of the BROAD dataset (its ``.hdf5`` or ``.mat`` file) as a trunk-only recording.
 
+A ``.mat`` file may be MATLAB v5 (read with ``scipy.io.loadmat``) or v7.3
+(HDF5 with column-major arrays, read with h5py); the fields are the same.
+
 BROAD (Laidig, Caruso, Cereatti, Seel: "BROAD - A Benchmark for Robust Inertial
 Orientation Estimation", Data 6(7):72, 2021, doi:10.3390/data6070072; data
 CC BY 4.0) holds one 9-axis IMU per trial with an optical reference. A trial
@@ -56,6 +59,8 @@ MIN_STILL_S = 1.0
 _QUAT_ROUNDING = 1e-3
 _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 _MAT_SIGNATURE = b"MATLAB 5.0 MAT-file"
+# A MATLAB v7.3 file is HDF5 behind a 512-byte header that starts with this.
+_MAT73_SIGNATURE = b"MATLAB 7.3 MAT-file"
 
 
 def read_broad(path) -> Recording:
@@ -90,14 +95,14 @@ def read_broad(path) -> Recording:
 
 
 def _load(path: str) -> tuple[dict, dict]:
-    """The trial's arrays and its ``sampling_rate`` and ``info``, from HDF5 or a MATLAB v5 file."""
+    """The trial's arrays and its ``sampling_rate`` and ``info``, from HDF5 or a MATLAB (v5 or v7.3) file."""
     if not os.path.exists(path):
         raise InputError(f"{path}: no such file")
     if os.path.isdir(path):
         raise InputError(f"{path}: is a directory, expected a BROAD trial (.hdf5 or .mat)")
     with open(path, "rb") as fh:
         head = fh.read(len(_MAT_SIGNATURE))
-    if head.startswith(_HDF5_SIGNATURE):
+    if head.startswith(_HDF5_SIGNATURE) or head.startswith(_MAT73_SIGNATURE):
         return _load_hdf5(path)
     if head.startswith(_MAT_SIGNATURE):
         return _load_mat(path)
@@ -109,11 +114,19 @@ def _load_hdf5(path: str) -> tuple[dict, dict]:
 
     try:
         with h5py.File(path, "r") as f:
-            fields = {name: f[name][()] for name in f if isinstance(f[name], h5py.Dataset)}
+            datasets = {name: f[name] for name in f if isinstance(f[name], h5py.Dataset)}
+            matlab = {name: _plain_text(ds.attrs["MATLAB_class"]) for name, ds in datasets.items()
+                      if "MATLAB_class" in ds.attrs}
+            fields = {name: ds[()] for name, ds in datasets.items()}
             attrs = {k: f.attrs[k] for k in ("sampling_rate", "info") if k in f.attrs}
     except OSError as exc:
         raise InputError(f"{path}: truncated or corrupt HDF5 file ({exc})") from exc
     _require_trial(fields, path)
+    if matlab:  # MATLAB v7.3: column-major arrays come back transposed, text as UTF-16 codes
+        fields = {name: ("".join(map(chr, v.ravel())) if matlab.get(name) == "char" else np.asarray(v).T)
+                  for name, v in fields.items()}
+        attrs = {k: fields.pop(k) for k in ("sampling_rate", "info") if k in fields}
+        fields = _matlab_vectors(fields)
     return fields, attrs
 
 
@@ -127,10 +140,19 @@ def _load_mat(path: str) -> tuple[dict, dict]:
     data = {k: v for k, v in data.items() if not k.startswith("__")}
     _require_trial(data, path)
     attrs = {k: data.pop(k) for k in ("sampling_rate", "info") if k in data}
-    # MATLAB stores every array as at least 2-D: a vector of N comes back (1, N) or (N, 1).
-    fields = {k: (v.reshape(-1) if v.ndim == 2 and 1 in v.shape and k == "movement" else v)
-              for k, v in data.items()}
-    return fields, attrs
+    return _matlab_vectors(data), attrs
+
+
+def _matlab_vectors(fields: dict) -> dict:
+    """MATLAB stores every array as at least 2-D: the (N,) ``movement`` comes back (1, N) or (N, 1)."""
+    v = fields.get("movement")
+    if v is not None and np.ndim(v) == 2 and 1 in np.shape(v):
+        fields = {**fields, "movement": np.asarray(v).reshape(-1)}
+    return fields
+
+
+def _plain_text(value) -> str:
+    return value.decode("ascii", errors="replace") if isinstance(value, (bytes, np.bytes_)) else str(value)
 
 
 def _require_trial(fields: dict, path: str) -> None:

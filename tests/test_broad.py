@@ -68,12 +68,28 @@ def write_mat(path, fields, attrs):
     scipy.io.savemat(path, {**fields, **attrs})
 
 
+def write_mat73(path, fields, attrs):
+    """A MATLAB v7.3 file as MATLAB writes it: HDF5 behind a 512-byte header, arrays column-major."""
+    with h5py.File(path, "w", userblock_size=512) as f:
+        for name, value in {**fields, **attrs}.items():
+            if isinstance(value, str):
+                ds = f.create_dataset(name, data=np.array([[ord(c)] for c in value], dtype=np.uint16))
+                ds.attrs["MATLAB_class"] = np.bytes_("char")
+            else:
+                a = np.atleast_2d(np.asarray(value))
+                data = a.astype(np.uint8) if a.dtype == bool else a
+                ds = f.create_dataset(name, data=data.T)
+                ds.attrs["MATLAB_class"] = np.bytes_("logical" if a.dtype == bool else "double")
+    with open(path, "r+b") as fh:
+        fh.write(b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: test HDF5 schema 1.00 .".ljust(128))
+
+
 @pytest.fixture(scope="module")
 def trial():
     return simulated_trial()
 
 
-@pytest.mark.parametrize("writer, name", [(write_hdf5, "t.hdf5"), (write_mat, "t.mat")])
+@pytest.mark.parametrize("writer, name", [(write_hdf5, "t.hdf5"), (write_mat, "t.mat"), (write_mat73, "t73.mat")])
 def test_a_trial_becomes_a_trunk_only_recording_with_the_reference_in_frame_g(trial, tmp_path, writer, name):
     fields, attrs, q_gb = trial
     writer(tmp_path / name, fields, attrs)
@@ -142,7 +158,7 @@ def _not_unit(f, a):
     (_partial_nan, "imu_acc: partial NaN row at index 3"),
     (_not_unit, "opt_quat: norm 1.1 at index 20, expected unit quaternions"),
 ])
-@pytest.mark.parametrize("writer, name", [(write_hdf5, "t.hdf5"), (write_mat, "t.mat")])
+@pytest.mark.parametrize("writer, name", [(write_hdf5, "t.hdf5"), (write_mat, "t.mat"), (write_mat73, "t73.mat")])
 def test_a_broken_trial_is_refused_naming_the_field(trial, tmp_path, change, message, writer, name):
     fields, attrs = _bad(trial, change)
     writer(tmp_path / name, fields, attrs)
