@@ -159,3 +159,18 @@ def test_scipy_mean_gives_the_hand_written_average():
         assert new[0] >= 0
         assert quat_angle(new, mean_by_hand(q)) < 1e-9
         np.testing.assert_allclose(new, mean_by_hand(q), atol=1e-9)
+
+
+def test_alignment_of_a_trunk_only_reference_uses_the_base_gyroscope():
+    import dataclasses
+
+    from fgtrack.simulation import SimulationOptions, simulate_trunk_only
+
+    rec = simulate_trunk_only(SimulationOptions(condition=2, seed=1, duration=20.0, rate=100.0, n_mag=1, ideal=True))
+    truth = rec.reference
+    Y = about([0, 0, 1], 20.0)                                   # the reference's heading is 20 deg off
+    rec.reference = dataclasses.replace(truth, time=truth.time - 0.023, q_gb=quat_mul(Y, truth.q_gb))
+    r = evaluate(rec, estimate_of(truth.q_gb, truth.time), skip=1.0, align_time=True, align_rotation=True)
+    assert r.time_offset_s == pytest.approx(0.023, abs=2e-3)
+    assert r.glob_alignment_deg == pytest.approx(20.0, abs=0.1) and r.rel_alignment_q is None
+    assert r.heading_rms_deg < 0.1 and r.inclination_rms_deg < 0.1
