@@ -19,7 +19,7 @@ def register(subparsers) -> None:
     """Add the ``evaluate`` subcommand."""
     parser = subparsers.add_parser(
         "evaluate",
-        help="compare an estimate with the recording's reference",
+        help="compare estimates with the recording's reference, side by side",
         description="Position RMS and 95th percentile, relative and global orientation RMS (with its heading "
         "and inclination parts), coverage, SNR below 0.5 dB and, with a covariance, the NEES of estimates "
         "against the reference of their recording, after the first --skip seconds and over the samples "
