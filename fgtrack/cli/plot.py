@@ -1,7 +1,9 @@
 """``fgtrack plot RECORDING ESTIMATE... -o FIG``: the time-series figure of a run (paper Figs. 4-7).
 
 Distance, position error and components; relative and global orientation angles
-and errors; the SNR, with the periods above 0.5 dB shaded. Several estimates are
+and errors; the SNR, with the periods above 0.5 dB shaded. A trunk-only recording
+gets the global orientation error over time with its heading and inclination
+parts apart (:func:`fgtrack.plotting.plot_orientation_timeseries`). Several estimates are
 overlaid, labelled by their ``method`` attribute (and file name where two share one).
 The SNR is that of the magnetometers the estimates used (attribute ``magnetometers``)
 if they all used the same ones, else of all magnetometers.
@@ -29,6 +31,9 @@ def register(subparsers) -> None:
     parser.add_argument("--skip", type=float, default=0.0, metavar="S",
                         help="start the plot this many seconds after the start (default 0)")
     parser.add_argument("--title", default=None, help="figure title (default: the recording's file name)")
+    from fgtrack.cli import add_unit_check_option
+
+    add_unit_check_option(parser)
     parser.set_defaults(func=run)
 
 
@@ -49,7 +54,7 @@ def run(args) -> int:
         raise InputError(f"{args.output}: unknown figure format {ext or '(none)'!r}, expected .png, .pdf or .svg")
     if args.skip < 0:
         raise InputError(f"--skip: {args.skip:g}, expected >= 0")
-    rec = read_recording(args.recording)
+    rec = read_recording(args.recording, check_units=not args.no_unit_check)
     if rec.time[-1] - rec.time[0] <= args.skip:
         raise InputError(f"--skip {args.skip:g}: longer than the recording ({rec.time[-1] - rec.time[0]:.3g} s)")
     ests = [read_estimate(p) for p in args.estimates]
