@@ -144,10 +144,6 @@ _SPORADIC = {
     # itself gives 2.12 and 5.37: the hand's path in those 2 s is far from any smooth bridge.
     ("smoother", "gap", 1): "smoother: 2.1 -> 4.3 mm (ratio 2.10; the oracle bridge's ratio 2.12)",
     ("smoother", "gap", 2): "smoother: 1.4 -> 7.6 mm (ratio 5.42; the oracle bridge's ratio 5.37)",
-    # Seeds 1 and 2 pass. On seed 0 the gyroscope turn noise improved the clean trial (2.0 -> 1.7 mm)
-    # and not the lossy one (2.6 -> 2.7 mm); the lossy trial is 1.3-1.5x worse all along the trial,
-    # not in bursts, with the same measured magnetometer noise (0.20 uT): not traced yet.
-    ("smoother", "packet_loss", 0): "smoother: 1.7 -> 2.7 mm (ratio 1.59; 1.29 without the turn noise)",
 }
 
 
@@ -164,6 +160,7 @@ CASES = (
     + [_case("ekf", f, s, slow=True) for f in FAULTS for s in (1, 2, 3, 4)]
     + [_case("smoother", "saturation", 0)]
     + [_case("smoother", f, s, slow=True) for f in FAULTS for s in (0, 1, 2) if (f, s) != ("saturation", 0)]
+    + [_case("smoother", "packet_loss", s, slow=True) for s in (3, 4)]
 )
 
 

@@ -209,7 +209,11 @@ def bridge(time: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Each run of lost samples between two real ones is bridged by whichever of
     linear and cubic Hermite interpolation has the smaller error for that gap
     length on this signal (:func:`interpolation_errors`; noisy signals favour
-    the line on short gaps, smooth ones the cubic). Runs at the ends hold the edge sample.
+    the line on short gaps, smooth ones the cubic). Its error adds to that
+    recording-wide figure the disagreement of the two interpolants over this
+    gap: a gap during a sharp change of the signal (a grasp, a stop) is bridged
+    several times worse than the average gap of its length, and the two
+    interpolants then differ by about as much. Runs at the ends hold the edge sample.
     """
     x = np.array(x, dtype=float)
     good = np.all(np.isfinite(x), axis=1)
@@ -233,9 +237,11 @@ def bridge(time: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             cache[m] = interpolation_errors(filled, good, m + 1)
         e_lin, e_cub = cache[m]
         if a >= 0 and b < n:
+            line = filled[k:b].copy()
+            cubic = _hermite(filled, a, b, (np.arange(k, b) - a) / (b - a), good)
             if e_cub < e_lin:
-                filled[k:b] = _hermite(filled, a, b, (np.arange(k, b) - a) / (b - a), good)
-            err[k:b] = min(e_lin, e_cub)
+                filled[k:b] = cubic
+            err[k:b] = np.sqrt(min(e_lin, e_cub) ** 2 + np.mean(np.square(cubic - line)))
         else:
             err[k:b] = max(e_lin, e_cub)
         k = b
