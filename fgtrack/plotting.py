@@ -92,6 +92,10 @@ def plot_timeseries(
     orientation ``q_gb`` and its error, in degrees, and the SNR (eq. 23) of each
     magnetometer. Estimates in colour, the reference grey dashed; periods in which
     some magnetometer's SNR exceeds the threshold are shaded grey in every panel.
+    For estimates that record which magnetometers they used (the EKF's
+    ``extra["mag_status"]``), a bottom panel shows per magnetometer when its
+    readings were used, used with inflated noise, or excluded (e.g. a locally
+    disturbed magnetometer).
 
     Parameters
     ----------
@@ -122,9 +126,20 @@ def plot_timeseries(
     keep_rec = recording.time >= t_min
     shade = intervals(recording.time[keep_rec], shaded_samples(snr[keep_rec], snr_threshold_db))
 
+    with_status = [(k, est) for k, est in enumerate(estimates) if _mag_status(est) is not None]
     with matplotlib.rc_context(_FONT):
-        fig = new_figure(12.0, 10.5)
-        axes = fig.subplots(5, 2, sharex=True)
+        fig = new_figure(12.0, 10.5 + (1.6 if with_status else 0.0))
+        grid = fig.add_gridspec(5 + bool(with_status), 2, height_ratios=[1.0] * 5 + ([0.8] if with_status else []))
+        axes = np.empty((5, 2), dtype=object)
+        for i in range(5):
+            for j in range(2):
+                axes[i, j] = fig.add_subplot(grid[i, j], sharex=axes[0, 0] if i or j else None)
+                if i < 4 or with_status:
+                    axes[i, j].tick_params(labelbottom=False)
+        panels = list(axes.flat)
+        if with_status:
+            use_ax = fig.add_subplot(grid[5, :], sharex=axes[0, 0])
+            panels.append(use_ax)
         left = ["distance |p| [mm]", "position error [mm]", "x [mm]", "y [mm]", "z [mm]"]
         right = ["relative angle [deg]", "relative error [deg]", "global angle [deg]",
                  "global error [deg]", "SNR [dB]"]
@@ -132,7 +147,7 @@ def plot_timeseries(
             ax.set_ylabel(lab)
         for ax, lab in zip(axes[:, 1], right):
             ax.set_ylabel(lab)
-        for ax in axes.flat:
+        for ax in panels:
             for a, b in shade:
                 ax.axvspan(a, b, **SHADE_STYLE)
             ax.grid(True, linewidth=0.4, alpha=0.5)
@@ -183,8 +198,12 @@ def plot_timeseries(
             ax.set_ylim(lo - 0.05 * (hi - lo + 1e-9), hi + 0.45 * (hi - lo + 1e-9))
         if snr.shape[1] <= 6:
             ax.legend(loc="upper right", ncols=min(4, snr.shape[1] + 1), fontsize=7, framealpha=0.9)
-        for ax in axes[-1]:
-            ax.set_xlabel("time [s]")
+        if with_status:
+            _plot_magnetometer_use(use_ax, with_status, labels, t_min)
+            use_ax.set_xlabel("time [s]")
+        else:
+            for ax in axes[-1]:
+                ax.set_xlabel("time [s]")
         if tk.size:
             axes[0, 0].set_xlim(tk[0], tk[-1])
 
@@ -192,6 +211,47 @@ def plot_timeseries(
         if title:
             fig.suptitle(title)
     return fig
+
+
+#: Shading of the magnetometer-use panel by ``extra["mag_status"]`` code (1 used, 3 used inflated, 2 excluded).
+_USE_STYLES = ((1, "used", 0.85), (3, "used, noise inflated", 0.35), (2, "excluded (failed its gate)", None))
+
+
+def _mag_status(est: Estimate) -> np.ndarray | None:
+    """An estimate's (N, L) per-magnetometer update status (``extra["mag_status"]``, :func:`fgtrack.ekf.run_ekf`), or None."""
+    status = est.extra.get("mag_status") if est.extra else None
+    if status is None:
+        return None
+    status = np.asarray(status)
+    return status if status.ndim == 2 and status.shape[0] == est.time.shape[0] else None
+
+
+def _plot_magnetometer_use(ax, with_status, labels: Sequence[str], t_min: float) -> None:
+    """One band per (estimate, magnetometer): when the estimate used, inflated or excluded its readings."""
+    from matplotlib.patches import Patch
+
+    ticks, names, y = [], [], 0.0
+    for k, est in with_status:
+        status = _mag_status(est)
+        keep = est.time >= t_min
+        t, st = est.time[keep], status[keep]
+        color = COLORS[k % len(COLORS)]
+        for l in range(st.shape[1]):
+            for code, _, alpha in _USE_STYLES:
+                spans = [(a, b - a) for a, b in intervals(t, st[:, l] == code)]
+                if spans:
+                    ax.broken_barh(spans, (y - 0.4, 0.8), facecolors=color if alpha else "k", alpha=alpha or 1.0,
+                                   linewidth=0)
+            ticks.append(y)
+            names.append(f"{labels[k]} m{l}" if len(with_status) > 1 else f"magnetometer {l}")
+            y += 1.0
+        y += 0.5
+    ax.set_yticks(ticks, names, fontsize=7)
+    ax.set_ylim(y - 0.4, -0.6)
+    ax.set_ylabel("magnetometer use")
+    color = COLORS[with_status[0][0] % len(COLORS)]
+    ax.legend([Patch(facecolor=color if a else "k", alpha=a or 1.0) for _, _, a in _USE_STYLES],
+              [name for _, name, _ in _USE_STYLES], loc="upper right", ncols=3, fontsize=7, framealpha=0.9)
 
 
 def _legend(fig, labels: Sequence[str], reference: bool, shade: str | None) -> None:

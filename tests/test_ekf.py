@@ -507,3 +507,25 @@ def test_transition_matrix_is_the_derivative_of_propagation_and_retraction(kinem
     tol = 0.05 * dt * np.abs(A) + 2.0 * dt**2
     assert np.all(np.abs(fd - Phi) <= tol), np.abs(fd - Phi).max()
     assert np.sum(np.abs(A) * dt > 10 * 2.0 * dt**2) >= 20          # the test sees A at all
+
+
+def test_plot_shows_when_each_magnetometer_was_used(tmp_path):
+    # The use panel draws each magnetometer's accepted / inflated / excluded periods from extra["mag_status"].
+    pytest.importorskip("matplotlib")
+    from fgtrack.plotting import plot_timeseries, save_figure
+
+    rec = _fault_trial(1, 16.0, disturbance=(1, 5.0, 8.0))
+    est = run_ekf(rec)
+    fig = plot_timeseries(rec, [est])
+    use = fig.axes[-1]
+    assert use.get_ylabel() == "magnetometer use"
+    assert [t.get_text() for t in use.get_yticklabels()] == [f"magnetometer {l}" for l in range(rec.setup.n_mag)]
+    excluded = [c for c in use.collections if np.allclose(c.get_facecolor()[0][:3], 0.0)]
+    spans = [p for c in excluded for p in c.get_paths()]
+    assert spans, "the disturbed magnetometer's exclusion is not drawn"
+    ys = {round(float(np.mean(p.vertices[:, 1]))) for p in spans}
+    assert 1 in ys                                          # the band of magnetometer 1
+    width = max(np.ptp(p.vertices[:, 0]) for p in spans)
+    assert width > 2.0                                      # seconds: the disturbance, not a stray sample
+    save_figure(fig, tmp_path / "use.png")
+    assert len(plot_timeseries(rec, [dataclasses.replace(est, extra={})]).axes) == 10
