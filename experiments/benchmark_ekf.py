@@ -5,7 +5,7 @@ and place), five seeds each, 70 s trials, 4 magnetometers, the first 10 s
 skipped. Per condition: mean +- std over the trials of the position RMS [mm],
 relative orientation RMS [deg] and global orientation RMS [deg], beside the
 same figures with magnetometer 0 alone (the paper's single-magnetometer case),
-and the mean NEES of p_tb (3 for a consistent filter). Speed as a ratio to
+and the mean NEES of p_tb and of q_gb (3 each for a consistent filter). Speed as a ratio to
 real time on a 70 s trial and on a 10-minute recording (best of a few runs,
 one process: the timings of a 2-core machine running one job), with the CPU
 time of the same runs and the load average (other jobs inflate the wall time).
@@ -44,6 +44,8 @@ import numpy as np
 
 SKIP_S = 10.0
 TARGETS = {"pos_mm": 20.0, "rel_deg": 3.0, "glob_deg": 5.0}
+#: Issue #13's band for the mean NEES of p_tb and q_gb (3 dof) per condition.
+NEES_BAND = (2.5, 3.5)
 
 
 def _rms(x) -> float:
@@ -51,18 +53,29 @@ def _rms(x) -> float:
 
 
 def scores(est, rec, skip: float) -> dict:
-    """Position RMS [mm], relative / global orientation RMS [deg] and mean NEES of p_tb after ``skip`` s."""
-    from fgtrack.rotations import quat_angle
+    """Position RMS [mm], relative / global orientation RMS [deg], mean NEES of p_tb and of q_gb after ``skip`` s.
+
+    The q_gb error is the filter's error angle (right perturbation: ``R_true = R_est Exp(θ)``, frame b),
+    its NEES from the variances of ``extra["cov_diag"]`` (the estimate keeps the diagonal only).
+    """
+    from scipy.spatial.transform import Rotation
+
+    from fgtrack.ekf import TH_GB
+    from fgtrack.rotations import quat_angle, quat_to_rot
 
     ref = rec.reference
     m = rec.time >= skip
     d = (est.p_tb - ref.p_tb)[m]
     nees = np.einsum("ni,nij,nj->n", d, np.linalg.inv(est.cov_p_tb[m]), d)
+    R_err = np.swapaxes(quat_to_rot(est.q_gb[m]), -1, -2) @ quat_to_rot(ref.q_gb[m])
+    th = Rotation.from_matrix(R_err).as_rotvec()
+    nees_gb = np.sum(th**2 / est.extra["cov_diag"][m][:, TH_GB], axis=1)
     return dict(
         pos_mm=1e3 * _rms(np.linalg.norm(d, axis=1)),
         rel_deg=float(np.rad2deg(_rms(quat_angle(est.q_bt, ref.q_bt)[m]))),
         glob_deg=float(np.rad2deg(_rms(quat_angle(est.q_gb, ref.q_gb)[m]))),
         nees=float(np.mean(nees)),
+        nees_gb=float(np.mean(nees_gb)),
     )
 
 
@@ -81,7 +94,7 @@ def run_trials(conditions, trials: int, duration: float, single: bool) -> dict:
             four["seconds"] = time.perf_counter() - t0
             out.setdefault((c, "four"), []).append(four)
             line = f"  condition {c} seed {seed}: {four['pos_mm']:6.1f} mm {four['rel_deg']:5.2f} deg " \
-                   f"{four['glob_deg']:5.2f} deg NEES {four['nees']:6.1f} ({four['seconds']:.2f} s)"
+                   f"{four['glob_deg']:5.2f} deg NEES {four['nees']:6.1f} q_gb {four['nees_gb']:5.1f} ({four['seconds']:.2f} s)"
             if single:
                 one = scores(run_ekf(rec, EkfOptions(magnetometers=(0,))), rec, skip)
                 out.setdefault((c, "one"), []).append(one)
@@ -97,22 +110,27 @@ def _pm(values) -> str:
 def print_table(results: dict, conditions, single: bool) -> bool:
     """The per-condition summary; returns whether every 4-magnetometer target is met."""
     print()
-    head = f"{'condition':>9} | {'position [mm]':>15} {'relative [deg]':>15} {'global [deg]':>15} {'NEES':>7}"
+    head = (f"{'condition':>9} | {'position [mm]':>15} {'relative [deg]':>15} {'global [deg]':>15} {'NEES':>7}"
+            f" {'q_gb':>6}")
     if single:
         head += f" || one magnetometer: {'position':>15} {'relative':>15} {'global':>15}"
     print(head)
     ok = True
     for c in conditions:
         four = results[(c, "four")]
-        vals = {k: [t[k] for t in four] for k in ("pos_mm", "rel_deg", "glob_deg", "nees")}
+        vals = {k: [t[k] for t in four] for k in ("pos_mm", "rel_deg", "glob_deg", "nees", "nees_gb")}
         met = all(np.mean(vals[k]) <= TARGETS[k] for k in TARGETS)
         ok &= met
         row = (f"{c:>9} | {_pm(vals['pos_mm']):>15} {_pm(vals['rel_deg']):>15} {_pm(vals['glob_deg']):>15} "
-               f"{np.mean(vals['nees']):7.1f}")
+               f"{np.mean(vals['nees']):7.1f} {np.mean(vals['nees_gb']):6.1f}")
         if single:
             one = results[(c, "one")]
             row += " || " + " " * 19 + " ".join(f"{_pm([t[k] for t in one]):>15}" for k in ("pos_mm", "rel_deg", "glob_deg"))
         print(row + ("" if met else "   <- misses a target"))
+    n = len(results[(conditions[0], "four")])
+    print(f"NEES: mean over the trials of each trial's mean over its samples (3 dof; consistent: 3, the issue's "
+          f"band [{NEES_BAND[0]:g}, {NEES_BAND[1]:g}]); worst trial position {max(t['pos_mm'] for c in conditions for t in results[(c, 'four')]):.1f} mm "
+          f"({n} trials per condition)")
     print(f"targets: position <= {TARGETS['pos_mm']:g} mm, relative <= {TARGETS['rel_deg']:g} deg, "
           f"global <= {TARGETS['glob_deg']:g} deg (means over trials): {'met' if ok else 'NOT met'}")
     return ok

@@ -55,9 +55,9 @@ class HypothesisBank:
         self.k0 = k0
         self.t0 = float(main.inputs.time[k0])
         self.options = main.options.init
-        self.hyps = [spawn(main, c) for c in candidates]
+        self.hyps = [spawn(main, c, k0) for c in candidates]
         if keep_main:
-            self.hyps.append(spawn(main, None))
+            self.hyps.append(spawn(main, None, k0))
         n = len(self.hyps)
         self.score = np.zeros(n)
         self.n_scored = np.zeros(n, dtype=int)
@@ -92,10 +92,13 @@ class HypothesisBank:
         return None
 
 
-def spawn(main, candidate: Candidate | None):
-    """A copy of the filter that shares its (read-only) inputs, restarted at ``candidate``'s pose.
+def spawn(main, candidate: Candidate | None, k: int):
+    """A copy of the filter that shares its (read-only) inputs, restarted at ``candidate``'s pose at sample k.
 
-    ``candidate`` None keeps the filter's own pose and covariance.
+    ``candidate`` None keeps the filter's own pose and covariance. A restarted
+    copy holds its calibration (``ErrorStateEkf.hold_calibration``), so that
+    the copies' scores test their poses, not how well their calibration can
+    absorb a wrong one.
     """
     h = main.clone()
     h.restart_counters()
@@ -112,6 +115,7 @@ def spawn(main, candidate: Candidate | None):
     h.lost = False
     if candidate is not None:
         h.reset_pose(candidate.p_tb, candidate.R_bt, candidate.cov_pose)
+        h.hold_calibration(k)
     return h
 
 

@@ -127,6 +127,12 @@ class InitOptions:
     acquisition_nis_mean : float
         The adopted copy's mean capped NIS per axis must not exceed this
         (a consistent copy's is about 1).
+    calibration_hold_s : float, s
+        For this long from the start the filter holds the magnetometers'
+        calibration maps and the moment scale at their priors (consider
+        states: their uncertainty enters every update, their values do not
+        move), so that an error of the first pose is corrected by the pose
+        and not absorbed by the calibration.
     """
 
     n_samples: int = 3
@@ -155,6 +161,7 @@ class InitOptions:
     acquisition_nis_mean: float = 3.0
     acquisition_snr: float = 5.0
     acquisition_earth_floor: float = 0.05
+    calibration_hold_s: float = 5.0
 
 
 @dataclass

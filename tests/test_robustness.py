@@ -215,6 +215,25 @@ def test_ekf_detects_the_disturbed_magnetometer(seed):
     assert np.all(np.delete(flagged, index) <= 0.1)
 
 
+@pytest.mark.parametrize("seed", [0, *[pytest.param(s, marks=pytest.mark.slow) for s in (1, 2, 3, 4)]])
+def test_ekf_error_during_a_disturbance_stays_near_the_clean_trials(seed):
+    # Issue #13: while one magnetometer of four is disturbed, the EKF's position RMS over the disturbance
+    # (its ramps included) within RMS_FACTOR of the same window of the clean trial, and the disturbed
+    # magnetometer readmitted once it agrees again (from 1 s after the object is gone).
+    from fgtrack.ekf import MAG_ACCEPTED
+
+    index, start, length = FAULTS["disturbance"].disturbance
+    rec0, est0 = trial("ekf", None, seed, DURATION)
+    rec1, est1 = trial("ekf", "disturbance", seed, DURATION)
+    t, e0 = errors_mm(rec0, est0)
+    _, e1 = errors_mm(rec1, est1)
+    window = (t >= start) & (t < start + length)
+    assert rms(e1[window]) <= RMS_FACTOR * rms(e0[window]), (
+        f"RMS during the disturbance {rms(e1[window]):.1f} mm vs {rms(e0[window]):.1f} mm without it")
+    after = rec1.time >= start + length + 1.0
+    assert np.mean(est1.extra["mag_status"][after, index] == MAG_ACCEPTED) >= 0.9
+
+
 # --------------------------------------------------------------------------- determinism
 
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from fgtrack.ekf.linalg import cholesky, forward_substitute, row_pattern, sparse_times, subtract_gram, times_sparse_t
 from fgtrack.ekf.layout import P_TB_0, TH_BT_0, TH_GB_0, V_TB_0
-from fgtrack.ekf.state import ACC_RELATIVE, F_ACC_MODE, F_LOST, F_N_ROWS, F_N_UPDATES, MAG_UNUSED
+from fgtrack.ekf.state import ACC_RELATIVE, F_ACC_MODE, F_HOLD_CAL, F_LOST, F_N_ROWS, F_N_UPDATES, MAG_UNUSED
 from fgtrack.ekf.updaters import (fill_accelerometers, fill_magnetometers, fill_zero_velocity, gate_magnetometers,
                                   gate_relative)
 from fgtrack.models.jit import njit, rotate_right
@@ -63,7 +63,16 @@ def measurement_update(model, data, s, k):
     mk = _compact(w, s.r, keep, m)
     if mk == 0:
         return
+    hold = model.calibrate and k < s.flags[F_HOLD_CAL]
+    if hold:
+        c0 = model.cal0
+        P_cal = s.P[c0:, c0:].copy()
     dx = kalman_update(s.P, w, s.r, mk)
+    if hold:
+        # Schmidt (consider) update: the calibration keeps its value and variance; the other
+        # states' gains and their cross-covariances with it are the full filter's.
+        s.P[c0:, c0:] = P_cal
+        dx[c0:] = 0.0
     s.flags[F_N_UPDATES] += 1
     if s.flags[F_N_UPDATES] % SYMMETRIZE_EVERY == 0:
         symmetrize(s.P)

@@ -17,7 +17,7 @@ from fgtrack.ekf.inputs import prepare_inputs
 from fgtrack.ekf.layout import B_G, BA_T, BG_B, BG_T, P_TB, TH_BT, TH_GB, V_TB, StateLayout, calibration_prior
 from fgtrack.ekf.options import EkfOptions
 from fgtrack.ekf.propagator import propagate
-from fgtrack.ekf.state import (F_ACC_MODE, F_BANK, F_HAVE_LIN, F_LAST_ATTEMPT, F_LOST, F_N_REJECTING, F_N_ROWS,
+from fgtrack.ekf.state import (F_ACC_MODE, F_BANK, F_HAVE_LIN, F_HOLD_CAL, F_LAST_ATTEMPT, F_LOST, F_N_REJECTING, F_N_ROWS,
                                F_PENDING_B, F_PENDING_T, F_ZUPT, NEVER, copy_state, make_model, new_state)
 from fgtrack.initialization import initial_state
 from fgtrack.models.constraints import MeasurementVolume
@@ -197,6 +197,9 @@ class ErrorStateEkf:
             if not o.estimate_moment_scale:
                 P[self.layout.moment_scale, self.layout.moment_scale] = 0.0
         self.P = P
+        self.state.flags[F_HOLD_CAL] = 0
+        if st.magnet_found:
+            self.hold_calibration(0)
 
     def start_at(self, p_tb: np.ndarray, v_tb: np.ndarray, R_bt: np.ndarray, R_gb: np.ndarray,
                  sigma_position: float, sigma_angle: float, B_g: np.ndarray | None = None) -> None:
@@ -256,6 +259,13 @@ class ErrorStateEkf:
         P[V_TB, V_TB] = self.options.init.sigma_velocity_moving**2 * _I3
         self.rejections[:] = 0
         self.n_rejecting = 0
+
+    def hold_calibration(self, k: int) -> None:
+        """Hold the calibration states at their values (consider states) for ``init.calibration_hold_s``
+        from sample k on: a new fix on the magnet is confirmed by the pose before the calibration follows."""
+        t = self.inputs.time
+        end = int(np.searchsorted(t, t[min(k, len(t) - 1)] + self.options.init.calibration_hold_s))
+        self.state.flags[F_HOLD_CAL] = max(int(self.state.flags[F_HOLD_CAL]), end)
 
     def reset_orientation_gb(self, R_gb: np.ndarray, variance: float) -> None:
         """Restart the trunk's orientation with an isotropic error variance [rad^2] (uncorrelated)."""
@@ -322,5 +332,6 @@ class ErrorStateEkf:
         if res is False:
             return False
         self.adopt(res)
+        self.hold_calibration(k)
         return True
 

@@ -25,9 +25,10 @@ MAG_UNUSED, MAG_ACCEPTED, MAG_REJECTED, MAG_INFLATED = 0, 1, 2, 3
 ACC_NONE, ACC_INCLINATION, ACC_RELATIVE = 0, 1, 2
 
 #: Entries of ``State.flags`` (int64): counters, modes and the events the Python side handles.
+#: F_HOLD_CAL: the calibration states are held at their values (consider states) before this sample.
 (F_N_REJECTING, F_N_UPDATES, F_ACC_MODE, F_ZUPT, F_LOST, F_HAVE_LIN, F_LIN_GAP, F_N_ROWS, F_M_MAG, F_T_ROW,
- F_LAST_ATTEMPT, F_PENDING_B, F_PENDING_T, F_BANK) = range(14)
-N_FLAGS = 14
+ F_LAST_ATTEMPT, F_PENDING_B, F_PENDING_T, F_BANK, F_HOLD_CAL) = range(15)
+N_FLAGS = 15
 #: "Never tried": a last re-acquisition attempt this long ago.
 NEVER = -(10**9)
 
