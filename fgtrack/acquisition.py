@@ -55,9 +55,9 @@ class HypothesisBank:
         self.k0 = k0
         self.t0 = float(main.inputs.time[k0])
         self.options = main.options.init
-        self.hyps = [spawn(main, c, k0) for c in candidates]
+        self.hyps = [spawn(main, c) for c in candidates]
         if keep_main:
-            self.hyps.append(spawn(main, None, k0))
+            self.hyps.append(spawn(main, None))
         n = len(self.hyps)
         self.score = np.zeros(n)
         self.n_scored = np.zeros(n, dtype=int)
@@ -92,13 +92,10 @@ class HypothesisBank:
         return None
 
 
-def spawn(main, candidate: Candidate | None, k: int):
-    """A copy of the filter that shares its (read-only) inputs, restarted at ``candidate``'s pose at sample k.
+def spawn(main, candidate: Candidate | None):
+    """A copy of the filter that shares its (read-only) inputs, restarted at ``candidate``'s pose.
 
-    ``candidate`` None keeps the filter's own pose and covariance. A restarted
-    copy holds its calibration (``ErrorStateEkf.hold_calibration``), so that
-    the copies' scores test their poses, not how well their calibration can
-    absorb a wrong one.
+    ``candidate`` None keeps the filter's own pose and covariance.
     """
     h = main.clone()
     h.restart_counters()
@@ -115,7 +112,6 @@ def spawn(main, candidate: Candidate | None, k: int):
     h.lost = False
     if candidate is not None:
         h.reset_pose(candidate.p_tb, candidate.R_bt, candidate.cov_pose)
-        h.hold_calibration(k)
     return h
 
 

@@ -128,11 +128,13 @@ class InitOptions:
         The adopted copy's mean capped NIS per axis must not exceed this
         (a consistent copy's is about 1).
     calibration_hold_s : float, s
-        For this long from the start the filter holds the magnetometers'
-        calibration maps and the moment scale at their priors (consider
-        states: their uncertainty enters every update, their values do not
-        move), so that an error of the first pose is corrected by the pose
-        and not absorbed by the calibration.
+        When the first samples locate the magnet, the filter holds the
+        magnetometers' calibration maps and the moment scale at their priors
+        for this long (consider states: their uncertainty enters every
+        update, their values do not move), so that an error of the first
+        pose is corrected by the pose and not absorbed by the calibration.
+        (Not after a later re-acquisition: a wrong fix there must stay free
+        to be absorbed and replaced.) 0: estimated from the start.
     """
 
     n_samples: int = 3

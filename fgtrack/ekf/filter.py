@@ -262,7 +262,10 @@ class ErrorStateEkf:
 
     def hold_calibration(self, k: int) -> None:
         """Hold the calibration states at their values (consider states) for ``init.calibration_hold_s``
-        from sample k on: a new fix on the magnet is confirmed by the pose before the calibration follows."""
+        from sample k on: the first fix on the magnet is confirmed by the pose before the calibration follows.
+
+        Used for the fix of the first samples only: after a re-acquisition (the filter had no fix, or a
+        wrong one) the calibration must stay free to follow a wrong fix that a later one replaces."""
         t = self.inputs.time
         end = int(np.searchsorted(t, t[min(k, len(t) - 1)] + self.options.init.calibration_hold_s))
         self.state.flags[F_HOLD_CAL] = max(int(self.state.flags[F_HOLD_CAL]), end)
@@ -332,6 +335,5 @@ class ErrorStateEkf:
         if res is False:
             return False
         self.adopt(res)
-        self.hold_calibration(k)
         return True
 

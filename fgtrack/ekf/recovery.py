@@ -53,7 +53,6 @@ def try_reacquire(ekf, k: int) -> None:
             return
     ekf.reset_pose(res.p_tb, res.R_bt, pose_covariance(res.cov_pose, o.init))
     ekf.lost = False
-    ekf.hold_calibration(k)
 
 
 def trunk_orientation(up_g: np.ndarray, B_g: np.ndarray, f_b: np.ndarray, B_b: np.ndarray,
@@ -124,7 +123,6 @@ def reset_after_gap(ekf, k: int) -> None:
         cov[3:, 3:] += sig_t**2 * np.eye(3)
         ekf.reset_pose(res.p_tb, res.R_bt, cov)
         ekf.lost = False
-        ekf.hold_calibration(k)
     elif n_valid < 6 and not ekf.lost:
         # One sample leaves a family of poses (fgtrack.acquisition): the coasted pose, its
         # covariance grown over the gap, is the better start; a bank takes over if it is wrong.
