@@ -556,3 +556,34 @@ def test_a_loose_first_fix_is_corrected_by_the_pose_not_absorbed_by_the_calibrat
     held = errors(run_ekf(rec), rec, 10.0)[0]
     free = errors(run_ekf(rec, EkfOptions(init=InitOptions(calibration_hold_s=0.0))), rec, 10.0)[0]
     assert held <= 0.012 and held <= 0.7 * free, (held, free)
+
+
+def test_correlated_increments_carry_the_information_of_the_correlated_run():
+    from fgtrack.models.noise import correlated_increment_sigma, correlated_sigma
+
+    sigma, dt, tau = 0.2, 1 / 60, 0.25
+    inc = float(correlated_increment_sigma(sigma, dt, tau))
+    for n in (1, 2, 60, 3600):
+        info = 1 / sigma**2 + (n - 1) / inc**2                     # the filter's, sample by sample
+        assert info == pytest.approx(n / float(correlated_sigma(sigma, n, dt, tau)) ** 2, rel=1e-12)
+    assert float(correlated_increment_sigma(sigma, dt, 0.0)) == sigma
+
+
+def test_trunk_orientation_covariance_is_consistent_while_the_trunk_rests():
+    # Condition 1 (the trunk sits still): the base inclination's error is correlated over the rest
+    # (still_correlation_time). Treated as white, 4000 updates made the filter claim a tilt to a few
+    # hundredths of a degree and the NEES of q_gb came out near 18 on this trial.
+    from scipy.spatial.transform import Rotation
+
+    rec = simulate(SimulationOptions(condition=1, seed=3, duration=70.0))
+
+    def nees_gb(est):
+        # error angle of the right perturbation, R_true = R_est Exp(theta); variances of the filter's state
+        m = rec.time >= 10.0
+        R_err = np.swapaxes(quat_to_rot(est.q_gb[m]), -1, -2) @ quat_to_rot(rec.reference.q_gb[m])
+        th = Rotation.from_matrix(R_err).as_rotvec()
+        return float(np.mean(np.sum(th**2 / est.extra["cov_diag"][m][:, TH_GB], axis=1)))
+
+    white = dataclasses.replace(EkfOptions().accelerometer, still_correlation_time=0.0)
+    assert nees_gb(run_ekf(rec)) <= chi2.ppf(0.999, 3)
+    assert nees_gb(run_ekf(rec, EkfOptions(accelerometer=white))) > chi2.ppf(0.999, 3)

@@ -21,7 +21,8 @@ from fgtrack.bridging import bridge_error_sigma, extrapolate_missing, hold_missi
 from fgtrack.ekf.layout import U_COLS, U_FB, U_FT, U_TIME
 from fgtrack.ekf.options import EkfOptions
 from fgtrack.models.magnetic import MagneticParams
-from fgtrack.models.noise import MIN_NOISE_SAMPLES, magnetometer_sigma, windowed_white_noise
+from fgtrack.models.noise import (MIN_NOISE_SAMPLES, correlated_increment_sigma, magnetometer_sigma,
+                                  windowed_white_noise)
 from fgtrack.models.stillness import GlrtOptions, detect_still
 from fgtrack.types import Recording
 
@@ -87,16 +88,23 @@ def _slow(gyr: np.ndarray, time: np.ndarray, max_rate: float, max_angular_acc: f
         return (np.linalg.norm(gyr, axis=1) < max_rate) & (wdot < max_angular_acc)
 
 
-def _inclination_sigma(level: np.ndarray, ok: np.ndarray, options: EkfOptions) -> np.ndarray:
+def _inclination_sigma(level: np.ndarray, ok: np.ndarray, time: np.ndarray, options: EkfOptions) -> np.ndarray:
     """Per-sample inclination noise [m/s^2]: small when level, inflated when moving; inf = no update.
 
     Moving samples are used on every ``moving_every``-th sample with the noise
-    scaled to carry the information of all of them.
+    scaled to carry the information of all of them. The samples of one level
+    run share the information of one correlated error
+    (``AccelerometerOptions.still_correlation_time``,
+    :func:`fgtrack.models.noise.correlated_increment_sigma`).
     """
     a = options.accelerometer
     n = max(int(a.moving_every), 1)
     moving = np.where(np.arange(len(level)) % n == 0, a.sigma_moving / np.sqrt(n), np.inf)
-    return np.where(ok, np.where(level, a.sigma_still, moving), np.inf)
+    still = np.full(len(level), float(a.sigma_still))
+    if len(level) > 1:
+        later = np.r_[False, level[1:] & level[:-1] & ok[:-1]]       # not the first sample of its run
+        still[later] = correlated_increment_sigma(a.sigma_still, np.diff(time)[later[1:]], a.still_correlation_time)
+    return np.where(ok, np.where(level, still, moving), np.inf)
 
 
 def _gap_ends(age: np.ndarray, time: np.ndarray, min_gap: float) -> np.ndarray:
@@ -218,8 +226,8 @@ def _rest_flags(rec: Recording, options: EkfOptions):
             & _slow(rec.target_gyr, rec.time, a.relative_rate_gate, r.still_angular_acc))
     with np.errstate(invalid="ignore"):
         relative = acc_b_ok & acc_t_ok & (norm_diff < a.relative_norm_gate) & slow & ~(still_b & still_t)
-    return (acc_b_ok, acc_t_ok, still_b, still_t, _inclination_sigma(level_b, acc_b_ok, options),
-            _inclination_sigma(level_t, acc_t_ok, options), relative)
+    return (acc_b_ok, acc_t_ok, still_b, still_t, _inclination_sigma(level_b, acc_b_ok, rec.time, options),
+            _inclination_sigma(level_t, acc_t_ok, rec.time, options), relative)
 
 
 def _imu_steps(rec: Recording, options: EkfOptions, acc_b_ok, acc_t_ok):

@@ -60,6 +60,15 @@ class AccelerometerOptions:
         Inclination noise while still: the accelerations the GLRT still admits
         (about ``sqrt(threshold) * glrt.sigma_acc``), tremor and the unestimated
         base accelerometer bias.
+    still_correlation_time : float, s
+        The error of a still unit's inclination (what the GLRT still admits:
+        postural sway at 0.3-1 Hz, soft tissue, the unestimated base
+        accelerometer bias) is correlated over a still run, not white: the
+        samples of one run share the information of one correlated error of
+        1-sigma ``sigma_still`` with this time constant
+        (:func:`fgtrack.models.noise.correlated_increment_sigma`), so that a
+        long rest does not make the orientation's covariance shrink as if
+        every sample brought new information. 0: independent samples.
     sigma_moving : float, m/s^2
         Inflated inclination noise while moving (accelerations of a few m/s^2
         are then read as tilt, so they must weigh little against the gyroscopes).
@@ -80,6 +89,7 @@ class AccelerometerOptions:
     """
 
     sigma_still: float = 0.2
+    still_correlation_time: float = 0.25
     sigma_moving: float = 3.0
     moving_every: int = 4
     relative_sigma: float = 0.15

@@ -205,6 +205,34 @@ def measured_mag_noise(noise: NoiseParameters, mag: np.ndarray, unit_per_uT: flo
     return dataclasses.replace(noise, mag_noise_uT=max(noise.mag_noise_uT, float(sigma.max())))
 
 
+def correlated_increment_sigma(sigma: float, interval, correlation_time: float):
+    """1-sigma for a sequential estimator's every sample but the first of a run of a time-correlated error.
+
+    :func:`correlated_sigma`'s information of a run grows by ``tanh(interval /
+    (2 tau)) / sigma^2`` with each further sample: a filter that weights the
+    run's first sample with ``sigma`` and every later one with
+    ``sigma / sqrt(tanh(interval / (2 tau)))`` holds, after n samples, exactly
+    the information ``I(n)`` of the run, whatever the sample rate.
+
+    Parameters
+    ----------
+    sigma : float
+        Stationary 1-sigma of the error (any unit; the result has it).
+    interval : float or array, s
+        Time since the run's previous sample (> 0).
+    correlation_time : float, s
+        tau (>= 0; 0 gives ``sigma``: independent errors).
+
+    Returns
+    -------
+    float array shaped like ``interval``
+    """
+    interval = np.asarray(interval, dtype=float)
+    if correlation_time <= 0:
+        return np.full(interval.shape, float(sigma))
+    return sigma / np.sqrt(np.tanh(interval / (2.0 * correlation_time)))
+
+
 def correlated_sigma(sigma: float, n, interval: float, correlation_time: float) -> np.ndarray:
     """Per-factor 1-sigma for ``n`` factors on one run of a time-correlated error, treated as independent.
 
