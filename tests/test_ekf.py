@@ -571,8 +571,8 @@ def test_correlated_increments_carry_the_information_of_the_correlated_run():
 
 def test_trunk_orientation_covariance_is_consistent_while_the_trunk_rests():
     # Condition 1 (the trunk sits still): the base inclination's error is correlated over the rest
-    # (still_correlation_time). Treated as white, 4000 updates made the filter claim a tilt to a few
-    # hundredths of a degree and the NEES of q_gb came out near 18 on this trial.
+    # (still_correlation_time 0.25 s). Treated as white (the default), 4000 updates make the filter claim
+    # a tilt to a few hundredths of a degree: the NEES of q_gb comes out near 18 on this trial.
     from scipy.spatial.transform import Rotation
 
     rec = simulate(SimulationOptions(condition=1, seed=3, duration=70.0))
@@ -584,6 +584,6 @@ def test_trunk_orientation_covariance_is_consistent_while_the_trunk_rests():
         th = Rotation.from_matrix(R_err).as_rotvec()
         return float(np.mean(np.sum(th**2 / est.extra["cov_diag"][m][:, TH_GB], axis=1)))
 
-    white = dataclasses.replace(EkfOptions().accelerometer, still_correlation_time=0.0)
-    assert nees_gb(run_ekf(rec)) <= chi2.ppf(0.999, 3)
-    assert nees_gb(run_ekf(rec, EkfOptions(accelerometer=white))) > chi2.ppf(0.999, 3)
+    correlated = dataclasses.replace(EkfOptions().accelerometer, still_correlation_time=0.25)
+    assert nees_gb(run_ekf(rec, EkfOptions(accelerometer=correlated))) <= chi2.ppf(0.999, 3)
+    assert nees_gb(run_ekf(rec)) > chi2.ppf(0.999, 3)

@@ -68,7 +68,12 @@ class AccelerometerOptions:
         1-sigma ``sigma_still`` with this time constant
         (:func:`fgtrack.models.noise.correlated_increment_sigma`), so that a
         long rest does not make the orientation's covariance shrink as if
-        every sample brought new information. 0: independent samples.
+        every sample brought new information (0.25 s: the short end of the
+        sway's range, as the smoother's ``zupt_correlation_time``). Default 0
+        (independent samples): the shared information also weakens the tilt
+        where the rests are short and the errors small, and the orientation
+        loses accuracy; set it where a consistent covariance of the trunk's
+        orientation through long rests matters more.
     sigma_moving : float, m/s^2
         Inflated inclination noise while moving (accelerations of a few m/s^2
         are then read as tilt, so they must weigh little against the gyroscopes).
@@ -89,7 +94,7 @@ class AccelerometerOptions:
     """
 
     sigma_still: float = 0.2
-    still_correlation_time: float = 0.25
+    still_correlation_time: float = 0.0
     sigma_moving: float = 3.0
     moving_every: int = 4
     relative_sigma: float = 0.15
