@@ -232,6 +232,10 @@ def test_ekf_error_during_a_disturbance_stays_near_the_clean_trials(seed):
         f"RMS during the disturbance {rms(e1[window]):.1f} mm vs {rms(e0[window]):.1f} mm without it")
     after = rec1.time >= start + length + 1.0
     assert np.mean(est1.extra["mag_status"][after, index] == MAG_ACCEPTED) >= 0.9
+    # Its calibration map did not absorb the object's field (a few uT: a change of several percent of
+    # the earth field's): at the end it differs from the clean trial's no more than the others' maps do.
+    moved = np.abs(est1.extra["mag_calibration"] - est0.extra["mag_calibration"]).max(axis=(1, 2))
+    assert moved[index] <= 2.0 * np.delete(moved, index).max(), moved
 
 
 # --------------------------------------------------------------------------- determinism
