@@ -134,7 +134,10 @@ class InitOptions:
         update, their values do not move), so that an error of the first
         pose is corrected by the pose and not absorbed by the calibration.
         (Not after a later re-acquisition: a wrong fix there must stay free
-        to be absorbed and replaced.) 0: estimated from the start.
+        to be absorbed and replaced.) Default 0 (estimated from the start):
+        held, the uncorrected calibration errors pull the pose meanwhile, so
+        the first seconds lose accuracy, and what the hold gains later on a
+        loose first fit (a far hand at rest) shows only over long recordings.
     """
 
     n_samples: int = 3
@@ -163,7 +166,7 @@ class InitOptions:
     acquisition_nis_mean: float = 3.0
     acquisition_snr: float = 5.0
     acquisition_earth_floor: float = 0.05
-    calibration_hold_s: float = 5.0
+    calibration_hold_s: float = 0.0
 
 
 @dataclass

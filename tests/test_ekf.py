@@ -549,12 +549,12 @@ def test_calibration_is_held_at_its_prior_until_the_fix_is_confirmed(realistic):
 
 def test_a_loose_first_fix_is_corrected_by_the_pose_not_absorbed_by_the_calibration():
     # Condition 2, seed 1: the hand rests about 25 cm from the panel, the first fit is some 25 mm off.
-    # With the calibration free from the start it absorbs that error (measured: 17.6 mm RMS after 10 s,
+    # With the calibration free from the start (the default) it absorbs that error (measured: 17.6 mm RMS after 10 s,
     # NEES 17.9); held until the pose has converged, the trunk's turns let the pose correct it
     # (measured: 9.5 mm, NEES 5.0).
     rec = simulate(SimulationOptions(condition=2, seed=1, duration=70.0))
-    held = errors(run_ekf(rec), rec, 10.0)[0]
-    free = errors(run_ekf(rec, EkfOptions(init=InitOptions(calibration_hold_s=0.0))), rec, 10.0)[0]
+    held = errors(run_ekf(rec, EkfOptions(init=InitOptions(calibration_hold_s=5.0))), rec, 10.0)[0]
+    free = errors(run_ekf(rec), rec, 10.0)[0]
     assert held <= 0.012 and held <= 0.7 * free, (held, free)
 
 

@@ -31,8 +31,8 @@ it when a big error has the gates rejecting most magnetometers. With fewer
 than 6 valid axes (one magnetometer) one sample leaves a family of poses: the
 filter then runs a copy of itself from each and adopts the one that keeps
 explaining the readings over the following samples (:mod:`fgtrack.acquisition`).
-When the first samples give a fix, for ``InitOptions.calibration_hold_s`` the
-calibration maps and the moment scale are consider states (a Schmidt update: their uncertainty enters
+When the first samples give a fix, for ``InitOptions.calibration_hold_s``
+(default 0: not at all) the calibration maps and the moment scale are consider states (a Schmidt update: their uncertainty enters
 every gain, their values and variances stay at the prior), so that an error of
 the first pose -- a far or weak magnet fits loosely -- is corrected in the pose
 and not absorbed by the calibration.
