@@ -25,9 +25,14 @@ filtering and writing -- of this checkout and of the baseline, alternately
 cache), on the same 10-minute 4-magnetometer recording, and prints every wall
 time, the medians and their ratio.
 
+With ``--disturbance`` it also scores the position RMS over a 10 s local
+disturbance of one magnetometer of four (``fgtrack simulate --disturbance``,
+30 s trials) against the same window of the clean trial, and how much of it
+that magnetometer was kept out (issue #13: within 1.5 x).
+
 Usage: ``python experiments/benchmark_ekf.py [--trials 5] [--duration 70]
 [--conditions 1 2 3] [--long-minutes 10] [--no-single] [--repeats 3] [--speed-only]
-[--baseline DIR [--recording FILE]]``;
+[--disturbance] [--baseline DIR [--recording FILE]]``;
 ``--trials 1 --duration 15 --long-minutes 0`` is a quick smoke run.
 """
 
@@ -101,6 +106,36 @@ def run_trials(conditions, trials: int, duration: float, single: bool) -> dict:
                 line += f" | one magnetometer {one['pos_mm']:6.1f} mm {one['rel_deg']:6.2f} deg {one['glob_deg']:6.2f} deg"
             print(line, flush=True)
     return out
+
+
+def disturbance_windows(seeds, conditions, duration: float = 30.0) -> list[float]:
+    """Position RMS [mm] over a local disturbance of magnetometer 1 (10 s from a third of the trial, ramps
+    included) against the same window of the same trial without it; prints one line per trial, returns the ratios."""
+    from fgtrack.ekf import MAG_ACCEPTED, run_ekf
+    from fgtrack.simulation import SimulationOptions, simulate
+    from fgtrack.simulation.faults import FaultOptions
+
+    index, start, length = 1, duration / 3, 10.0
+    ratios = []
+    for c in conditions:
+        for seed in seeds:
+            opts = SimulationOptions(condition=c, seed=seed, duration=duration, n_mag=4)
+            clean = simulate(opts)
+            faulty = simulate(SimulationOptions(condition=c, seed=seed, duration=duration, n_mag=4,
+                                                faults=FaultOptions(disturbance=(index, start, length))))
+            w = (clean.time >= start) & (clean.time < start + length)
+            rms = []
+            for rec in (clean, faulty):
+                est = run_ekf(rec)
+                rms.append(1e3 * _rms(np.linalg.norm(est.p_tb - rec.reference.p_tb, axis=1)[w]))
+            excluded = np.mean(est.extra["mag_status"][w, index] != MAG_ACCEPTED)
+            back = np.mean(est.extra["mag_status"][faulty.time >= start + length + 1.0, index] == MAG_ACCEPTED)
+            ratios.append(rms[1] / rms[0])
+            print(f"  disturbance, condition {c} seed {seed}: {rms[0]:5.1f} -> {rms[1]:5.1f} mm over the window "
+                  f"(ratio {ratios[-1]:.2f}); magnetometer {index} not used {100 * excluded:.0f} % of it, "
+                  f"used {100 * back:.0f} % from 1 s after", flush=True)
+    print(f"disturbance: worst ratio {max(ratios):.2f} (issue #13: <= 1.5)")
+    return ratios
 
 
 def _pm(values) -> str:
@@ -205,6 +240,9 @@ def main(argv=None) -> int:
     parser.add_argument("--no-single", action="store_true", help="skip the single-magnetometer runs")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs of the short trial, best kept (default 3)")
     parser.add_argument("--speed-only", action="store_true", help="only the speed figures (no accuracy table)")
+    parser.add_argument("--disturbance", action="store_true",
+                        help="also: the error over a 10 s local disturbance of one magnetometer vs the clean trial's "
+                             "(30 s trials, the same seeds and conditions)")
     parser.add_argument("--baseline", type=Path, metavar="DIR",
                         help="time the whole `fgtrack filter` process against the checkout DIR (with DIR/.venv)")
     parser.add_argument("--recording", type=Path, metavar="FILE",
@@ -219,6 +257,9 @@ def main(argv=None) -> int:
     if not args.speed_only:
         results = run_trials(args.conditions, args.trials, args.duration, not args.no_single)
         print_table(results, args.conditions, not args.no_single)
+    if args.disturbance:
+        print()
+        disturbance_windows(range(args.trials), args.conditions)
 
     print()
     t, ratio, cpu = speed(args.duration, repeats=args.repeats)
