@@ -17,6 +17,9 @@ each) plus a small rotation ``-[eps]x`` of the magnetometer's frame (1-sigma
 ``mag_orientation`` per axis), because ``R_bl Exp(eps)`` in the model is, to
 first order, ``A_l = I - [eps]x``. The covariance of vec(D_l) is therefore
 ``gain^2 I_9 + orient^2 sum_i vec(K_i) vec(K_i)^T`` with ``K_i = [e_i]x``.
+Where the setup has ``/setup/sigma/mag_map`` (a calibration's per-entry
+uncertainty), it replaces this prior:
+``fgtrack.recording.mag_map_prior_sigma``, as in the EKF.
 Parameters the motion cannot separate (e.g. the magnet offset when the hand
 does not rotate relative to the trunk) simply stay at their priors. A group
 whose prior sigma is zero (a setup declared exact, e.g. an ideal simulation)
@@ -34,7 +37,7 @@ from factors import keys
 
 from fgtrack.errors import InputError
 from fgtrack.models.magnetic import MagneticParams
-from fgtrack.recording import setup_sigma
+from fgtrack.recording import mag_map_prior_sigma, setup_sigma
 from fgtrack.rotations import skew
 
 #: Accepted values of ``calibrate``.
@@ -227,8 +230,12 @@ def prior_factors(setup, layout: CalibrationLayout,
         gain = _per_mag(setup_sigma(setup, "mag_gain"), L)
         orient = _per_mag(setup_sigma(setup, "mag_orientation"), L)
         for l in range(L):
-            model = (gtsam.noiseModel.Gaussian.Covariance(map_prior_covariance(gain[l], orient[l]))
-                     if p.mag_gain_sigma is None else diagonal(p.mag_gain_sigma[l]))
+            if p.mag_gain_sigma is not None:
+                model = diagonal(p.mag_gain_sigma[l])
+            elif "mag_map" in setup.sigma:  # a calibration's own per-entry uncertainty
+                model = diagonal(mag_map_prior_sigma(setup)[l])
+            else:
+                model = gtsam.noiseModel.Gaussian.Covariance(map_prior_covariance(gain[l], orient[l]))
             graph.add(gtsam.PriorFactorVector(keys.mag_calibration(l), m["maps"][l], model))
     return graph
 

@@ -90,7 +90,7 @@ from fgtrack.models.kinematics import AccelerationJacobians, ImuPair, strapdown_
 from fgtrack.models.magnetic import MagneticParams, magnetometer_model
 from fgtrack.models.noise import (MIN_NOISE_SAMPLES, NoiseParameters, magnetometer_sigma, turn_noise_density,
                                  white_noise_sigma)
-from fgtrack.recording import setup_sigma
+from fgtrack.recording import mag_map_prior_sigma, setup_sigma
 from fgtrack.bridging import bridge_error_sigma, extrapolate_missing, hold_missing, samples_since_valid
 from fgtrack.models.stillness import GlrtOptions, detect_still
 from fgtrack.rotations import exp_so3, exp_so3_floats, exp_so3_list, rot_to_quat, skew
@@ -1577,21 +1577,15 @@ class StateLayout:
 def calibration_prior(setup) -> np.ndarray:
     """1-sigma of the calibration states from ``setup.sigma`` (documented defaults where absent).
 
-    ``A_l``'s diagonal has the residual gain error ``mag_gain``; its
-    off-diagonal entries also the orientation error ``mag_orientation`` of
-    ``R_bl`` (a small rotation error right of ``R_bl^T`` is an antisymmetric
-    part of ``A_l``). The moment scale has ``magnet_moment``.
+    ``A_l``'s entries have :func:`fgtrack.recording.mag_map_prior_sigma`
+    (``/setup/sigma/mag_map`` where present, else ``mag_gain`` and, off the
+    diagonal, ``mag_orientation``). The moment scale has ``magnet_moment``.
 
     Returns
     -------
     (9 L + 1,) array
     """
-    L = setup.n_mag
-    gain = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_gain"), dtype=float), (L,))
-    orient = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_orientation"), dtype=float), (L,))
-    off = np.sqrt(gain**2 + orient**2)
-    blocks = np.where(np.eye(3, dtype=bool)[None], gain[:, None, None], off[:, None, None])   # (L, 3, 3)
-    return np.concatenate([blocks.ravel(), [float(setup_sigma(setup, "magnet_moment"))]])
+    return np.concatenate([mag_map_prior_sigma(setup).ravel(), [float(setup_sigma(setup, "magnet_moment"))]])
 
 
 # --------------------------------------------------------------------------- API

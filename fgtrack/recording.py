@@ -85,6 +85,29 @@ def setup_sigma(setup: Setup, key: str):
     return setup.sigma.get(key, DEFAULT_SIGMA[key])
 
 
+def mag_map_prior_sigma(setup: Setup) -> np.ndarray:
+    """Per-entry 1-sigma of each magnetometer's residual calibration map D_l (A_l = I + D_l).
+
+    The prior both estimators put on the maps: ``/setup/sigma/mag_map`` where
+    the setup has it (a calibration's uncertainty), else from the scalars:
+    ``mag_gain`` on every entry plus, off the diagonal, ``mag_orientation`` (a
+    small rotation error of R_bl is an antisymmetric part of D_l), i.e. the
+    diagonal of :func:`factors.calibration.map_prior_covariance`.
+
+    Returns
+    -------
+    (L, 9) array
+        Dimensionless, row-major entries of each D_l.
+    """
+    L = setup.n_mag
+    if "mag_map" in setup.sigma:
+        return np.asarray(setup.sigma["mag_map"], dtype=float).reshape(L, 9)
+    gain = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_gain"), dtype=float), (L,))
+    orient = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_orientation"), dtype=float), (L,))
+    off = np.sqrt(gain**2 + orient**2)
+    return np.where(np.eye(3, dtype=bool)[None], gain[:, None, None], off[:, None, None]).reshape(L, 9)
+
+
 # --------------------------------------------------------------------------- public API
 
 
@@ -289,14 +312,64 @@ def _dataset(f: h5py.File, path: str, required: bool = True) -> h5py.Dataset | N
 
 
 def _read_numeric(f, path: str, specs, sizes: _Sizes, required: bool = True) -> np.ndarray | None:
-    """A numeric dataset as a float array, shape-checked; None if absent and not required."""
+    """A numeric dataset as a float array, shape- and storage-checked before it is read; None if absent."""
     ds = _dataset(f, path, required)
     if ds is None:
         return None
     if ds.dtype.kind not in "fiu":
         raise InputError(f"{path}: dtype {ds.dtype}, expected numbers")
     _check_shape(path, ds.shape, specs if isinstance(specs, list) else [specs], sizes)
+    check_stored(path, ds)
     return np.asarray(ds[()], dtype=float)
+
+
+#: Largest accepted ratio of a chunked dataset's declared bytes to the bytes the file
+#: stores for it. Compressed sensor data shrink by a few times, a constant array by up to
+#: about a thousand; a bound keeps the memory a reader allocates proportional to the file.
+MAX_COMPRESSION_RATIO = 256
+
+
+def check_stored(path: str, ds: h5py.Dataset) -> None:
+    """Refuse a dataset whose declared size the file does not really hold, from its metadata alone.
+
+    HDF5 lets a dataset declare any shape: chunks never written read as the
+    fill value, so a small file can declare billions of samples and make a
+    reader allocate them. Here a dataset must store every chunk its shape
+    needs, at most :data:`MAX_COMPRESSION_RATIO` times smaller than its
+    declared size; a contiguous one must be allocated whole inside the file;
+    external and virtual storage (data outside the file) is refused.
+
+    Raises
+    ------
+    InputError
+        Naming ``path``, the declared size and what the file stores.
+    """
+    nbytes = int(np.prod(ds.shape, dtype=object)) * ds.dtype.itemsize if ds.shape else ds.dtype.itemsize
+    declared = f"declares shape {ds.shape} ({nbytes} bytes)"
+    if ds.is_virtual or ds.id.get_create_plist().get_external_count() > 0:
+        raise InputError(f"{path}: {declared} stored outside the file (virtual or external), not supported")
+    if nbytes == 0:
+        return
+    stored = ds.id.get_storage_size()
+    if ds.chunks is not None:
+        needed = int(np.prod([-(-n // c) for n, c in zip(ds.shape, ds.chunks)], dtype=object))
+        have = ds.id.get_num_chunks()
+        if have < needed:
+            raise InputError(f"{path}: {declared} but the file stores only {have} of its {needed} chunks")
+        if nbytes > MAX_COMPRESSION_RATIO * stored:
+            raise InputError(f"{path}: {declared} but the file stores only {stored} bytes for it")
+        return
+    if ds.id.get_create_plist().get_layout() == h5py.h5d.COMPACT:  # data in the header, already read
+        if stored < nbytes:
+            raise InputError(f"{path}: {declared} but the file stores only {stored} bytes for it")
+        return
+    offset = ds.id.get_offset()
+    if offset is None:
+        raise InputError(f"{path}: {declared} but the file stores no data for it")
+    file_size = ds.file.id.get_filesize()
+    if stored < nbytes or offset + nbytes > file_size:
+        raise InputError(f"{path}: {declared} at byte {offset}, beyond the file's {file_size} bytes "
+                         "(truncated or corrupt)")
 
 
 def _index_str(index) -> str:
@@ -432,6 +505,7 @@ def _read_extra(group: h5py.Group, skip) -> dict:
 
     def visit(name, obj):
         if isinstance(obj, h5py.Dataset) and not any(name == s or name.startswith(s + "/") for s in skip):
+            check_stored(obj.name, obj)
             extra[name] = _plain(obj.asstr()[()] if h5py.check_string_dtype(obj.dtype) else obj[()])
 
     group.visititems(visit)
@@ -481,7 +555,9 @@ def _read_sigma(f, sizes: _Sizes) -> dict:
     sigma = dict(DEFAULT_SIGMA)
     if _group(f, "/setup/sigma", required=False) is None:
         return sigma
-    _check_members(f, "/setup/sigma", list(DEFAULT_SIGMA))
+    _check_members(f, "/setup/sigma", list(DEFAULT_SIGMA) + ["mag_map"])
+    if "mag_map" in f["/setup/sigma"]:
+        sigma["mag_map"] = _read_mag_map(f, sizes)
     for key in (k for k in f["/setup/sigma"] if k in DEFAULT_SIGMA):
         path = f"/setup/sigma/{key}"
         specs = [(), ("L",)] if key.startswith("mag_") else [()]
@@ -491,6 +567,17 @@ def _read_sigma(f, sizes: _Sizes) -> dict:
             raise InputError(f"{path}: {value.min():.9g}, expected non-negative values")
         sigma[key] = float(value) if value.ndim == 0 else value
     return sigma
+
+
+def _read_mag_map(f, sizes: _Sizes) -> np.ndarray:
+    """``/setup/sigma/mag_map`` (L, 3, 3): positive, finite (a zero sigma would be an infinite prior weight)."""
+    path = "/setup/sigma/mag_map"
+    value = _read_numeric(f, path, ("L", 3, 3), sizes)
+    _check_finite(path, value)
+    if not np.all(value > 0):
+        index = np.argwhere(~(value > 0))[0]
+        raise InputError(f"{path}: {value[tuple(index)]:.9g} at index {_index_str(index)}, expected positive values")
+    return value
 
 
 def _read_imus(f, sizes: _Sizes) -> dict:
@@ -675,5 +762,5 @@ def _fill_estimate(f: h5py.File, est: Estimate) -> None:
 
 __all__ = [
     "DEFAULT_SIGMA", "ESTIMATE_FORMAT", "FORMAT_VERSION", "MAG_UNITS", "QUAT_NORM_TOL",
-    "RECORDING_FORMAT", "read_estimate", "read_recording", "setup_sigma", "write_estimate", "write_recording",
+    "RECORDING_FORMAT", "mag_map_prior_sigma", "read_estimate", "read_recording", "setup_sigma", "write_estimate", "write_recording",
 ]

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 from fgtrack.recording import read_recording
 from fgtrack.summary import summarize
 
@@ -28,7 +30,9 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     """Read and validate ``args.recording``, print its summary; 0 on success."""
-    summary = summarize(read_recording(args.recording))
+    rec = read_recording(args.recording)
+    summary = summarize(rec)
+    summary["mag_map_sigma"] = mag_map_summary(rec.setup)
     if args.json:
         print(json.dumps(summary, indent=2, allow_nan=False))
     else:
@@ -44,6 +48,23 @@ def format_summary(s: dict, path: str) -> list[str]:
     lines += _format_saturation(s["saturation"])
     lines += _format_snr(s["snr"])
     lines += _format_reference(s["reference"])
+    lines += _format_mag_map(s.get("mag_map_sigma"))
+    return lines
+
+
+def mag_map_summary(setup) -> list | None:
+    """``/setup/sigma/mag_map`` as nested lists (L, 3, 3), or None when the setup has none."""
+    value = setup.sigma.get("mag_map")
+    return None if value is None else np.asarray(value, dtype=float).tolist()
+
+
+def _format_mag_map(mag_map: list | None) -> list[str]:
+    if mag_map is None:
+        return ["calibration      prior from sigma/mag_gain (no /setup/sigma/mag_map)"]
+    lines = ["calibration      /setup/sigma/mag_map, 1-sigma of the map entries [%]"]
+    for l, m in enumerate(np.asarray(mag_map)):
+        rows = "  ".join(" ".join(f"{100 * v:6.3f}" for v in row) for row in m)
+        lines.append(f"  {_mag_name(l):<15}{rows}")
     return lines
 
 

@@ -1,0 +1,163 @@
+"""The setup file (TOML -> /setup), /setup/sigma/mag_map and the estimators' map prior."""
+
+from __future__ import annotations
+
+import textwrap
+
+import numpy as np
+import pytest
+
+from factors.calibration import CalibrationLayout, map_prior_covariance, prior_factors
+from fgtrack.cli import main
+from fgtrack.ekf import calibration_prior
+from fgtrack.errors import InputError
+from fgtrack.simulation.setup import MU0
+from fgtrack.recording import mag_map_prior_sigma, read_recording, write_recording
+from fgtrack.setup_file import magnet_moment_from_dimensions, read_setup_file
+from fgtrack.simulation.setup import LabSetup
+from test_recording import synthetic_recording
+
+SETUP = """\
+earth_field_uT = 49.0
+mag_unit = "normalized"
+mag_range_uT = 800.0
+
+[[magnetometer]]
+position = [0.0, 0.0, 0.0]
+
+[[magnetometer]]
+position = [-0.05, -0.1, 0.0]
+orientation = [0.7071068, 0.0, 0.0, 0.7071068]
+
+[magnet]
+position = [0.035, 0.010, -0.004]
+shape = "cylinder"
+diameter = 0.014
+height = 0.005
+remanence = 1.32
+
+[sigma]
+magnet_moment = 0.05
+mag_position = [0.0, 0.001]
+"""
+
+
+def write(tmp_path, text, name="setup.toml"):
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def test_setup_file_values(tmp_path):
+    s = read_setup_file(write(tmp_path, SETUP)).setup
+    assert s.n_mag == 2 and s.mag_unit == "normalized"
+    np.testing.assert_allclose(s.mag_orientation[1], [np.sqrt(0.5), 0, 0, np.sqrt(0.5)], atol=1e-7)
+    np.testing.assert_allclose(np.linalg.norm(s.mag_orientation, axis=1), 1.0, atol=1e-12)
+    assert s.mag_range == pytest.approx(800.0 / 49.0)
+    assert s.sigma == {"magnet_moment": 0.05, "mag_position": pytest.approx([0.0, 0.001])}
+
+
+def test_cylinder_moment_is_polarization_times_volume_over_mu0():
+    """magpylib's dipole moment of a uniformly magnetised cylinder: J V / mu0 along z."""
+    lab = LabSetup()
+    m = magnet_moment_from_dimensions("cylinder", {"diameter": lab.magnet_diameter, "height": lab.magnet_height},
+                                      lab.magnet_polarization)
+    np.testing.assert_allclose(m, lab.magnet_moment, rtol=1e-9)
+    cube = magnet_moment_from_dimensions("cuboid", {"size": [0.01, 0.02, 0.005]}, 1.2)
+    np.testing.assert_allclose(cube, [0, 0, 1.2 * 1e-6 / MU0], rtol=1e-9)
+    sphere = magnet_moment_from_dimensions("sphere", {"diameter": 0.01}, 1.0)
+    np.testing.assert_allclose(sphere, [0, 0, np.pi / 6 * 1e-6 / MU0], rtol=1e-9)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda s: s.replace("diameter = 0.014", "diameter = -0.014"), "magnet.diameter: -0.014, expected a positive"),
+    (lambda s: s.replace("remanence = 1.32", "remanence = 13.2"), "magnet.remanence: 13.2 T"),
+    (lambda s: s.replace("height = 0.005", "height = 5"), "magnet.height: 5 m: lengths are in metres"),
+    (lambda s: s.replace("height = 0.005\n", ""), "magnet.height: missing"),
+    (lambda s: s.replace("shape = \"cylinder\"", "shape = \"cylinder\"\nmoment = [0, 0, 1]"),
+     "magnet.shape: give the magnet by its moment"),
+    (lambda s: s.replace("orientation = [0.7071068, 0.0, 0.0, 0.7071068]", "orientation = [1, 0, 0, 1]"),
+     "magnetometer[1].orientation: norm 1.41421"),
+    (lambda s: s.replace("position = [-0.05, -0.1, 0.0]", "position = [-0.05, -0.1]"),
+     "magnetometer[1].position: shape (2,), expected (3,)"),
+    (lambda s: s.replace("mag_position = [0.0, 0.001]", "mag_position = [0.0, 0.001, 0.1]"),
+     "sigma.mag_position: shape (3,), expected (2,)"),
+    (lambda s: s.replace("magnet_moment = 0.05", "magnet_momnet = 0.05"), "sigma.magnet_momnet: unknown key"),
+    (lambda s: s.replace("earth_field_uT = 49.0", "earth_field_uT = \"49\""), "earth_field_uT: '49', expected"),
+    (lambda s: s.replace("[magnet]", "[magnet\n"), "invalid TOML"),
+    (lambda s: s + "\ncalibration = \"missing.toml\"\n", "sigma.calibration: unknown key"),  # in [sigma]
+    (lambda s: "calibration = \"missing.toml\"\n" + s, "missing.toml: no such file"),
+])
+def test_setup_file_errors_name_file_and_key(tmp_path, edit, message):
+    path = write(tmp_path, edit(SETUP))
+    with pytest.raises(InputError) as info:
+        read_setup_file(path)
+    assert str(info.value).startswith(str(path)) and message in str(info.value), str(info.value)
+
+
+def test_toml_syntax_error_names_the_line(tmp_path):
+    path = write(tmp_path, SETUP.replace("[magnet]", "[magnet"))
+    with pytest.raises(InputError, match=r"at line 12, column 8"):
+        read_setup_file(path)
+
+
+def test_oversized_toml_refused_before_parsing(tmp_path):
+    path = tmp_path / "huge.toml"
+    with open(path, "wb") as fh:
+        fh.truncate(64 * 2**20)  # sparse: 64 MB declared, nothing to parse
+    with pytest.raises(InputError, match="too large for a configuration file"):
+        read_setup_file(path)
+
+
+# --------------------------------------------------------------------------- /setup/sigma/mag_map
+
+
+def _with_map(rec, sigma_map):
+    rec.setup.sigma["mag_map"] = sigma_map
+    return rec
+
+
+def test_mag_map_round_trip_and_info(tmp_path, capsys):
+    rec = synthetic_recording()
+    L = rec.setup.n_mag
+    sigma_map = np.linspace(0.001, 0.003, 9 * L).reshape(L, 3, 3)
+    path = tmp_path / "r.h5"
+    write_recording(path, _with_map(rec, sigma_map))
+    back = read_recording(path)
+    np.testing.assert_array_equal(back.setup.sigma["mag_map"], sigma_map)
+    np.testing.assert_array_equal(mag_map_prior_sigma(back.setup), sigma_map.reshape(L, 9))
+    np.testing.assert_array_equal(back.setup.subset([2]).sigma["mag_map"], sigma_map[[2]])
+    assert main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "/setup/sigma/mag_map" in out and " 0.300" in out  # the last entry, 0.3 %
+    assert main(["info", "--json", str(path)]) == 0
+    import json
+    assert np.allclose(json.loads(capsys.readouterr().out)["mag_map_sigma"], sigma_map)
+
+
+@pytest.mark.parametrize("value, message", [
+    (np.full((3, 3, 3), 0.01), r"/setup/sigma/mag_map: shape \(3, 3, 3\), expected \(L, 3, 3\) with L = 4"),
+    (np.full((4, 3, 3), 0.0), r"/setup/sigma/mag_map: 0 at index \(0, 0, 0\), expected positive"),
+    (np.full((4, 9), 0.01), r"/setup/sigma/mag_map: shape \(4, 9\)"),
+])
+def test_mag_map_malformed_refused(tmp_path, value, message):
+    with pytest.raises(InputError, match=message):
+        write_recording(tmp_path / "r.h5", _with_map(synthetic_recording(), value))
+
+
+def test_map_prior_without_mag_map_is_the_scalar_prior_diagonal():
+    setup = synthetic_recording().setup
+    setup.sigma = {"mag_gain": 0.004, "mag_orientation": 0.01}
+    expected = np.sqrt(np.diag(map_prior_covariance(0.004, 0.01)))
+    np.testing.assert_allclose(mag_map_prior_sigma(setup), np.tile(expected, (setup.n_mag, 1)))
+
+
+def test_both_estimators_take_the_mag_map_prior():
+    setup = synthetic_recording().setup
+    L = setup.n_mag
+    sigma_map = np.random.default_rng(0).uniform(0.001, 0.01, size=(L, 3, 3))
+    setup.sigma = {"mag_gain": 0.004, "mag_orientation": 0.01, "magnet_moment": 0.03, "mag_map": sigma_map}
+    np.testing.assert_allclose(calibration_prior(setup)[:-1], sigma_map.ravel())
+    graph = prior_factors(setup, CalibrationLayout(maps=True))
+    for l in range(L):
+        np.testing.assert_allclose(graph.at(l).noiseModel().sigmas(), sigma_map[l].ravel())
