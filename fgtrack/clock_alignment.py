@@ -162,9 +162,13 @@ def _linear_cost(B: np.ndarray, dB: np.ndarray, w: np.ndarray) -> tuple[float, n
         A_N = -np.einsum("im,kn->kimn", np.eye(3), w).reshape(-1, 9)   # vec(N) row-major (i, n)
         A = np.hstack([A_M, A_N])
         y = dB[:, l].reshape(-1)
-        x, *_ = np.linalg.lstsq(A, y, rcond=None)
-        r = y - A @ x
-        cost += float(r @ r)
+        # Normal equations: an (18, 18) solve per offset instead of an SVD of A (the search's cost).
+        AtA, Aty = A.T @ A, A.T @ y
+        try:
+            x = np.linalg.solve(AtA, Aty)
+        except np.linalg.LinAlgError:
+            x = np.linalg.lstsq(A, y, rcond=None)[0]
+        cost += float(y @ y - x @ Aty)
         Ms.append(x[:9].reshape(3, 3))
     return cost, np.array(Ms)
 
@@ -238,6 +242,14 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
     grid, B, dt = _uniform(np.asarray(t_mag, float), np.asarray(mag, float))
     L = B.shape[1]
     win = max(5, int(round(o.derivative_window / dt)) | 1)
+    if reference_mag is not None:
+        # Smoothed like the board's readings: linear interpolation of white noise has a variance that
+        # varies within a sample period, which would pull the offset towards the samples' midpoints.
+        t_ref, ref_u, dt_ref = _uniform(t_gyr, ref_b)
+        ref_s = savgol_filter(ref_u, max(5, int(round(o.derivative_window / dt_ref)) | 1), 2, axis=0, mode="nearest")
+        t_gyr_ref = t_ref
+    else:
+        t_gyr_ref = ref_s = None
     Bs = savgol_filter(B, win, 2, axis=0, mode="nearest")
     dB = savgol_filter(B, win, 2, deriv=1, delta=dt, axis=0, mode="nearest")
     valid = np.all(np.isfinite(dB.reshape(dB.shape[0], -1)), axis=1)
@@ -288,7 +300,7 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
         _, M0 = _linear_cost(Bs[good], dB[good], w0[good])
         R0 = np.array([_nearest_rotation(M) for M in M0])              # R_lb
     else:
-        rb = _interp_rows(t_gyr, ref_b, tau + offset0)
+        rb = _interp_rows(t_gyr_ref, ref_s, tau + offset0)
         both = np.all(np.isfinite(rb), axis=1)
         R0 = np.array([_kabsch(Bs[both, l], rb[both]) for l in range(L)])
     # ---- fine: all parameters, nonlinear least squares
@@ -316,7 +328,7 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
         r[~np.isfinite(r)] = 0.0                                           # samples outside the IMU's span
         out = [r.reshape(-1)]
         if reference_mag is not None:
-            rb = _interp_rows(t_gyr, ref_b, t_base) - c_ref
+            rb = _interp_rows(t_gyr_ref, ref_s, t_base) - c_ref
             a = np.einsum("lji,klj->kli", R, Bs - c) - rb[:, None, :]     # R_bl (B_l - c_l) - (B_r - c_r)
             a[~np.isfinite(a)] = 0.0
             out.append(a.reshape(-1))

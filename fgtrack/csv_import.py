@@ -413,8 +413,10 @@ def import_csv(config_path) -> ImportResult:
                                  "hand IMU's offset")
             raw = np.stack([mag_uT(l, dev.arrays[sources[l][1]]) for l in idx], axis=1)
             ref = None if ref_index is None else mag[:, ref_index]
+            # The logs were started within max_clock_offset_s of each other.
+            guess = float(base.time[0] - dev.time[0])
             result = align_board(grid, on_grid_base(base.arrays["gyr"]), dev.time, raw,
-                                 AlignmentOptions(max_offset=max_offset), reference_mag=ref,
+                                 AlignmentOptions(max_offset=max_offset, offset_guess=guess), reference_mag=ref,
                                  reference_q_bl=None if ref_index is None else setup.mag_orientation[ref_index])
             alignments[dev.name] = result
             t_base = result.to_base_time(dev.time)
@@ -443,3 +445,17 @@ def import_csv(config_path) -> ImportResult:
         if missing:
             report.append(f"  {name}: {missing} rows NaN on the time base ({100 * missing / grid.size:.1f} %)")
     return ImportResult(recording=rec, report=report, alignments=alignments)
+
+
+def write_alignments(path, alignments: dict) -> None:
+    """Write estimated board clocks and rotations as TOML, to paste into the import and setup files."""
+    lines = ["# Estimated by fgtrack import csv (clock = \"estimate\"): t_base = t_board + offset + drift (t_board - t0)"]
+    for name, a in alignments.items():
+        lines += [f"[{name.replace('[', '_').replace(']', '')}]", f"offset = {a.offset!r}",
+                  f"offset_sigma = {a.offset_sigma!r}", f"drift = {a.drift!r}", f"drift_sigma = {a.drift_sigma!r}",
+                  f"t0 = {a.t0!r}",
+                  "q_bl = [" + ", ".join("[" + ", ".join(repr(float(v)) for v in q) + "]" for q in a.q_bl) + "]",
+                  "q_bl_sigma_rad = [" + ", ".join("[" + ", ".join(repr(float(v)) for v in s) + "]"
+                                                   for s in a.q_bl_sigma) + "]", ""]
+    with open(path, "w") as fh:
+        fh.write("\n".join(lines))

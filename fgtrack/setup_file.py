@@ -36,6 +36,7 @@ the map that remains, written as ``/setup/sigma/mag_map`` (L, 3, 3).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -133,6 +134,8 @@ def read_setup_file(path) -> SetupFile:
     if cal_path is not None:
         from fgtrack.mag_calibration import read_calibration
 
+        if not os.path.isfile(cal_path):
+            raise top.error("calibration", f"{cal_path}: no such file")
         calibration = read_calibration(cal_path)
         if calibration.n_mag != L:
             raise top.error("calibration", f"{cal_path} calibrates {calibration.n_mag} magnetometers, "

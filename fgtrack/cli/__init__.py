@@ -15,7 +15,8 @@ import sys
 from fgtrack.errors import InputError
 
 #: Subcommand modules, in the order ``fgtrack --help`` lists them.
-COMMANDS = ["demo", "simulate", "info", "filter", "smooth", "evaluate", "plot", "reproduce"]
+COMMANDS = ["demo", "simulate", "import_data", "calibrate", "info", "filter", "smooth", "evaluate", "plot",
+            "reproduce"]
 
 
 class _Parser(argparse.ArgumentParser):

@@ -1,0 +1,215 @@
+"""``fgtrack import csv``: simulated truth -> device exports (several units, clocks, rates) -> recording."""
+
+from __future__ import annotations
+
+import textwrap
+
+import numpy as np
+import pytest
+
+from csv_exports import HMC_UT_PER_COUNT, board_log, xsens_export
+from fgtrack.cli import main
+from fgtrack.csv_import import base_time_grid, import_csv, read_columns
+from fgtrack.errors import InputError
+from fgtrack.recording import read_recording
+from fgtrack.simulation import SimulationOptions, simulate
+
+FINE = 300.0          # simulation rate [Hz]; the devices sample every k-th of these samples
+BASE_EVERY, TARGET_EVERY, BOARD_EVERY = 5, 3, 4   # 60, 100 and 75 Hz
+TARGET_OFFSET, BOARD_OFFSET = -0.7, 1.6           # device clock + offset = base clock [s]
+LOST_BASE = np.arange(200, 204)                   # base samples lost (indices at 60 Hz)
+BASE0 = 4294960000 * 1e-4                         # the base clock's reading at the start (SampleTimeFine)
+BOARD0 = 10.0                                     # the board's clock at the start
+
+
+@pytest.fixture(scope="module")
+def truth():
+    return simulate(SimulationOptions(condition=3, seed=1, duration=20.0, rate=FINE, ideal=True, mag_unit="uT"))
+
+
+def setup_toml(rec, extra=""):
+    mags = "\n".join(f"[[magnetometer]]\nposition = {list(map(float, p))}\norientation = {list(map(float, q))}\n"
+                     for p, q in zip(rec.setup.mag_position, rec.setup.mag_orientation))
+    return (f"earth_field_uT = {rec.setup.earth_field_uT}\nmag_unit = \"uT\"\n{extra}\n{mags}\n"
+            f"[magnet]\nposition = {list(map(float, rec.setup.magnet_position))}\n"
+            f"orientation = {list(map(float, rec.setup.magnet_orientation))}\n"
+            f"moment = {list(map(float, rec.setup.magnet_moment))}\n")
+
+
+CONFIG = """\
+setup = "setup.toml"
+
+[base]
+files = ["trunk.txt"]
+comment = "//"
+time = {{ column = "SampleTimeFine", scale = 1e-4, wrap = 4294967296 }}
+acc = {{ columns = ["Acc_X", "Acc_Y", "Acc_Z"], unit = "m/s^2" }}
+gyr = {{ columns = ["Gyr_X", "Gyr_Y", "Gyr_Z"], unit = "deg/s" }}
+mag = {{ columns = ["Mag_X", "Mag_Y", "Mag_Z"], unit = "normalized" }}
+
+[target]
+files = ["hand.txt"]
+comment = "//"
+time = {{ column = "SampleTimeFine", scale = 1e-4, wrap = 4294967296 }}
+acc = {{ columns = ["Acc_X", "Acc_Y", "Acc_Z"], unit = "g" }}
+gyr = {{ columns = ["Gyr_X", "Gyr_Y", "Gyr_Z"], unit = "rad/s" }}
+clock = {{ offset = {target_offset} }}
+
+[[magnetometers]]
+files = ["board_a.csv", "board_b.csv"]
+time = {{ column = "micros", unit = "us" }}
+clock = {board_clock}
+mag = [
+  {{ columns = ["x0", "y0", "z0"], unit = "counts", uT_per_count = {count} }},
+  {{ columns = ["x1", "y1", "z1"], unit = "counts", uT_per_count = {count} }},
+  {{ columns = ["x2", "y2", "z2"], unit = "counts", uT_per_count = {count} }},
+]
+"""
+
+
+def write_exports(tmp_path, rec, board_clock):
+    t = rec.time - rec.time[0]
+    b = slice(None, None, BASE_EVERY)
+    base_acc, base_gyr = rec.base_acc[b].copy(), rec.base_gyr[b].copy()
+    base_acc[LOST_BASE] = base_gyr[LOST_BASE] = np.nan
+    # The base clock starts near the top of SampleTimeFine's range: it wraps during the trial.
+    xsens_export(tmp_path / "trunk.txt", t[b], base_acc, base_gyr, rec.mag[b, 0],
+                 mag_uT_per_unit=rec.setup.earth_field_uT)
+    tt = slice(None, None, TARGET_EVERY)
+    xsens_export(tmp_path / "hand.txt", t[tt] - TARGET_OFFSET, rec.target_acc[tt], rec.target_gyr[tt],
+                 start_fine=0, gyr_unit="rad/s", acc_unit="g")
+    m = slice(None, None, BOARD_EVERY)
+    board_t = t[m] - BOARD_OFFSET + BOARD0
+    board = rec.mag[m, 1:].copy()
+    board_t, board = board_t[90:], board[90:]   # the board's log starts 1.2 s after the IMUs'
+    board[500:503] = np.nan                # three lost board samples
+    half = board_t.size // 2               # the log split into two files
+    board_log(tmp_path / "board_a.csv", board_t[:half], board[:half])
+    board_log(tmp_path / "board_b.csv", board_t[half:], board[half:])
+    (tmp_path / "setup.toml").write_text(setup_toml(rec))
+    cfg = tmp_path / "import.toml"
+    cfg.write_text(CONFIG.format(target_offset=TARGET_OFFSET + BASE0, board_clock=board_clock,
+                                 count=HMC_UT_PER_COUNT))
+    return cfg
+
+
+def _interp_bound(x_fine, every):
+    """Largest linear-interpolation error between samples ``every`` fine steps apart: h^2/8 max|x''|."""
+    h = every / FINE
+    second = np.abs(np.diff(x_fine, 2, axis=0)) * FINE**2
+    return h**2 / 8 * np.nanmax(second, axis=0)
+
+
+def test_round_trip_equals_the_original_within_precision(tmp_path, truth):
+    cfg = write_exports(tmp_path, truth, board_clock=f"{{ offset = {BOARD_OFFSET - BOARD0 + BASE0} }}")
+    out = tmp_path / "rec.h5"
+    assert main(["import", "csv", str(cfg), "-o", str(out)]) == 0
+    rec = read_recording(out)
+    b = slice(None, None, BASE_EVERY)
+    n = truth.time[b].size
+    assert rec.n == n
+    np.testing.assert_allclose(rec.time - rec.time[0], truth.time[b] - truth.time[0], atol=1e-4 / 2)  # 0.1 ms ticks
+    lost = np.isnan(rec.base_gyr[:, 0])
+    np.testing.assert_array_equal(np.flatnonzero(lost), LOST_BASE)  # kept as NaN rows, never filled
+    ok = ~lost
+    np.testing.assert_allclose(rec.base_gyr[ok], truth.base_gyr[b][ok], rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(rec.base_acc[ok], truth.base_acc[b][ok], rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(rec.mag[ok, 0], truth.mag[b, 0][ok], rtol=1e-8, atol=1e-7)
+    # Hand IMU: 100 Hz on its own clock, interpolated onto the 60 Hz base times.
+    for got, want in ((rec.target_gyr, truth.target_gyr), (rec.target_acc, truth.target_acc)):
+        bound = _interp_bound(want, TARGET_EVERY) + 1e-6
+        err = np.abs(got - want[b])
+        assert np.all(np.isfinite(got[2:-2])), "hand rows inside the log must be present"
+        assert np.all(np.nanmax(err, axis=0) <= bound), (np.nanmax(err, axis=0), bound)
+    # Board: 75 Hz raw counts on its own clock; error within half a count plus interpolation.
+    want = truth.mag[b, 1:]
+    bound = _interp_bound(truth.mag[:, 1:].reshape(-1, 9), BOARD_EVERY).reshape(3, 3) + 0.5 * HMC_UT_PER_COUNT
+    err = np.abs(rec.mag[:, 1:] - want)
+    assert np.all(np.nanmax(err, axis=0) <= bound + 1e-9)
+    # Before its log starts (1.2 s, 72 base rows) and around its three lost samples: NaN rows, nothing else.
+    gone = np.isnan(rec.mag[:, 1, 0])
+    assert np.all(gone[:72]) and not gone[73]
+    assert 1 <= gone[73:].sum() <= 4 and np.all(np.isnan(rec.mag[gone, 1:]))
+
+
+def seated_turning(gradient_uT_per_m):
+    """60 s of seated trunk turning (condition 2) with the simulator's sensor errors, magnetometers calibrated.
+
+    The calibration residual maps are off: their antisymmetric part is a rotation of the
+    calibrated frame, indistinguishable from q_bl, so with them the "true" q_bl is undefined.
+    """
+    from fgtrack.simulation.sensors import MagnetometerErrorOptions
+
+    mag = MagnetometerErrorOptions(scale_sigma=0.0, cross_axis_sigma=0.0, gradient_uT_per_m=gradient_uT_per_m)
+    return simulate(SimulationOptions(condition=2, seed=3, duration=60.0, rate=FINE, mag_unit="uT", magnetometer=mag))
+
+
+@pytest.mark.parametrize("gradient", [0.0, 0.3])
+def test_board_clock_and_orientation_estimated_on_import(tmp_path, gradient):
+    """Offset within 2 ms; q_bl within 0.2 deg in a uniform field, within 3 reported sigma in the
+    simulator's default 0.3 uT/m gradient (the magnetometers then see different fields)."""
+    from fgtrack.rotations import quat_angle
+
+    truth = seated_turning(gradient)
+    cfg = write_exports(tmp_path, truth, board_clock='"estimate"')
+    result = import_csv(cfg)
+    a = result.alignments["magnetometers[0]"]
+    error = a.to_base_time(BOARD0) - (BASE0 + BOARD_OFFSET)
+    assert abs(error) < 2e-3 and abs(error) < 3 * a.offset_sigma
+    err = np.rad2deg(quat_angle(result.recording.setup.mag_orientation[1:],
+                                truth.reference.setup.mag_orientation[1:]))
+    sigma = np.rad2deg(np.linalg.norm(a.q_bl_sigma, axis=1))
+    assert np.all(err < 3 * sigma), (err, sigma)
+    if gradient == 0.0:
+        assert np.all(err < 0.2), err
+
+
+def test_xsens_counter_wrap_and_gaps():
+    t = np.arange(10) * 0.01
+    t[6:] += 0.02  # two lost samples
+    grid, src = base_time_grid(t, max_gap_s=1.0, where="x")
+    assert grid.size == 12 and np.all(src[6:8] == -1)
+    np.testing.assert_allclose(np.diff(grid), 0.01, atol=1e-12)
+    with pytest.raises(InputError, match=r"x: 0\.030 s without samples after 0\.050 s, longer than max_gap_s = 0\.025"):
+        base_time_grid(t, max_gap_s=0.025, where="x")
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda c: c.replace('unit = "deg/s"', 'unit = "degree/s"'), r"import.toml: base.gyr.unit: 'degree/s', expected"),
+    (lambda c: c.replace('"Gyr_Z"], unit = "deg/s"', '"Gyr_Q"], unit = "deg/s"'), r"trunk.txt: line 6: no column 'Gyr_Q'"),
+    (lambda c: c.replace("uT_per_count", "uT_per_cnt", 1), r"import.toml: magnetometers\[0\].mag\[0\].uT_per_count: missing"),
+    (lambda c: c.replace('setup = "setup.toml"', 'setup = "nosetup.toml"'), r"nosetup.toml: no such file"),
+    (lambda c: c.replace("[target]", "[targett]"), r"import.toml: target: missing"),
+    (lambda c: c.replace('comment = "//"\n', "", 1), r"trunk.txt: line 1: no column"),
+    (lambda c: c + "\nmax_gap = 3\n", r"magnetometers\[0\].max_gap: unknown key"),
+    (lambda c: c.replace("wrap = 4294967296 }", "wrap = 4294967296, unit = \"s\" }", 1),
+     r"base.time.unit: unknown key"),
+])
+def test_config_errors_name_file_and_key_or_line(tmp_path, truth, edit, message, capsys):
+    cfg = write_exports(tmp_path, truth, board_clock=f"{{ offset = {BOARD_OFFSET} }}")
+    cfg.write_text(edit(cfg.read_text()))
+    assert main(["import", "csv", str(cfg), "-o", str(tmp_path / "out.h5")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and __import__("re").search(message, err[0]), err
+    assert not (tmp_path / "out.h5").exists()
+
+
+def test_malformed_text_files(tmp_path):
+    p = tmp_path / "a.csv"
+    p.write_text("t,x,y,z\n0,1,2,3\n1,1,2\n")
+    with pytest.raises(InputError, match=r"a.csv: line 3: 3 fields, expected at least 4"):
+        read_columns(str(p), ["t", "x", "y", "z"], None, None, 0)
+    p.write_text("t,x,y,z\n0,1,2,3\n1,1,two,3\n")
+    with pytest.raises(InputError, match=r"a.csv: line 3: column 'y': 'two' is not a number"):
+        read_columns(str(p), ["t", "x", "y", "z"], None, None, 0)
+    p.write_bytes(b"t,x\n\x00\x01\x02")
+    with pytest.raises(InputError, match="binary data"):
+        read_columns(str(p), ["t", "x"], None, None, 0)
+    p.write_bytes(b"t,x\n0,\xff\xfe\n")
+    with pytest.raises(InputError, match="not UTF-8"):
+        read_columns(str(p), ["t", "x"], None, None, 0)
+    p.write_text("t,x\n")
+    with pytest.raises(InputError, match="no data rows"):
+        read_columns(str(p), ["t", "x"], None, None, 0)
+    p.write_text("t,x\n0,1\n1,\n2,3\n")
+    np.testing.assert_array_equal(np.isnan(read_columns(str(p), ["t", "x"], None, None, 0)["x"]), [0, 1, 0])
