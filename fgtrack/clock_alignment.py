@@ -111,15 +111,16 @@ class BoardAlignment:
         """Board times on the base IMU's clock."""
         return np.asarray(t_board, dtype=float) + self.offset + self.drift * (np.asarray(t_board) - self.t0)
 
-    def report(self) -> list[str]:
-        """Human-readable lines."""
+    def report(self, names: list[str] | None = None) -> list[str]:
+        """Human-readable lines (``names``: of the magnetometers, default ``magnetometer 0``, ...)."""
         lines = [f"board clock: offset {1e3 * self.offset:+.2f} ms (1-sigma {1e3 * self.offset_sigma:.2f} ms)"
                  + (f", drift {1e6 * self.drift:+.1f} ppm (1-sigma {1e6 * self.drift_sigma:.1f})"
                     if self.drift_sigma > 0 else ", drift not estimated"),
                  f"  from {np.rad2deg(self.rotation):.0f} deg of trunk rotation, "
                  f"residual {self.residual_rms:.3g} per s"]
-        for l, (q, s) in enumerate(zip(self.q_bl, self.q_bl_sigma)):
-            lines.append(f"  magnetometer {l}: q_bl = [{', '.join(f'{v:.6f}' for v in q)}]  "
+        names = names or [f"magnetometer {l}" for l in range(len(self.q_bl))]
+        for name, q, s in zip(names, self.q_bl, self.q_bl_sigma):
+            lines.append(f"  {name}: q_bl = [{', '.join(f'{v:.6f}' for v in q)}]  "
                          f"(1-sigma {np.rad2deg(np.max(s)):.3f} deg)")
         return lines
 

@@ -10,7 +10,7 @@ base IMU's samples:
   than ``max_gap_s`` is refused;
 - every other device is mapped onto the base clock (``clock = "base"``, a
   given offset and drift, or ``"estimate"``: :func:`fgtrack.clock_alignment.align_board`)
-  and interpolated linearly onto the base's times; a base time that falls
+  and interpolated (cubic Hermite) onto the base's times; a base time that falls
   between two samples of the device more than 1.5 of its periods apart, or
   outside its log, is a NaN row of that device;
 - magnetometer readings are converted to microtesla, calibrated (the setup's
@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fgtrack.errors import InputError
+from fgtrack.recording import setup_sigma
 from fgtrack.setup_file import read_setup_file
 from fgtrack.toml_config import Table, read_toml
 from fgtrack.types import Recording
@@ -58,6 +59,8 @@ class DeviceLog:
         ``acc``, ``gyr`` and ``mag0``, ``mag1``, ... as present.
     clock : str or dict
         ``"base"``, ``"estimate"`` or ``{"offset": s, "drift": dimensionless}``.
+    orientation : str or None
+        Boards: ``"setup"`` (keep the setup's q_bl) or ``"estimate"`` (from the clock's alignment).
     """
 
     name: str
@@ -65,6 +68,7 @@ class DeviceLog:
     arrays: dict
     clock: object = "base"
     source: str = ""
+    orientation: str | None = None
 
 
 @dataclass
@@ -264,6 +268,9 @@ def _device(t: Table, name: str, kinds: tuple, setup) -> DeviceLog:
     if "gyr" in kinds and not any(k == "gyr" for k, *_ in sensors):
         raise t.error("gyr", "missing (an IMU needs acc and gyr)")
     clock = _clock(t)
+    orientation = t.string("orientation", default="setup", choices=("setup", "estimate")) if "mag" in kinds else None
+    if orientation == "estimate" and clock != "estimate":
+        raise t.error("orientation", "\"estimate\" needs clock = \"estimate\" (both come from one alignment)")
     t.finish()
     columns = [time_col] + [c for _, cols, _ in sensors for c in cols]
     times, arrays = [], {k: [] for k, *_ in sensors}
@@ -288,7 +295,8 @@ def _device(t: Table, name: str, kinds: tuple, setup) -> DeviceLog:
     for k in ("acc", "gyr"):  # an IMU packet is lost for both its sensors
         if k in arrays:
             arrays[k][lost] = np.nan
-    return DeviceLog(name=name, time=time, arrays=arrays, clock=clock, source=", ".join(files))
+    return DeviceLog(name=name, time=time, arrays=arrays, clock=clock, source=", ".join(files),
+                     orientation=orientation)
 
 
 # --------------------------------------------------------------------------- time base
@@ -334,25 +342,71 @@ def base_time_grid(time: np.ndarray, max_gap_s: float, where: str) -> tuple[np.n
 
 
 def resample(t: np.ndarray, x: np.ndarray, tq: np.ndarray) -> np.ndarray:
-    """Rows of ``x`` (n, 3) at times ``tq``, linearly; NaN outside the log, across lost samples and
-    between samples more than 1.5 median periods apart."""
+    """Rows of ``x`` (n, 3) at times ``tq``: cubic Hermite with central-difference slopes (Catmull-Rom).
+
+    Its error is of fourth order in the sample period where linear interpolation's is of
+    second: a board at another rate than the IMUs adds little to the magnetometer noise even
+    where the magnet's field changes fast. A slope falls back to the interval's chord where a
+    neighbour is missing. NaN outside the log, across lost samples and between samples more
+    than 1.5 median periods apart.
+    """
     ok = np.all(np.isfinite(x), axis=1)
     t, x = t[ok], x[ok]
     out = np.full((tq.size, x.shape[1]), np.nan)
     if t.size < 2:
         return out
     period = float(np.median(np.diff(t)))
-    inside = (tq >= t[0]) & (tq <= t[-1])
+    inside = np.flatnonzero((tq >= t[0]) & (tq <= t[-1]))
     j = np.clip(np.searchsorted(t, tq[inside], side="right") - 1, 0, t.size - 2)
-    span = t[j + 1] - t[j]
-    w = ((tq[inside] - t[j]) / span)[:, None]
-    y = (1 - w) * x[j] + w * x[j + 1]
-    y[span > 1.5 * period] = np.nan
+    h = t[j + 1] - t[j]
+    chord = (x[j + 1] - x[j]) / h[:, None]
+
+    def slope(i):  # central difference at sample i where both neighbours are near, else the chord
+        lo, hi = np.clip(i - 1, 0, t.size - 1), np.clip(i + 1, 0, t.size - 1)
+        good = (i > 0) & (i < t.size - 1) & (t[hi] - t[lo] <= 3.0 * period)
+        central = (x[hi] - x[lo]) / np.where(good, t[hi] - t[lo], 1.0)[:, None]
+        return np.where(good[:, None], central, chord)
+
+    s = (tq[inside] - t[j]) / h
+    m0, m1 = slope(j) * h[:, None], slope(j + 1) * h[:, None]
+    y = _hermite_rows(s, x[j], m0, x[j + 1], m1)
+    y[h > 1.5 * period] = np.nan
     out[inside] = y
     return out
 
 
+def _hermite_rows(s, p0, m0, p1, m1):
+    """:func:`fgtrack.interpolation.cubic_hermite` with one interval per row."""
+    from fgtrack.interpolation import cubic_hermite
+
+    basis = cubic_hermite(s, np.array([1.0, 0, 0, 0]), np.array([0.0, 1, 0, 0]), np.array([0.0, 0, 1, 0]),
+                          np.array([0.0, 0, 0, 1]))                      # (K, 4): the four basis functions
+    return basis[:, :1] * p0 + basis[:, 1:2] * m0 + basis[:, 2:3] * p1 + basis[:, 3:] * m1
+
+
 # --------------------------------------------------------------------------- import
+
+
+def _apply_orientations(result, idx, setup, orientation, orientation_sigma, cal) -> list[str]:
+    """Take a board alignment's q_bl where it is better determined than what the setup (or calibration) has.
+
+    The alignment's 1-sigma (norm over the axes) becomes that magnetometer's
+    ``sigma/mag_orientation``; a calibration's q_bl, from many orientations, is kept.
+    """
+    lines = []
+    for j, l in enumerate(idx):
+        s = float(np.linalg.norm(result.q_bl_sigma[j]))
+        if cal is not None and cal.magnetometers[l].orientation is not None:
+            lines.append(f"  magnetometer {l}: q_bl kept from the calibration")
+        elif s < orientation_sigma[l]:
+            orientation[l] = result.q_bl[j]
+            orientation_sigma[l] = s
+            lines.append(f"  magnetometer {l}: q_bl estimated, applied (1-sigma {np.rad2deg(s):.2f} deg)")
+        else:
+            lines.append(f"  magnetometer {l}: q_bl kept from the setup: the estimate's 1-sigma "
+                         f"{np.rad2deg(s):.2f} deg is not below the setup's {np.rad2deg(orientation_sigma[l]):.2f} deg")
+    return lines
+
 
 
 def import_csv(config_path) -> ImportResult:
@@ -404,6 +458,8 @@ def import_csv(config_path) -> ImportResult:
         if dev is base:
             mag[:, l] = on_grid_base(mag_uT(l, dev.arrays[key]))
     orientation = setup.mag_orientation.copy()
+    orientation_sigma = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_orientation"), float),
+                                        (setup.n_mag,)).copy()
     for dev in [target] + boards:
         idx = [l for l, (d, _) in enumerate(sources) if d is dev]
         t_base = dev.time
@@ -420,9 +476,10 @@ def import_csv(config_path) -> ImportResult:
                                  reference_q_bl=None if ref_index is None else setup.mag_orientation[ref_index])
             alignments[dev.name] = result
             t_base = result.to_base_time(dev.time)
-            orientation[idx] = result.q_bl
-            report.append(f"{dev.name}: clock and orientation estimated")
-            report += ["  " + line for line in result.report()]
+            report.append(f"{dev.name}: clock estimated")
+            report += ["  " + line for line in result.report(names=[f"magnetometer {l}" for l in idx])]
+            if dev.orientation == "estimate":
+                report += _apply_orientations(result, idx, setup, orientation, orientation_sigma, cal)
         elif isinstance(dev.clock, dict):
             t_base = dev.time + dev.clock["offset"] + dev.clock["drift"] * (dev.time - dev.time[0])
         if dev is target:
@@ -434,6 +491,8 @@ def import_csv(config_path) -> ImportResult:
         report.append(f"{dev.name}: {dev.time.size} samples, {1 / np.median(np.diff(dev.time)):.2f} Hz "
                       f"({dev.source})")
     setup.mag_orientation = orientation
+    if np.any(orientation_sigma != setup_sigma(setup, "mag_orientation")):
+        setup.sigma["mag_orientation"] = orientation_sigma
     mag *= 1.0 if setup.mag_unit == "uT" else 1.0 / setup.earth_field_uT
     rec = Recording(
         time=grid, base_acc=on_grid_base(base.arrays["acc"]), base_gyr=on_grid_base(base.arrays["gyr"]),

@@ -217,3 +217,33 @@ def setup_unit_factor(setup: Setup) -> float:
     """Multiply microtesla by this to get the unit of ``setup.mag_unit``."""
     return 1.0 if setup.mag_unit == "uT" else 1.0 / setup.earth_field_uT
 
+
+def write_setup_file(path, setup: Setup, calibration: str | None = None, orientations: bool = True) -> None:
+    """Write ``setup`` as a setup file (the magnet by its moment); the inverse of :func:`read_setup_file`.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    setup : Setup
+    calibration : str or None
+        Calibration file to name (``calibration = ...``).
+    orientations : bool
+        Write each magnetometer's q_bl (False: leave them to the calibration).
+    """
+    vec = lambda a: "[" + ", ".join(repr(float(v)) for v in np.ravel(a)) + "]"  # noqa: E731
+    k = 1.0 if setup.mag_unit == "uT" else setup.earth_field_uT
+    lines = [f"earth_field_uT = {setup.earth_field_uT!r}", f'mag_unit = "{setup.mag_unit}"',
+             f"gravity = {setup.gravity!r}"]
+    if setup.mag_range is not None:
+        lines.append(f"mag_range_uT = {setup.mag_range * k!r}")
+    if calibration is not None:
+        lines.append(f'calibration = "{calibration}"')
+    for p, q in zip(setup.mag_position, setup.mag_orientation):
+        lines += ["", "[[magnetometer]]", f"position = {vec(p)}"] + ([f"orientation = {vec(q)}"] if orientations else [])
+    lines += ["", "[magnet]", f"position = {vec(setup.magnet_position)}",
+              f"orientation = {vec(setup.magnet_orientation)}", f"moment = {vec(setup.magnet_moment)}"]
+    scalar = {key: v for key, v in setup.sigma.items() if key in DEFAULT_SIGMA}
+    if scalar:
+        lines += ["", "[sigma]"] + [f"{key} = {vec(v) if np.ndim(v) else repr(float(v))}" for key, v in scalar.items()]
+    with open(path, "w") as fh:
+        fh.write("\n".join(lines) + "\n")

@@ -7,7 +7,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from csv_exports import HMC_UT_PER_COUNT, board_log, xsens_export
+from fgtrack.simulation.exports import HMC_UT_PER_COUNT, board_log, xsens_export
 from fgtrack.cli import main
 from fgtrack.csv_import import base_time_grid, import_csv, read_columns
 from fgtrack.errors import InputError
@@ -28,12 +28,15 @@ def truth():
 
 
 def setup_toml(rec, extra=""):
-    mags = "\n".join(f"[[magnetometer]]\nposition = {list(map(float, p))}\norientation = {list(map(float, q))}\n"
-                     for p, q in zip(rec.setup.mag_position, rec.setup.mag_orientation))
-    return (f"earth_field_uT = {rec.setup.earth_field_uT}\nmag_unit = \"uT\"\n{extra}\n{mags}\n"
-            f"[magnet]\nposition = {list(map(float, rec.setup.magnet_position))}\n"
-            f"orientation = {list(map(float, rec.setup.magnet_orientation))}\n"
-            f"moment = {list(map(float, rec.setup.magnet_moment))}\n")
+    """The text of a setup file for ``rec``'s setup (``extra``: more top-level lines)."""
+    import tempfile
+
+    from fgtrack.setup_file import write_setup_file
+
+    with tempfile.TemporaryDirectory() as d:
+        write_setup_file(f"{d}/s.toml", rec.setup)
+        text = open(f"{d}/s.toml").read()
+    return extra + "\n" + text if extra else text
 
 
 CONFIG = """\
@@ -94,7 +97,8 @@ def write_exports(tmp_path, rec, board_clock):
 
 
 def _interp_bound(x_fine, every):
-    """Largest linear-interpolation error between samples ``every`` fine steps apart: h^2/8 max|x''|."""
+    """Largest linear-interpolation error between samples ``every`` fine steps apart, h^2/8 max|x''|:
+    a bound for the importer's cubic too on these smooth signals."""
     h = every / FINE
     second = np.abs(np.diff(x_fine, 2, axis=0)) * FINE**2
     return h**2 / 8 * np.nanmax(second, axis=0)
@@ -121,9 +125,10 @@ def test_round_trip_equals_the_original_within_precision(tmp_path, truth):
         err = np.abs(got - want[b])
         assert np.all(np.isfinite(got[2:-2])), "hand rows inside the log must be present"
         assert np.all(np.nanmax(err, axis=0) <= bound), (np.nanmax(err, axis=0), bound)
-    # Board: 75 Hz raw counts on its own clock; error within half a count plus interpolation.
+    # Board: 75 Hz raw counts on its own clock; error within the rounding to counts (half a count, times
+    # 1.25: the largest absolute sum of the cubic's weights) plus interpolation (below the linear bound).
     want = truth.mag[b, 1:]
-    bound = _interp_bound(truth.mag[:, 1:].reshape(-1, 9), BOARD_EVERY).reshape(3, 3) + 0.5 * HMC_UT_PER_COUNT
+    bound = _interp_bound(truth.mag[:, 1:].reshape(-1, 9), BOARD_EVERY).reshape(3, 3) + 0.625 * HMC_UT_PER_COUNT
     err = np.abs(rec.mag[:, 1:] - want)
     assert np.all(np.nanmax(err, axis=0) <= bound + 1e-9)
     # Before its log starts (1.2 s, 72 base rows) and around its three lost samples: NaN rows, nothing else.
@@ -151,8 +156,9 @@ def test_board_clock_and_orientation_estimated_on_import(tmp_path, gradient):
     from fgtrack.rotations import quat_angle
 
     truth = seated_turning(gradient)
-    cfg = write_exports(tmp_path, truth, board_clock='"estimate"')
+    cfg = write_exports(tmp_path, truth, board_clock='"estimate"\norientation = "estimate"')
     result = import_csv(cfg)
+    assert any("q_bl estimated, applied" in line for line in result.report)
     a = result.alignments["magnetometers[0]"]
     error = a.to_base_time(BOARD0) - (BASE0 + BOARD_OFFSET)
     assert abs(error) < 2e-3 and abs(error) < 3 * a.offset_sigma
@@ -162,6 +168,9 @@ def test_board_clock_and_orientation_estimated_on_import(tmp_path, gradient):
     assert np.all(err < 3 * sigma), (err, sigma)
     if gradient == 0.0:
         assert np.all(err < 0.2), err
+    # The alignment's uncertainty is written as the setup's orientation sigma.
+    np.testing.assert_allclose(result.recording.setup.sigma["mag_orientation"][1:],
+                               np.linalg.norm(a.q_bl_sigma, axis=1))
 
 
 def test_xsens_counter_wrap_and_gaps():
@@ -184,6 +193,8 @@ def test_xsens_counter_wrap_and_gaps():
     (lambda c: c + "\nmax_gap = 3\n", r"magnetometers\[0\].max_gap: unknown key"),
     (lambda c: c.replace("wrap = 4294967296 }", "wrap = 4294967296, unit = \"s\" }", 1),
      r"base.time.unit: unknown key"),
+    (lambda c: c.replace("[[magnetometers]]", "[[magnetometers]]\norientation = \"estimate\""),
+     r"magnetometers\[0\].orientation: \"estimate\" needs clock = \"estimate\""),
 ])
 def test_config_errors_name_file_and_key_or_line(tmp_path, truth, edit, message, capsys):
     cfg = write_exports(tmp_path, truth, board_clock=f"{{ offset = {BOARD_OFFSET} }}")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from csv_exports import HMC_UT_PER_COUNT, board_log, xsens_export
+from fgtrack.simulation.exports import HMC_UT_PER_COUNT, board_log, xsens_export
 from fgtrack.cli import main
 from fgtrack.errors import InputError
 from fgtrack.mag_calibration import calibrate_recording, fit_magnetometer, read_calibration, write_calibration

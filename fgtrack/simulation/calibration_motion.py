@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fgtrack.rotations import exp_so3, rot_to_quat
+from fgtrack.rotations import exp_so3, quat_to_rot, rot_to_quat
 from fgtrack.simulation.motion import Curve, rotation_chain, sinusoids
 from fgtrack.simulation.sensors import ImuErrorOptions, imu_readings
 from fgtrack.simulation.setup import LabSetup, panel_layout
@@ -42,6 +42,9 @@ class CalibrationTrialOptions:
         1-sigma of the true mounting rotations q_bl of magnetometers 1..L-1.
     imu : ImuErrorOptions
     lab : LabSetup
+    soft_iron, hard_iron, mag_orientation : (L, 3, 3), (L, 3), (L, 4) arrays or None
+        The lab's true maps, offsets and q_bl (to calibrate the board of a
+        trial simulated with :func:`lab_raw_readings`); None: drawn from the seed.
     """
 
     duration: float = 60.0
@@ -55,9 +58,13 @@ class CalibrationTrialOptions:
     mount_deg: float = 2.0
     imu: ImuErrorOptions = field(default_factory=ImuErrorOptions)
     lab: LabSetup = field(default_factory=LabSetup)
+    soft_iron: np.ndarray | None = None
+    hard_iron: np.ndarray | None = None
+    mag_orientation: np.ndarray | None = None
 
 
-def _soft_iron(rng, scale_sigma, misalignment_deg):
+def soft_iron_map(rng: np.random.Generator, scale_sigma: float, misalignment_deg: float) -> np.ndarray:
+    """A magnetometer's scale and non-orthogonality map ``diag(1 + s) N`` (3, 3); see the module docstring."""
     tilt = np.deg2rad(misalignment_deg)
     N = np.empty((3, 3))
     for i in range(3):
@@ -86,9 +93,11 @@ def simulate_calibration_trial(options: CalibrationTrialOptions | None = None) -
     R_gb, w_b, _ = rotation_chain("zyx", [yaw, pitch, roll])
     L = o.n_mag
     mount = np.concatenate([[np.zeros(3)], np.deg2rad(o.mount_deg) * mag_rng.normal(size=(L - 1, 3))])
-    R_bl = exp_so3(mount)
-    S = np.array([_soft_iron(mag_rng, o.scale_sigma, o.misalignment_deg) for _ in range(L)])
+    R_bl = exp_so3(mount) if o.mag_orientation is None else quat_to_rot(np.asarray(o.mag_orientation, float))
+    S = np.array([soft_iron_map(mag_rng, o.scale_sigma, o.misalignment_deg) for _ in range(L)])
     off = o.offset_uT * mag_rng.normal(size=(L, 3))
+    S = S if o.soft_iron is None else np.asarray(o.soft_iron, float)
+    off = off if o.hard_iron is None else np.asarray(o.hard_iron, float)
     B_b = np.einsum("nji,j->ni", R_gb, o.lab.earth_field_g())
     b_l = np.einsum("lji,nj->nli", R_bl, B_b)
     raw = np.einsum("lij,nlj->nli", S, b_l) + off + o.noise_uT * mag_rng.normal(size=(t.size, L, 3))
@@ -115,4 +124,9 @@ def simulate_calibration_trial(options: CalibrationTrialOptions | None = None) -
                                                         "seed": o.seed})
 
 
-__all__ = ["CalibrationTrialOptions", "simulate_calibration_trial"]
+def lab_raw_readings(calibrated_uT: np.ndarray, soft_iron: np.ndarray, hard_iron: np.ndarray) -> np.ndarray:
+    """Uncalibrated readings ``S_l y + o_l`` of a trial whose magnetometers read ``y`` (N, L, 3) [uT] when ideal."""
+    return np.einsum("lij,nlj->nli", soft_iron, calibrated_uT) + hard_iron
+
+
+__all__ = ["CalibrationTrialOptions", "lab_raw_readings", "soft_iron_map", "simulate_calibration_trial"]

@@ -1,0 +1,136 @@
+"""Both estimators on imported recordings: the CSV round trip, and condition 2 with a calibration's prior.
+
+Part ``roundtrip``: a simulated trial (240 Hz, IMU noise densities halved so that every
+4th sample has the simulator's usual 60 Hz noise) is written as a lab's exports (Xsens
+files for both IMUs at 60 Hz, the board at 80 Hz on its own clock 1.3 s behind, raw
+counts; `fgtrack.simulation.exports`), imported with the board's clock estimated (given in condition 1, where the trunk hardly turns),
+and filtered and smoothed; so is the same trial taken directly (every 4th sample).
+Prints the position RMS of each and their ratio (imported / original).
+
+Part ``calibration``: a condition-2 trial whose magnetometers are uncalibrated (5 %
+scale, 3 deg misalignment, 10 uT offsets), a one-minute calibration trial of the same
+board (`fgtrack.simulation.calibration_motion`), `calibrate_recording`, then the import
+applying it (``/setup/sigma/mag_map``, q_bl from the calibration). Prints the EKF's and
+the smoother's position RMS, and the smoother's without the ``mag_map`` prior.
+
+Usage: ``python experiments/import_round_trip.py [--part roundtrip calibration] [--seeds 0 1] [--duration 70]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import tempfile
+
+import numpy as np
+
+from fgtrack.csv_import import import_csv
+from fgtrack.ekf import run_ekf
+from fgtrack.evaluation import evaluate
+from fgtrack.mag_calibration import calibrate_recording, write_calibration
+from fgtrack.simulation import SimulationOptions, simulate
+from fgtrack.simulation.calibration_motion import CalibrationTrialOptions, lab_raw_readings, simulate_calibration_trial
+from fgtrack.simulation.calibration_motion import soft_iron_map
+from fgtrack.simulation.exports import write_trial_exports
+from fgtrack.simulation.sensors import ImuErrorOptions, MagnetometerErrorOptions
+from fgtrack.smoother import run_smoother
+from fgtrack.types import Recording, Reference
+
+SKIP_S = 10.0
+FINE, EVERY_BASE, EVERY_BOARD = 240.0, 4, 3
+BOARD_OFFSET = 1.3
+
+
+def _imu_at_60hz() -> ImuErrorOptions:
+    d = ImuErrorOptions()
+    k = np.sqrt(FINE / 60.0)
+    return dataclasses.replace(d, gyr_noise_density=d.gyr_noise_density / k, acc_noise_density=d.acc_noise_density / k)
+
+
+def every(rec: Recording, k: int) -> Recording:
+    s = slice(None, None, k)
+    r = rec.reference
+    ref = Reference(time=r.time[s], p_tb=r.p_tb[s], q_bt=r.q_bt[s], q_gb=r.q_gb[s], setup=r.setup,
+                    extra={key: v[s] if np.ndim(v) and np.shape(v)[0] == rec.n else v for key, v in r.extra.items()})
+    return Recording(time=rec.time[s], base_acc=rec.base_acc[s], base_gyr=rec.base_gyr[s],
+                     target_acc=rec.target_acc[s], target_gyr=rec.target_gyr[s], mag=rec.mag[s],
+                     setup=rec.setup, reference=ref, attrs=rec.attrs)
+
+
+def with_reference(imported: Recording, original: Recording) -> Recording:
+    """The imported recording with the original's truth on the imported clock (the base IMU's)."""
+    shift = imported.time[0] - original.time[0]
+    r = original.reference
+    imported.reference = Reference(time=r.time + shift, p_tb=r.p_tb, q_bt=r.q_bt, q_gb=r.q_gb, setup=r.setup)
+    return imported
+
+
+def errors(rec: Recording) -> tuple[float, float]:
+    ekf = run_ekf(rec)
+    smo = run_smoother(rec, initial=ekf)
+    return evaluate(rec, ekf, skip=SKIP_S).pos_rms_mm, evaluate(rec, smo, skip=SKIP_S).pos_rms_mm
+
+
+def roundtrip(seeds, duration) -> None:
+    print(f"{'cond':>4}{'seed':>5}{'EKF orig':>10}{'EKF imp':>9}{'ratio':>7}{'smoother orig':>15}{'imp':>7}{'ratio':>7}")
+    for condition in (1, 2, 3):
+        for seed in seeds:
+            fine = simulate(SimulationOptions(condition=condition, seed=seed, duration=duration, rate=FINE,
+                                              mag_unit="uT", imu=_imu_at_60hz()))
+            original = every(fine, EVERY_BASE)
+            with tempfile.TemporaryDirectory() as d:
+                # Condition 1's trunk hardly turns: its board clock is given (as from an earlier trial).
+                clock = "estimate" if condition != 1 else f"{{ offset = {BOARD_OFFSET - 100.0 + 429496.0} }}"
+                cfg = write_trial_exports(d, fine, every_base=EVERY_BASE, every_board=EVERY_BOARD,
+                                          board_offset=BOARD_OFFSET, board_clock=clock)
+                imported = with_reference(import_csv(cfg).recording, original)
+            (e0, s0), (e1, s1) = errors(original), errors(imported)
+            print(f"{condition:>4}{seed:>5}{e0:>8.1f}mm{e1:>7.1f}mm{e1 / e0:>7.3f}{s0:>13.1f}mm{s1:>5.1f}mm"
+                  f"{s1 / s0:>7.3f}", flush=True)
+
+
+def calibration(seeds, duration) -> None:
+    print(f"{'seed':>5}{'cal |B| RMS':>13}{'EKF':>9}{'smoother':>10}{'ratio':>7}{'no mag_map':>12}")
+    for seed in seeds:
+        fine = simulate(SimulationOptions(
+            condition=2, seed=seed, duration=duration, rate=FINE, mag_unit="uT", imu=_imu_at_60hz(),
+            magnetometer=MagnetometerErrorOptions(scale_sigma=0.0, cross_axis_sigma=0.0), lab_seed=100 + seed))
+        rng = np.random.default_rng(500 + seed)
+        L = fine.setup.n_mag
+        S = np.array([soft_iron_map(rng, 0.05, 3.0) for _ in range(L)])
+        offsets = 10.0 * rng.normal(size=(L, 3))
+        raw = lab_raw_readings(fine.mag, S, offsets)
+        trial = simulate_calibration_trial(CalibrationTrialOptions(
+            seed=seed, n_mag=L, soft_iron=S, hard_iron=offsets, mag_orientation=fine.reference.setup.mag_orientation))
+        cal = calibrate_recording(trial)
+        with tempfile.TemporaryDirectory() as d:
+            write_calibration(f"{d}/cal.toml", cal)
+            cfg = write_trial_exports(d, fine, mag_uT=raw, every_base=EVERY_BASE, every_board=EVERY_BOARD,
+                                      calibration="cal.toml")
+            rec = with_reference(import_csv(cfg).recording, every(fine, EVERY_BASE))
+        ekf, smo = errors(rec)
+        plain = dataclasses.replace(rec, setup=dataclasses.replace(
+            rec.setup, sigma={k: v for k, v in rec.setup.sigma.items() if k != "mag_map"}))
+        smo_plain = evaluate(plain, run_smoother(plain, initial=run_ekf(plain)), skip=SKIP_S).pos_rms_mm
+        rms_after = max(f.rms_after for f in cal.magnetometers)
+        print(f"{seed:>5}{rms_after:>10.3f} uT{ekf:>7.1f}mm{smo:>8.1f}mm{smo / ekf:>7.2f}{smo_plain:>10.1f}mm",
+              flush=True)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--part", nargs="+", default=["roundtrip", "calibration"], choices=["roundtrip", "calibration"])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--duration", type=float, default=70.0)
+    args = parser.parse_args(argv)
+    if "roundtrip" in args.part:
+        roundtrip(args.seeds, args.duration)
+    if "calibration" in args.part:
+        calibration(args.seeds, args.duration)
+    print(f"(position RMS after the first {SKIP_S:g} s; {args.duration:g} s trials)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
