@@ -5,7 +5,9 @@ Part ``roundtrip``: a simulated trial (240 Hz, IMU noise densities halved so tha
 files for both IMUs at 60 Hz, the board at 80 Hz on its own clock 1.3 s behind, raw
 counts; `fgtrack.simulation.exports`), imported with the board's clock estimated (given in condition 1, where the trunk hardly turns),
 and filtered and smoothed; so is the same trial taken directly (every 4th sample).
-Prints the position RMS of each and their ratio (imported / original).
+Prints the position RMS of each and their ratio (imported / original), and as a control
+the ratio for the original with only its board readings rounded to counts: how much the
+estimators' error moves for a change of the data far below the noise.
 
 Part ``calibration``: a condition-2 trial whose magnetometers are uncalibrated (5 %
 scale, 3 deg misalignment, 10 uT offsets), a one-minute calibration trial of the same
@@ -32,7 +34,7 @@ from fgtrack.mag_calibration import calibrate_recording, write_calibration
 from fgtrack.simulation import SimulationOptions, simulate
 from fgtrack.simulation.calibration_motion import CalibrationTrialOptions, lab_raw_readings, simulate_calibration_trial
 from fgtrack.simulation.calibration_motion import soft_iron_map
-from fgtrack.simulation.exports import write_trial_exports
+from fgtrack.simulation.exports import HMC_UT_PER_COUNT, write_trial_exports
 from fgtrack.simulation.sensors import ImuErrorOptions, MagnetometerErrorOptions
 from fgtrack.smoother import run_smoother
 from fgtrack.types import Recording, Reference
@@ -72,8 +74,9 @@ def errors(rec: Recording) -> tuple[float, float]:
     return evaluate(rec, ekf, skip=SKIP_S).pos_rms_mm, evaluate(rec, smo, skip=SKIP_S).pos_rms_mm
 
 
-def roundtrip(seeds, duration) -> None:
-    print(f"{'cond':>4}{'seed':>5}{'EKF orig':>10}{'EKF imp':>9}{'ratio':>7}{'smoother orig':>15}{'imp':>7}{'ratio':>7}")
+def roundtrip(seeds, duration, board_every=EVERY_BOARD, estimate_clock=True) -> None:
+    print(f"{'cond':>4}{'seed':>5}{'EKF orig':>10}{'EKF imp':>9}{'ratio':>7}{'control':>9}"
+          f"{'smoother orig':>15}{'imp':>7}{'ratio':>7}{'control':>9}")
     for condition in (1, 2, 3):
         for seed in seeds:
             fine = simulate(SimulationOptions(condition=condition, seed=seed, duration=duration, rate=FINE,
@@ -81,13 +84,17 @@ def roundtrip(seeds, duration) -> None:
             original = every(fine, EVERY_BASE)
             with tempfile.TemporaryDirectory() as d:
                 # Condition 1's trunk hardly turns: its board clock is given (as from an earlier trial).
-                clock = "estimate" if condition != 1 else f"{{ offset = {BOARD_OFFSET - 100.0 + 429496.0} }}"
-                cfg = write_trial_exports(d, fine, every_base=EVERY_BASE, every_board=EVERY_BOARD,
+                given = f"{{ offset = {BOARD_OFFSET - 100.0 + 429496.0} }}"
+                clock = "estimate" if condition != 1 and estimate_clock else given
+                cfg = write_trial_exports(d, fine, every_base=EVERY_BASE, every_board=board_every,
                                           board_offset=BOARD_OFFSET, board_clock=clock)
                 imported = with_reference(import_csv(cfg).recording, original)
-            (e0, s0), (e1, s1) = errors(original), errors(imported)
-            print(f"{condition:>4}{seed:>5}{e0:>8.1f}mm{e1:>7.1f}mm{e1 / e0:>7.3f}{s0:>13.1f}mm{s1:>5.1f}mm"
-                  f"{s1 / s0:>7.3f}", flush=True)
+            # Control: the original with only the board's rounding to counts (the estimators' sensitivity).
+            rounded = dataclasses.replace(original, mag=original.mag.copy())
+            rounded.mag[:, 1:] = np.round(rounded.mag[:, 1:] / HMC_UT_PER_COUNT) * HMC_UT_PER_COUNT
+            (e0, s0), (e1, s1), (e2, s2) = errors(original), errors(imported), errors(rounded)
+            print(f"{condition:>4}{seed:>5}{e0:>8.1f}mm{e1:>7.1f}mm{e1 / e0:>7.3f}{e2 / e0:>9.3f}"
+                  f"{s0:>13.1f}mm{s1:>5.1f}mm{s1 / s0:>7.3f}{s2 / s0:>9.3f}", flush=True)
 
 
 def calibration(seeds, duration) -> None:
@@ -123,9 +130,14 @@ def main(argv=None) -> int:
     parser.add_argument("--part", nargs="+", default=["roundtrip", "calibration"], choices=["roundtrip", "calibration"])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--duration", type=float, default=70.0)
+    parser.add_argument("--board-every", type=int, default=EVERY_BOARD,
+                        help=f"the board samples every this many {FINE:g} Hz samples ({EVERY_BASE}: the IMUs' rate)")
+    parser.add_argument("--given-clock", action="store_true", help="give the board's clock instead of estimating it")
     args = parser.parse_args(argv)
     if "roundtrip" in args.part:
-        roundtrip(args.seeds, args.duration)
+        print(f"board at {FINE / args.board_every:g} Hz, IMUs at {FINE / EVERY_BASE:g} Hz, board clock "
+              + ("given" if args.given_clock else "estimated (given in condition 1)"))
+        roundtrip(args.seeds, args.duration, args.board_every, not args.given_clock)
     if "calibration" in args.part:
         calibration(args.seeds, args.duration)
     print(f"(position RMS after the first {SKIP_S:g} s; {args.duration:g} s trials)")

@@ -45,6 +45,8 @@ DELIMITERS = {",": ",", "\t": "\t", "tab": "\t", ";": ";", " ": " ", "whitespace
 DEFAULT_MAX_GAP_S = 5.0
 #: A step of the base IMU's time column this far from a whole number of periods is a timing error.
 PERIOD_TOLERANCE = 0.25
+#: Times within this many periods of a straight line (rounded timestamps of a regular clock) become the line.
+REGULAR_CLOCK_TOLERANCE = 0.1
 
 
 @dataclass
@@ -308,6 +310,7 @@ def base_time_grid(time: np.ndarray, max_gap_s: float, where: str) -> tuple[np.n
     Returns
     -------
     grid : (N,) array, s
+        The line through the samples' times where they are regular up to rounding, else the times.
     source : (N,) int array
         Index of the base sample at each row, -1 for an inserted (lost) row.
 
@@ -338,6 +341,13 @@ def base_time_grid(time: np.ndarray, max_gap_s: float, where: str) -> tuple[np.n
     for i in np.flatnonzero(k > 1):
         fill = np.arange(1, k[i])
         grid[rows[i] + fill] = time[i] + fill * step[i] / k[i]
+    # An IMU samples on its own regular clock; its exported times are rounded (Xsens: to 0.1 ms, 0.6 %
+    # of a 60 Hz period), which would read as jitter of the sample period. Where the times lie within
+    # REGULAR_CLOCK_TOLERANCE periods of a straight line through the row numbers, that line is the time base.
+    n = np.arange(grid.size, dtype=float)
+    fit = np.polynomial.polynomial.Polynomial.fit(n[source >= 0], time, 1)
+    if np.max(np.abs(fit(n[source >= 0]) - time)) < REGULAR_CLOCK_TOLERANCE * period:
+        grid = fit(n)
     return grid, source
 
 
