@@ -43,6 +43,8 @@ def read_toml(path) -> "Table":
         raise InputError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: invalid TOML: {exc}") from None
+    except RecursionError:  # arrays or tables nested thousands deep: no configuration looks like that
+        raise InputError(f"{path}: invalid TOML: nested too deeply") from None
     return Table(data, path, "")
 
 

@@ -101,6 +101,19 @@ def test_toml_syntax_error_names_the_line(tmp_path):
         read_setup_file(path)
 
 
+@pytest.mark.parametrize("content, message", [
+    (b"earth_field_uT = 49.0\n# \xff\xfe\n", "not UTF-8 text"),
+    (b"a = " + b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
+    (b"\x00\x01\x02", "invalid TOML"),
+    (b"earth_field_uT = 49.0\nearth_field_uT = 50.0\n", "invalid TOML"),
+])
+def test_hostile_toml_refused_with_one_message(tmp_path, content, message):
+    path = tmp_path / "setup.toml"
+    path.write_bytes(content)
+    with pytest.raises(InputError, match=message):
+        read_setup_file(path)
+
+
 def test_oversized_toml_refused_before_parsing(tmp_path):
     path = tmp_path / "huge.toml"
     with open(path, "wb") as fh:
