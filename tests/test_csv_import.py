@@ -158,6 +158,13 @@ def test_board_clock_and_orientation_estimated_on_import(tmp_path, gradient):
     truth = seated_turning(gradient)
     cfg = write_exports(tmp_path, truth, board_clock='"estimate"\norientation = "estimate"')
     result = import_csv(cfg)
+    if gradient == 0.0:  # the CLI writes the estimates for the setup and import files
+        out = tmp_path / "clocks.toml"
+        assert main(["import", "csv", str(cfg), "-o", str(tmp_path / "r.h5"), "--alignment-out", str(out)]) == 0
+        import tomllib
+        written = tomllib.loads(out.read_text())["magnetometers_0"]
+        assert written["offset"] == pytest.approx(result.alignments["magnetometers[0]"].offset, abs=1e-9)
+        assert np.shape(written["q_bl"]) == (3, 4)
     assert any("q_bl estimated, applied" in line for line in result.report)
     a = result.alignments["magnetometers[0]"]
     error = a.to_base_time(BOARD0) - (BASE0 + BOARD_OFFSET)
