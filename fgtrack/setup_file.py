@@ -90,14 +90,21 @@ def magnet_moment_from_dimensions(shape: str, dimensions: dict, remanence: float
 
     pol = (0.0, 0.0, float(remanence))
     if shape == "cylinder":
-        magnet = magpylib.magnet.Cylinder(polarization=pol, dimension=(dimensions["diameter"], dimensions["height"]))
+        d, h = dimensions["diameter"], dimensions["height"]
+        magnet = magpylib.magnet.Cylinder(polarization=pol, dimension=(d, h))
+        volume = np.pi * d * d / 4 * h
     elif shape == "cuboid":
         magnet = magpylib.magnet.Cuboid(polarization=pol, dimension=tuple(dimensions["size"]))
+        volume = float(np.prod(dimensions["size"]))
     elif shape == "sphere":
         magnet = magpylib.magnet.Sphere(polarization=pol, diameter=dimensions["diameter"])
+        volume = np.pi / 6 * dimensions["diameter"] ** 3
     else:
         raise InputError(f"magnet shape {shape!r}, expected one of {', '.join(MAGNET_SHAPES)}")
-    return np.asarray(magnet.dipole_moment, dtype=float).reshape(3)
+    moment = getattr(magnet, "dipole_moment", None)  # magpylib releases without it: magnetization times volume
+    if moment is None:
+        moment = np.asarray(magnet.magnetization, dtype=float) * volume
+    return np.asarray(moment, dtype=float).reshape(3)
 
 
 def read_setup_file(path) -> SetupFile:
