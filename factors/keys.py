@@ -23,6 +23,7 @@ mag_cal     a(l)    magnetometer l residual map D_l, A_l = I + D_l (9,) row-majo
 from __future__ import annotations
 
 import gtsam
+import numpy as np
 
 
 def _symbol(letter: str):
@@ -51,3 +52,32 @@ def describe(key: int) -> str:
     """Readable name of a key, e.g. ``'x12'`` (for messages and debugging)."""
     s = gtsam.Symbol(key)
     return f"{chr(s.chr())}{s.index()}"
+
+
+def _rows(all_keys: np.ndarray, letters: str, wanted: np.ndarray) -> np.ndarray:
+    """Rows of ``wanted`` among the keys of ``all_keys`` (sorted) whose symbol letter is in ``letters``."""
+    chars = (all_keys >> np.uint64(56)).astype(np.uint8)
+    own = all_keys[np.isin(chars, np.frombuffer(letters.encode(), dtype=np.uint8))]
+    rows = np.searchsorted(own, wanted)
+    if wanted.size and (own.size == 0 or not np.all(own[np.minimum(rows, own.size - 1)] == wanted)):
+        raise KeyError("keys missing from the Values")
+    return rows
+
+
+def read_poses(values: gtsam.Values, pose_keys) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations (n, 3, 3) and translations (n, 3) of the Pose3 variables ``pose_keys``, in one read.
+
+    Every Pose3 of the smoother is a trunk or hand pose; ``gtsam.utilities.extractPose3``
+    returns them all in key order (rotation row-major, then translation).
+    """
+    wanted = np.asarray(pose_keys, dtype=np.uint64)
+    rows = _rows(np.array(values.keys(), dtype=np.uint64), "xh", wanted)
+    P = gtsam.utilities.extractPose3(values)[rows]
+    return P[:, :9].reshape(-1, 3, 3), P[:, 9:]
+
+
+def read_vectors(values: gtsam.Values, letter: str, vector_keys) -> np.ndarray:
+    """The vector variables ``vector_keys`` (all of symbol ``letter``, one dimension), (n, d), in one read."""
+    wanted = np.asarray(vector_keys, dtype=np.uint64)
+    rows = _rows(np.array(values.keys(), dtype=np.uint64), letter, wanted)
+    return gtsam.utilities.extractVectors(values, letter)[rows]

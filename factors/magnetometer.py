@@ -202,16 +202,31 @@ class MagnetometerBatch:
     computes its own value exactly as :func:`magnetometer_factor` does: same
     model, same chain rule, so both paths agree (tested).
 
+    For the optimiser, :meth:`linearize` and :meth:`error` evaluate all
+    factors at once without any per-factor callback into the model: the
+    whitened, Huber-reweighted rows of the factors that share a keyframe and an
+    earth-field knot are handed to gtsam as one Jacobian factor (the same
+    quadratic form as gtsam's own linearisation of those factors, tested), and
+    the robust cost is summed in numpy.
+
     Parameters
     ----------
     params : MagneticParams
         Parameters of all L magnetometers (those not estimated stay at these values).
     layout : CalibrationLayout
+    huber_k : float, optional
+        The Huber threshold (in sigmas) of the factors' noise models, None when
+        they are not robust (:func:`magnetometer_noise`).
     """
 
-    def __init__(self, params: MagneticParams, layout: CalibrationLayout):
+    def __init__(self, params: MagneticParams, layout: CalibrationLayout, huber_k: float | None = None):
         self.params = copy.deepcopy(params)
         self.layout = layout
+        self.huber_k = None if not huber_k else float(huber_k)
+        self._sigma = []    # (3 Lv,) sigma of each factor's rows
+        self._rows = None   # stacked readings, sigmas and validity in the full (N, 3L) layout
+        self._groups = None # carriers of the stacked linearisation
+        self._state_keys = None
         self._k, self._j = [], []
         self._mags, self._y = [], []
         self._i = []        # keyframe whose variables each factor uses (= k at a keyframe)
@@ -236,7 +251,19 @@ class MagnetometerBatch:
         self._pred.append(pred)
         self._mags.append(mags)
         self._y.append(np.asarray(y, dtype=float).reshape(-1, 3))
-        direct = _direct_error(k, j, y, mags, self.params, self.layout, pred)
+        robust = isinstance(noise, gtsam.noiseModel.Robust)
+        if robust != (self.huber_k is not None):
+            raise ValueError("magnetometer batch: the noise model must be robust exactly when huber_k is set")
+        self._sigma.append(np.asarray((noise.noise() if robust else noise).sigmas(), dtype=float))
+        self._rows = self._groups = None
+        # The factor's own evaluation, only built when a callback finds no prepared cache (e.g. in ISAM2).
+        direct = None
+
+        def own(values, H):
+            nonlocal direct
+            if direct is None:
+                direct = _direct_error(k, j, y, mags, self.params, self.layout, pred)
+            return direct(values, H)
         y_flat = np.asarray(y, dtype=float).reshape(-1)
         rows = (3 * mags[:, None] + np.arange(3)).reshape(-1)
         n = rows.size
@@ -250,7 +277,7 @@ class MagnetometerBatch:
                     np.array_equal(values.atPose3(k_hand).translation(), c["p_t"][i])
                     and np.array_equal(values.atPose3(k_trunk).translation(), c["p_b"][i])
                     and (not predicted or np.array_equal(values.atVector(k_vt), c["v_t"][i]))):
-                return direct(values, H)
+                return own(values, H)
             if H is not None:
                 H[0] = c["H_trunk"][i, rows]
                 H[1] = c["H_hand"][i, rows]
@@ -283,6 +310,26 @@ class MagnetometerBatch:
             self._stacked = (dt, d["trunk"], d["hand"], g)
         return self._stacked
 
+    def _read_states(self, values: gtsam.Values):
+        """Each factor's keyframe states and earth field at ``values``, read in bulk.
+
+        A keyframe's own factor does not involve its velocities (dt = 0): zeros stand in.
+        """
+        if self._state_keys is None or self._state_keys[0].size != len(self._k):
+            i, j = np.array(self._i), np.array(self._j)
+            pred = np.array([pr is not None for pr in self._pred], dtype=bool)
+            key = lambda f, idx: np.array([f(int(a)) for a in idx], dtype=np.uint64)  # noqa: E731
+            self._state_keys = (key(keys.trunk_pose, i), key(keys.hand_pose, i), key(keys.trunk_vel, i[pred]),
+                                key(keys.hand_vel, i[pred]), key(keys.earth_field, j), pred)
+        kx, kh, kv, ku, ke, pred = self._state_keys
+        N = kx.size
+        R, p = keys.read_poses(values, np.concatenate([kx, kh]))
+        B = earth_field_3d(keys.read_vectors(values, "e", ke))
+        v_b, v_t = np.zeros((N, 3)), np.zeros((N, 3))
+        if pred.any():
+            v_b[pred], v_t[pred] = keys.read_vectors(values, "v", kv), keys.read_vectors(values, "u", ku)
+        return R[:N], p[:N], R[N:], p[N:], v_b, v_t, B
+
     def prepare(self, values: gtsam.Values, jacobians: bool) -> None:
         """Evaluate every factor's prediction (and Jacobians) at ``values``."""
         if not self._k:
@@ -298,25 +345,11 @@ class MagnetometerBatch:
         if lay.maps:
             p.calibration = _EYE3 + np.stack([values.atVector(keys.mag_calibration(l)).reshape(3, 3)
                                               for l in range(L)])
-        trunks = [values.atPose3(keys.trunk_pose(k)) for k in self._i]
-        hands = [values.atPose3(keys.hand_pose(k)) for k in self._i]
-        p_b = np.stack([x.translation() for x in trunks])
-        p_t = np.stack([x.translation() for x in hands])
-        fields = {j: values.atVector(keys.earth_field(j)) for j in set(self._j)}
-        B = earth_field_3d(np.stack([fields[j] for j in self._j]))
-        R_gb = np.stack([x.rotation().matrix() for x in trunks])
-        R_gt = np.stack([x.rotation().matrix() for x in hands])
-        cache = dict(p_b=p_b, p_t=p_t)
+        R_gb, p_b, R_gt, p_t, v_b, v_t, B = self._read_states(values)
+        cache = dict(p_b=p_b, p_t=p_t, v_t=v_t)
         any_pred = any(pr is not None for pr in self._pred)
         if any_pred:
             dt, d_b, d_t, g = self._deltas()
-            # A keyframe's own factor does not involve its velocities (dt = 0): zeros stand in.
-            zero = np.zeros(3)
-            v_b = np.stack([zero if pr is None else values.atVector(keys.trunk_vel(k))
-                            for k, pr in zip(self._i, self._pred)])
-            v_t = np.stack([zero if pr is None else values.atVector(keys.hand_vel(k))
-                            for k, pr in zip(self._i, self._pred)])
-            cache["v_t"] = v_t
             pb = predict_state(R_gb, p_b, v_b, dt, *d_b, g, jacobians)
             pt = predict_state(R_gt, p_t, v_t, dt, *d_t, g, jacobians)
             rel = relative_pose_arrays(pb[0], pb[1], pt[0], pt[1], jacobians)
@@ -360,3 +393,154 @@ class MagnetometerBatch:
     def clear(self) -> None:
         """Drop the prepared values (callbacks compute on their own again)."""
         self._cache = None
+
+    # ------------------------------------------------------------------ stacked linearisation
+
+    def _stacked_rows(self):
+        """Readings, row sigmas and validity of all factors in the full (N, 3L) row layout."""
+        if self._rows is None:
+            N, L = len(self._k), self.params.n_mag
+            y, sigma, valid = np.zeros((N, 3 * L)), np.ones((N, 3 * L)), np.zeros((N, 3 * L), dtype=bool)
+            for a, (mags, ya, sa) in enumerate(zip(self._mags, self._y, self._sigma)):
+                rows = (3 * mags[:, None] + np.arange(3)).reshape(-1)
+                y[a, rows], sigma[a, rows], valid[a, rows] = ya.reshape(-1), sa, True
+            self._rows = (y, sigma, valid)
+        return self._rows
+
+    def _whitened(self):
+        """Whitened residuals r (N, 3L), robust square-root weights and the robust cost of each row, from the cache.
+
+        As gtsam's ``Robust`` noise with ``Scalar`` reweighting: each component
+        ``r = (h - y) / sigma`` weighs ``sqrt(w(r))`` with Huber's
+        ``w = min(1, k / |r|)`` and costs ``r^2 / 2`` or ``k |r| - k^2 / 2``.
+        Rows of magnetometers without a valid reading have weight and cost 0.
+        """
+        y, sigma, valid = self._stacked_rows()
+        r = np.where(valid, (self._cache["y"] - y) / sigma, 0.0)
+        a = np.abs(r)
+        k = self.huber_k
+        if k is None:
+            return r, valid.astype(float), 0.5 * r * r
+        outside = a > k
+        sqrt_w = np.where(outside, np.sqrt(k / np.where(outside, a, 1.0)), 1.0) * valid
+        cost = np.where(outside, k * a - 0.5 * k * k, 0.5 * r * r)
+        return r, sqrt_w, cost
+
+    def error(self, values: gtsam.Values) -> float:
+        """Sum of the factors' ``error`` (robust cost) at ``values``, evaluated in one model call."""
+        if not self._k:
+            return 0.0
+        self.prepare(values, False)
+        try:
+            return float(np.sum(self._whitened()[2]))
+        finally:
+            self.clear()
+
+    def _columns(self) -> list[tuple[str, int]]:
+        """Column blocks of the stacked rows: (name, dimension), in the carriers' key order."""
+        L, lay = self.params.n_mag, self.layout
+        cols = [("x", 6), ("h", 6), ("v", 3), ("u", 3), ("e", 2)]
+        cols += [("s", 1)] * lay.scale + [("m", 3)] * lay.magnet
+        cols += [(f"p{l}", 3) for l in range(L)] * lay.positions + [(f"a{l}", 9) for l in range(L)] * lay.maps
+        return cols
+
+    def _carriers(self):
+        """One stand-in factor per (keyframe, earth-field knot) serving the stacked whitened rows of its factors.
+
+        Its keys are the keyframe's trunk pose, hand pose and both velocities,
+        the knot, and every calibration variable of the layout; a factor not
+        using a key has zeros there (a keyframe's own sample has no velocity
+        term), and unused rows are zero, which adds nothing to the quadratic form.
+        """
+        if self._groups is not None:
+            return self._groups
+        N, n = len(self._k), 3 * self.params.n_mag
+        i, j = np.array(self._i), np.array(self._j)
+        group_keys, gi = np.unique(i * (j.max() + 1) + j, return_inverse=True)
+        gi = gi.reshape(-1)
+        order = np.argsort(gi, kind="stable")
+        first = np.searchsorted(gi[order], np.arange(group_keys.size))
+        slot = np.empty(N, dtype=int)
+        slot[order] = np.arange(N) - first[gi[order]]
+        G, M = group_keys.size, int(slot.max()) + 1
+        cols = self._columns()
+        edges = np.cumsum([0] + [d for _, d in cols])
+        # Each key's block of each carrier stored column-major: gtsam copies it into its Jacobian
+        # about twice as fast as a strided view of a row-major array.
+        At = np.zeros((G, edges[-1], M * n))  # carrier g's Jacobian transposed: At[g, a:b].T is key b's block
+        E = np.zeros((G, M * n))
+        lay, L = self.layout, self.params.n_mag
+        cal = ([keys.MOMENT_SCALE] * lay.scale + [keys.MAGNET_OFFSET] * lay.magnet
+               + [keys.mag_position(l) for l in range(L)] * lay.positions
+               + [keys.mag_calibration(l) for l in range(L)] * lay.maps)
+        graph = gtsam.NonlinearFactorGraph()
+        noise = gtsam.noiseModel.Unit.Create(M * n)
+        members = order[first]  # one factor of each group
+        carrier_keys = np.zeros((G, len(cols)), dtype=np.uint64)
+        for g in range(G):
+            kf, knot = int(i[members[g]]), int(j[members[g]])
+            fkeys = [keys.trunk_pose(kf), keys.hand_pose(kf), keys.trunk_vel(kf), keys.hand_vel(kf),
+                     keys.earth_field(knot)] + cal
+            carrier_keys[g] = fkeys
+
+            def serve(this, values, H, A=[At[g, a:b].T for a, b in zip(edges[:-1], edges[1:])], e=E[g]):
+                if H is not None:
+                    for b, block in enumerate(A):
+                        H[b] = block
+                return e
+
+            graph.add(gtsam.CustomFactor(noise, fkeys, serve))
+        self._groups = dict(graph=graph, At=At, E=E, keys=carrier_keys, diagonal=None, group=gi, slot=slot, edges=edges, rows=M * n)
+        return self._groups
+
+    def diagonal(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """diag(J^T J) of the last :meth:`linearize`: (keys (G,), squares (G, d)) per key block, keys repeating."""
+        c = self._carriers()
+        if c["diagonal"] is None:
+            return []
+        edges = c["edges"]
+        return [(c["keys"][:, b], c["diagonal"][:, edges[b]:edges[b + 1]]) for b in range(len(edges) - 1)]
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        """All factors linearised at ``values`` in one model call: one JacobianFactor per (keyframe, knot).
+
+        The stacked factors' quadratic form (whitened, Huber-reweighted rows)
+        equals the sum of the single factors' as gtsam linearises them.
+        """
+        if not self._k:
+            return gtsam.GaussianFactorGraph()
+        c = self._carriers()
+        self.prepare(values, True)
+        try:
+            cache = self._cache
+            r, sqrt_w, _ = self._whitened()
+            y, sigma, _ = self._stacked_rows()
+            N, n = r.shape
+            lay, L = self.layout, self.params.n_mag
+            edges = c["edges"]
+            F = np.zeros((N, n, edges[-1]))
+            F[..., 0:6], F[..., 6:12] = cache["H_trunk"], cache["H_hand"]
+            if "H_vb" in cache:
+                F[..., 12:15], F[..., 15:18] = cache["H_vb"], cache["H_vt"]
+            F[..., 18:20] = cache["H_B"]
+            col = 20
+            if lay.scale:
+                F[..., col:col + 1] = cache["J_s"]
+                col += 1
+            if lay.magnet:
+                F[..., col:col + 3] = cache["J_m"]
+                col += 3
+            for on, J, d in ((lay.positions, cache["J_pos"], 3), (lay.maps, cache["J_cal"], 9)):
+                if not on:
+                    continue
+                for l in range(L):  # y_l depends on magnetometer l's own parameters only
+                    F[:, 3 * l:3 * l + 3, col + d * l:col + d * (l + 1)] = J[:, l]
+                col += d * L
+            F *= (sqrt_w / sigma)[..., None]
+            G, M = c["E"].shape[0], c["rows"] // n
+            c["At"].reshape(G, edges[-1], M, n)[c["group"], :, c["slot"], :] = np.swapaxes(F, 1, 2)
+            c["E"].reshape(G, M, n)[c["group"], c["slot"]] = sqrt_w * r
+            c["diagonal"] = np.einsum("gdr,gdr->gd", c["At"], c["At"])
+        finally:
+            self.clear()
+        return c["graph"].linearize(values)

@@ -117,7 +117,7 @@ def smooth_stretch(rec, guess: InitialGuess, options: SmootherOptions) -> Stretc
     t0 = time.perf_counter()
     problem = build_problem(rec, guess, options)
     t_build = time.perf_counter() - t0
-    run = lambda p, values, its, tol: levenberg_marquardt(p.graph, values, its, options.lambda_initial, tol,
+    run = lambda p, values, its, tol: levenberg_marquardt(p.rest, values, its, options.lambda_initial, tol,
                                                           options.verbose, p.batches, p.ordering)
     values, iterations, qr_steps = problem.values, 0, 0
     disturbed = np.zeros((rec.n, rec.setup.n_mag), dtype=bool)
@@ -146,9 +146,9 @@ def smooth_stretch(rec, guess: InitialGuess, options: SmootherOptions) -> Stretc
     if options.covariance:
         # Between keyframes: the preceding keyframe's covariance (a few sample intervals of IMU prediction add little).
         kf = problem.keyframes
-        cov = p_tb_covariance(problem.graph, lm.values, rec.n, problem.batches, problem.ordering,
+        cov = p_tb_covariance(problem.rest, lm.values, rec.n, problem.batches, problem.ordering,
                               samples=kf.index)[np.searchsorted(kf.index, kf.anchor)]
-    cal_sigma = calibration_sigma(problem.graph, lm.values, problem.layout, rec.setup.n_mag, problem.batches,
+    cal_sigma = calibration_sigma(problem.rest, lm.values, problem.layout, rec.setup.n_mag, problem.batches,
                                   problem.ordering) if options.covariance or options.calibration_covariance else None
     info = dict(iterations=lm.iterations, initial_cost=lm.initial_cost, final_cost=lm.final_cost,
                 converged=lm.converged, solver=lm.solver, qr_steps=lm.qr_steps, build_seconds=t_build, lm_seconds=t_lm,

@@ -50,56 +50,73 @@ class LMResult:
     qr_steps: int = 0
 
 
-def hessian_diagonal(gfg: gtsam.GaussianFactorGraph, dims: dict[int, int]) -> dict[int, np.ndarray]:
-    """diag(J^T J) of a linearised graph, per key.
+class _Layout:
+    """Offsets of each variable in one flat vector of all tangent dimensions (keys sorted)."""
 
-    ``sparseJacobian_`` numbers columns by sorted key (1-based), each key
-    taking its dimension.
+    def __init__(self, values: gtsam.Values):
+        zero = values.zeroVectors()
+        self.keys = np.array(values.keys(), dtype=np.uint64)
+        self.dims = np.array([zero.at(int(k)).size for k in self.keys])
+        self.offsets = np.concatenate([[0], np.cumsum(self.dims)])
+
+    def columns(self, keys, d: int) -> np.ndarray:
+        """(n, d) flat indices of the variables ``keys`` (all of dimension ``d``)."""
+        at = self.offsets[np.searchsorted(self.keys, np.asarray(keys, dtype=np.uint64))]
+        return at[:, None] + np.arange(d)
+
+
+def hessian_diagonal(gfg: gtsam.GaussianFactorGraph, layout: _Layout, batches=()) -> np.ndarray:
+    """diag(J^T J) of a linearised graph plus the batches' own linearisations, flat in ``layout``.
+
+    ``sparseJacobian_`` numbers columns by the sorted keys of the graph
+    (1-based), each key taking its dimension; the last column holds b.
     """
+    diag = np.zeros(layout.offsets[-1])
     ij = gfg.sparseJacobian_()
-    sorted_keys = sorted(dims)
-    offsets = np.cumsum([0] + [dims[k] for k in sorted_keys])
-    total = offsets[-1]
+    graph_keys = np.array(sorted(gfg.keys()), dtype=np.uint64)
+    rank = np.searchsorted(layout.keys, graph_keys)
+    dims = layout.dims[rank]
+    own = np.concatenate([[0], np.cumsum(dims)])  # the graph's column offsets
     cols = ij[1].astype(np.int64) - 1
-    keep = cols < total  # the last column holds b
-    d = np.bincount(cols[keep], weights=ij[2][keep] ** 2, minlength=total)
-    return {k: d[offsets[i]:offsets[i + 1]] for i, k in enumerate(sorted_keys)}
+    keep = cols < own[-1]
+    d = np.bincount(cols[keep], weights=ij[2][keep] ** 2, minlength=own[-1])
+    # Map the graph's columns onto the layout's.
+    diag[np.repeat(layout.offsets[rank], dims) + np.arange(own[-1]) - np.repeat(own[:-1], dims)] += d
+    for b in batches:
+        for keys_, squares in b.diagonal():
+            np.add.at(diag, layout.columns(keys_, squares.shape[1]), squares)
+    return diag
 
 
-def _damped(gfg: gtsam.GaussianFactorGraph, diag: dict, lam: float, floor: float) -> gtsam.GaussianFactorGraph:
+def _damped(gfg: gtsam.GaussianFactorGraph, layout: _Layout, diag: np.ndarray, lam: float,
+            floor: float) -> gtsam.GaussianFactorGraph:
     damped = gtsam.GaussianFactorGraph()
     damped.push_back(gfg)
-    for key, d in diag.items():
-        s = np.sqrt(lam * np.maximum(d, floor))
-        damped.add(gtsam.JacobianFactor(key, np.diag(s), np.zeros(s.size), gtsam.noiseModel.Unit.Create(s.size)))
+    s = np.sqrt(lam * np.maximum(diag, floor))
+    eye = {d: np.eye(d) for d in set(layout.dims.tolist())}
+    unit = {d: gtsam.noiseModel.Unit.Create(d) for d in eye}
+    zeros = {d: np.zeros(d) for d in eye}
+    for key, d, a in zip(layout.keys.tolist(), layout.dims.tolist(), layout.offsets[:-1].tolist()):
+        damped.add(gtsam.JacobianFactor(key, eye[d] * s[a:a + d], zeros[d], unit[d]))
     return damped
 
 
-class _Prepared:
-    """Context: batches evaluated at ``values`` for the duration of one linearise / error call."""
+def linearize(graph, values, batches=(), split: bool = False):
+    """``graph.linearize(values)`` plus each batch's linearisation of its own factors.
 
-    def __init__(self, batches, values, jacobians):
-        self.batches, self.values, self.jacobians = batches, values, jacobians
-
-    def __enter__(self):
-        for b in self.batches:
-            b.prepare(self.values, self.jacobians)
-
-    def __exit__(self, *exc):
-        for b in self.batches:
-            b.clear()
-
-
-def linearize(graph, values, batches=()) -> gtsam.GaussianFactorGraph:
-    """``graph.linearize(values)`` with the batches prepared."""
-    with _Prepared(batches, values, True):
-        return graph.linearize(values)
+    With ``split``: the graph's linearisation and the whole, (graph part, all).
+    """
+    own = graph.linearize(values)
+    gfg = gtsam.GaussianFactorGraph()
+    gfg.push_back(own)
+    for b in batches:
+        gfg.push_back(b.linearize(values))
+    return (own, gfg) if split else gfg
 
 
 def error(graph, values, batches=()) -> float:
-    """``graph.error(values)`` with the batches prepared."""
-    with _Prepared(batches, values, False):
-        return graph.error(values)
+    """``graph.error(values)`` plus each batch's error of its own factors."""
+    return graph.error(values) + sum(b.error(values) for b in batches)
 
 
 def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int = 30,
@@ -110,6 +127,7 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     Parameters
     ----------
     graph : gtsam.NonlinearFactorGraph
+        The factors gtsam linearises (all but the batches' own).
     values : gtsam.Values
         Initial guess (not modified).
     max_iterations : int
@@ -119,8 +137,9 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
         Converged when an accepted step lowers the cost by less than this fraction.
     verbose : bool
     batches : sequence
-        Objects with ``prepare(values, jacobians)`` / ``clear()`` (vectorised
-        factor evaluation), prepared around every linearisation and evaluation.
+        Factors evaluated together (:class:`factors.magnetometer.MagnetometerBatch`):
+        objects with ``linearize(values) -> gtsam.GaussianFactorGraph`` and
+        ``error(values) -> float``, added to the graph's.
     ordering : gtsam.Ordering, optional
         Elimination order; default COLAMD.
 
@@ -129,7 +148,7 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     LMResult
     """
     zero = values.zeroVectors()
-    dims = {k: zero.at(k).size for k in values.keys()}
+    layout = _Layout(values)
     if ordering is None:
         ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
     cost = error(graph, values, batches)
@@ -138,15 +157,14 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     result.qr_steps = 0
     for it in range(max_iterations):
         t0 = time.perf_counter()
-        gfg = linearize(graph, values, batches)
-        diag = hessian_diagonal(gfg, dims)
-        floor = 1e-9 * float(np.max(np.concatenate(list(diag.values()))))
-        zero = values.zeroVectors()
+        own, gfg = linearize(graph, values, batches, split=True)
+        diag = hessian_diagonal(own, layout, batches)
+        floor = 1e-9 * float(np.max(diag))
         model_cost0 = gfg.error(zero)
         result.iterations = it + 1
         accepted = False
         while lam < 1e12:
-            damped = _damped(gfg, diag, lam, floor)
+            damped = _damped(gfg, layout, diag, lam, floor)
             try:
                 delta = damped.optimize(ordering)
                 solver = "cholesky"

@@ -56,6 +56,7 @@ class Problem:
     Attributes
     ----------
     graph : gtsam.NonlinearFactorGraph
+        All factors.
     values : gtsam.Values
     knot : (N,) int array
         Earth-field knot of each sample.
@@ -68,9 +69,11 @@ class Problem:
         The same problem without calibration variables (magnetometer sigma
         without the calibrated reduction), solved first when ``options.staged``.
     batches : list
-        Objects with ``prepare(values, jacobians)`` and ``clear()`` that the
-        optimiser calls around each linearisation / evaluation
-        (:class:`factors.magnetometer.MagnetometerBatch`).
+        The magnetometer factors, evaluated together
+        (:class:`factors.magnetometer.MagnetometerBatch`): the optimiser asks
+        them for their linearisation and cost.
+    rest : gtsam.NonlinearFactorGraph
+        The factors of ``graph`` that are not in ``batches`` (gtsam linearises them).
     counts : dict
         Number of factors of each kind.
     keyframes : Keyframes or None
@@ -87,6 +90,7 @@ class Problem:
     batches: list = field(default_factory=list)
     counts: dict = field(default_factory=dict)
     keyframes: "Keyframes | None" = None
+    rest: gtsam.NonlinearFactorGraph | None = None
 
 
 @dataclass
@@ -531,7 +535,7 @@ def magnetometer_factors(rec, guess: InitialGuess, layout: CalibrationLayout, op
     if options.calibrated_magnet_relative is not None and (layout.scale or layout.magnet or layout.positions):
         noise = dataclasses.replace(noise, mag_magnet_relative=options.calibrated_magnet_relative)
     sigma = magnetometer_sigma(earth, y_hat - earth, noise, unit)      # (N, L)
-    batch = MagnetometerBatch(mp, layout)
+    batch = MagnetometerBatch(mp, layout, options.huber_k)
     batch.sigma = sigma
     graph = gtsam.NonlinearFactorGraph()
     for k in range(rec.n):
@@ -705,18 +709,22 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     stage1 = None
     if options.staged and layout != CalibrationLayout():
         mag1, batch1 = magnetometer_factors(rec, guess, CalibrationLayout(), options, knot, exclude, kf)
-        graph1 = gtsam.NonlinearFactorGraph()
-        graph1.push_back(graph)
-        graph1.push_back(mag1)
         values1 = gtsam.Values(values)
-        stage1 = Problem(graph=graph1, values=values1, knot=knot, bias_block=bias_block, batches=[batch1],
+        stage1 = Problem(graph=_joined(graph, mag1), values=values1, knot=knot, bias_block=bias_block, batches=[batch1],
                          ordering=time_ordering(n, knot, bias_block, values1, is_kf), counts=dict(counts),
-                         keyframes=kf)
+                         keyframes=kf, rest=_joined(graph))
     mag, batch = magnetometer_factors(rec, guess, layout, options, knot, exclude, kf)
     counts["magnetometer"] = len(batch)
-    graph.push_back(mag)
     insert_initial(values, setup, layout, options.calibration_prior)
-    graph.push_back(prior_factors(setup, layout, options.calibration_prior))
-    return Problem(graph=graph, values=values, knot=knot, layout=layout, batches=[batch], counts=counts,
-                   ordering=time_ordering(n, knot, bias_block, values, is_kf), bias_block=bias_block, stage1=stage1,
-                   keyframes=kf)
+    priors = prior_factors(setup, layout, options.calibration_prior)
+    return Problem(graph=_joined(graph, mag, priors), values=values, knot=knot, layout=layout, batches=[batch],
+                   counts=counts, ordering=time_ordering(n, knot, bias_block, values, is_kf), bias_block=bias_block,
+                   stage1=stage1, keyframes=kf, rest=_joined(graph, priors))
+
+
+def _joined(*graphs) -> gtsam.NonlinearFactorGraph:
+    """A new graph holding the factors of ``graphs`` in order."""
+    out = gtsam.NonlinearFactorGraph()
+    for g in graphs:
+        out.push_back(g)
+    return out
