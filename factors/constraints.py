@@ -13,7 +13,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from factors.relative import relative_pose, relative_velocity
+from factors.keys import read_poses
+from factors.relative import LinearPairs, relative_pose, relative_pose_arrays, relative_velocity
 from fgtrack.models.constraints import MeasurementVolume, zero_velocity_model
 
 
@@ -67,3 +68,55 @@ def volume_factor(k_trunk: int, k_hand: int, volume: MeasurementVolume, sigma: f
         return e
 
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, sigma), [k_trunk, k_hand], error)
+
+
+class VolumeBatch:
+    """All measurement-volume factors of a problem, evaluated in one vectorised model call.
+
+    Same factors as :func:`volume_factor` (:meth:`add` returns it, for graphs
+    that gtsam optimises itself); :meth:`linearize` and :meth:`error` serve the
+    optimiser without per-factor callbacks (protocol of
+    :class:`factors.magnetometer.MagnetometerBatch`). A factor inside the box
+    has zero error and Jacobian, so only those outside become Jacobian factors.
+    """
+
+    def __init__(self, volume: MeasurementVolume, sigma: float):
+        self.volume, self.sigma = volume, float(sigma)
+        self._keys = ([], [])
+        self._pairs = LinearPairs()
+
+    def __len__(self) -> int:
+        return len(self._keys[0])
+
+    def add(self, k_trunk: int, k_hand: int) -> gtsam.CustomFactor:
+        """The factor on trunk pose ``k_trunk`` and hand pose ``k_hand``, served by this batch."""
+        self._keys[0].append(k_trunk)
+        self._keys[1].append(k_hand)
+        return volume_factor(k_trunk, k_hand, self.volume, self.sigma)
+
+    def _relative(self, values, jacobians: bool):
+        kt, kh = (np.array(k, dtype=np.uint64) for k in self._keys)
+        R, p = read_poses(values, np.concatenate([kt, kh]))
+        n = kt.size
+        return kt, kh, relative_pose_arrays(R[:n], p[:n], R[n:], p[n:], jacobians)
+
+    def error(self, values: gtsam.Values) -> float:
+        """Sum of the factors' errors at ``values``."""
+        if not len(self):
+            return 0.0
+        e = self.volume.excess(self._relative(values, False)[2].p_tb) / self.sigma
+        return 0.5 * float(np.sum(e * e))
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        """The factors outside the box, linearised at ``values`` (whitened)."""
+        if not len(self):
+            return gtsam.GaussianFactorGraph()
+        kt, kh, rel = self._relative(values, True)
+        e, H = self.volume.excess(rel.p_tb, jacobians=True)
+        out = np.any(e != 0, axis=1)
+        return self._pairs.graph(kt[out], (H @ rel.dp_trunk)[out] / self.sigma, kh[out],
+                                 (H @ rel.dp_hand)[out] / self.sigma, e[out] / self.sigma)
+
+    def diagonal(self):
+        """diag(J^T J) of the last :meth:`linearize` (as :meth:`factors.magnetometer.MagnetometerBatch.diagonal`)."""
+        return self._pairs.diagonal

@@ -15,7 +15,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from factors.relative import relative_pose
+from factors.keys import read_poses
+from factors.relative import LinearPairs, relative_pose
 from fgtrack.models.inertial import inclination_model, relative_accelerometer_model
 
 _BIAS_ACC = np.hstack([np.eye(3), np.zeros((3, 3))])  # d b_a / d[bias tangent]
@@ -92,3 +93,58 @@ def relative_accelerometer_factor(k_trunk: int, k_hand: int, k_hand_bias: int, a
         return h - acc_t
 
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, sigma), [k_trunk, k_hand, k_hand_bias], error)
+
+
+class InclinationBatch:
+    """All inclination factors of a problem, evaluated in one vectorised model call.
+
+    Same factors as :func:`inclination_factor` (:meth:`add` returns it);
+    :meth:`linearize` and :meth:`error` serve the optimiser without per-factor
+    callbacks (protocol of :class:`factors.magnetometer.MagnetometerBatch`).
+    """
+
+    def __init__(self, gravity: float):
+        self.gravity = float(gravity)
+        self._pose, self._bias, self._acc, self._sigma = [], [], [], []
+        self._pairs = LinearPairs()
+
+    def __len__(self) -> int:
+        return len(self._pose)
+
+    def add(self, k_pose: int, k_bias: int, acc: np.ndarray, sigma: float) -> gtsam.CustomFactor:
+        """The factor of one still unit's reading ``acc`` (arguments as :func:`inclination_factor`)."""
+        self._pose.append(k_pose)
+        self._bias.append(k_bias)
+        self._acc.append(np.asarray(acc, dtype=float))
+        self._sigma.append(float(sigma))
+        return inclination_factor(k_pose, k_bias, acc, self.gravity, sigma)
+
+    def _residual(self, values, jacobians: bool):
+        R, _ = read_poses(values, np.array(self._pose, dtype=np.uint64))
+        biases = {k: values.atConstantBias(k).accelerometer() for k in set(self._bias)}
+        b_a = np.stack([biases[k] for k in self._bias])
+        out = inclination_model(R, self.gravity, bias=b_a, jacobians=jacobians)
+        h = out[0] if jacobians else out
+        sigma = np.array(self._sigma)[:, None]
+        return (h - np.stack(self._acc)) / sigma, sigma, (out[1] if jacobians else None)
+
+    def error(self, values: gtsam.Values) -> float:
+        """Sum of the factors' errors at ``values``."""
+        if not len(self):
+            return 0.0
+        e = self._residual(values, False)[0]
+        return 0.5 * float(np.sum(e * e))
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        """The factors linearised at ``values`` (whitened)."""
+        if not len(self):
+            return gtsam.GaussianFactorGraph()
+        e, sigma, H_rot = self._residual(values, True)
+        n = e.shape[0]
+        A_pose = np.concatenate([H_rot, np.zeros((n, 3, 3))], axis=2) / sigma[..., None]
+        A_bias = np.broadcast_to(_BIAS_ACC, (n, 3, 6)) / sigma[..., None]
+        return self._pairs.graph(np.array(self._pose), A_pose, np.array(self._bias), A_bias, e)
+
+    def diagonal(self):
+        """diag(J^T J) of the last :meth:`linearize` (as :meth:`factors.magnetometer.MagnetometerBatch.diagonal`)."""
+        return self._pairs.diagonal

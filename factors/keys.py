@@ -27,8 +27,10 @@ import numpy as np
 
 
 def _symbol(letter: str):
+    high = ord(letter) << 56  # gtsam.Symbol's encoding: the letter in the top byte, the index below
+
     def key(index: int) -> int:
-        return gtsam.Symbol(letter, int(index)).key()
+        return high | int(index)
     key.__doc__ = f"Key ``{letter}(index)``."
     return key
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
 
 from fgtrack.rotations import skew
@@ -239,3 +240,26 @@ def predicted_poses(values, pred: SamplePrediction, k_trunk: int, k_hand: int, k
         out += [r[0], r[1]]
         jac += list(r[3:])
     return (tuple(out), tuple(jac)) if jacobians else tuple(out)
+
+
+class LinearPairs:
+    """Linearised two-key factors built in bulk: whitened blocks to gtsam JacobianFactors, with diag(J^T J).
+
+    Shared by the batches of small factors (:class:`factors.constraints.VolumeBatch`,
+    :class:`factors.inertial.InclinationBatch`); gtsam's Python JacobianFactor takes
+    up to three keys, so these need no stand-in factor.
+    """
+
+    def __init__(self):
+        self.diagonal = []
+
+    def graph(self, k1, A1, k2, A2, e) -> gtsam.GaussianFactorGraph:
+        """Factors ``|A1 d1 + A2 d2 + e|^2`` (already whitened) for rows n of (n, m, d) blocks; sets :attr:`diagonal`."""
+        out = gtsam.GaussianFactorGraph()
+        m = e.shape[1]
+        unit = gtsam.noiseModel.Unit.Create(m)
+        for a, b, H1, H2, r in zip(np.asarray(k1).tolist(), np.asarray(k2).tolist(), A1, A2, -e):
+            out.add(gtsam.JacobianFactor(a, H1, b, H2, r, unit))
+        self.diagonal = [(np.asarray(k1, dtype=np.uint64), np.sum(A1 * A1, axis=1)),
+                         (np.asarray(k2, dtype=np.uint64), np.sum(A2 * A2, axis=1))]
+        return out

@@ -372,3 +372,126 @@ def test_predicted_magnetometer_factor_jacobians(mode):
             np.testing.assert_allclose(b2, b1, rtol=1e-10, atol=1e-12)
     finally:
         batch.clear()
+
+
+# --------------------------------------------------------------------------- linearisation in bulk
+
+
+def _same_quadratic(bulk: gtsam.GaussianFactorGraph, single: gtsam.GaussianFactorGraph, values, rng, n=4):
+    """Both linear graphs give the same 0.5 |A d - b|^2 at zero and at random tangent steps d."""
+    zero = values.zeroVectors()
+    steps = [zero]
+    for _ in range(n):
+        d = gtsam.VectorValues()
+        for k in values.keys():
+            d.insert(k, rng.normal(0, 1e-2, zero.at(k).size))
+        steps.append(d)
+    for d in steps:
+        assert bulk.error(d) == pytest.approx(single.error(d), rel=1e-10, abs=1e-12)
+
+
+def _diagonal_of(gfg: gtsam.GaussianFactorGraph, key_dims: dict) -> dict:
+    out = {}
+    for i in range(gfg.size()):
+        f = gfg.at(i)
+        A, _ = f.jacobian()
+        c = 0
+        for k in f.keys():
+            d = key_dims[k]
+            out[k] = out.get(k, 0) + np.sum(A[:, c:c + d] ** 2, axis=0)
+            c += d
+    return out
+
+
+def _check_diagonal(batch, single: gtsam.GaussianFactorGraph, values):
+    zero = values.zeroVectors()
+    dims = {k: zero.at(k).size for k in values.keys()}
+    want = _diagonal_of(single, dims)
+    got = {}
+    for ks, squares in batch.diagonal():
+        for k, sq in zip(ks.tolist(), squares):
+            got[k] = got.get(k, 0) + sq
+    for k in set(want) | set(got):
+        np.testing.assert_allclose(got.get(k, np.zeros(dims[k])), want.get(k, np.zeros(dims[k])),
+                                   rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["none", "full"])
+@pytest.mark.parametrize("huber", [None, 1.0])
+def test_magnetometer_batch_linearises_like_gtsam(mode, huber):
+    """Bulk linearisation = gtsam's of the single factors: same quadratic form, cost and diag(J^T J).
+
+    Keyframes 0 and 3 with predicted samples between them and a knot change
+    inside keyframe 0's samples; some magnetometers missing, one axis left out,
+    readings far enough off that the Huber weights are active.
+    """
+    from factors.magnetometer import MagnetometerBatch
+
+    rng = np.random.default_rng(21)
+    setup = _setup()
+    params = MagneticParams.from_setup(setup)
+    layout = CalibrationLayout.of(setup, mode)
+    values = gtsam.Values()
+    insert_initial(values, setup, layout)
+    if layout.maps:
+        for l in range(4):
+            values.update(keys.mag_calibration(l), rng.normal(0, 0.004, 9))
+    for kf in (0, 3):
+        _state(rng, values, kf)
+        values.insert(keys.trunk_vel(kf), rng.normal(0, 0.5, 3))
+        values.insert(keys.hand_vel(kf), rng.normal(0, 0.5, 3))
+    for j in range(2):
+        values.insert(keys.earth_field(j), np.array([0.4, -0.9]) + rng.normal(0, 0.01, 2))
+    batch = MagnetometerBatch(params, layout, huber)
+    factors = gtsam.NonlinearFactorGraph()
+    samples = [(0, 0, None), (1, 0, 0), (2, 1, 0), (3, 1, None), (4, 1, 3)]
+    for k, j, kf in samples:
+        mags = [0, 1, 2, 3] if k != 2 else [1, 3]
+        pred = None if kf is None else _prediction(rng, keyframe=kf)[0]
+        # Readings: the model at the (predicted) state plus offsets of 0-20 sigma.
+        single = magnetometer_factor(k, j, np.zeros((len(mags), 3)), mags, params, layout,
+                                     magnetometer_noise(np.full(len(mags), 1.0), None), pred)
+        y = -single.unwhitenedError(values).reshape(-1, 3) + rng.normal(0, 0.02, (len(mags), 3))
+        axes = np.ones((len(mags), 3), dtype=bool)
+        axes[0, 1] = k != 1
+        noise = magnetometer_noise(np.full(len(mags), 0.005), huber, axes)
+        factors.add(batch.add(k, j, y, mags, noise, pred))
+    assert batch.error(values) == pytest.approx(factors.error(values), rel=1e-12)
+    single = factors.linearize(values)
+    bulk = batch.linearize(values)
+    assert bulk.size() == 3  # (keyframe 0, knot 0), (keyframe 0, knot 1), (keyframe 3, knot 1)
+    _same_quadratic(bulk, single, values, rng)
+    _check_diagonal(batch, single, values)
+
+
+def test_inclination_and_volume_batches_linearise_like_gtsam():
+    from factors.constraints import VolumeBatch
+    from factors.inertial import InclinationBatch
+
+    rng = np.random.default_rng(5)
+    values = gtsam.Values()
+    volume = MeasurementVolume(center=np.zeros(3), half_size=np.full(3, 0.4))
+    incl, vol = InclinationBatch(9.81), VolumeBatch(volume, 0.01)
+    factors = gtsam.NonlinearFactorGraph()
+    for k in range(6):
+        trunk, hand = _state(rng, values, k)
+        if k % 2:  # every other hand well outside the box
+            values.update(keys.hand_pose(k), gtsam.Pose3(hand.rotation(), hand.translation()
+                                                         + trunk.rotation().matrix() @ np.array([0.4, 0.0, -0.3])))
+        values.insert(keys.trunk_bias(k), gtsam.imuBias.ConstantBias(rng.normal(0, 0.05, 3), rng.normal(0, 0.01, 3)))
+        factors.add(incl.add(keys.trunk_pose(k), keys.trunk_bias(k), rng.normal(0, 1, 3) + [0, 0, 9.8], 0.05 + k / 100))
+        factors.add(vol.add(keys.trunk_pose(k), keys.hand_pose(k)))
+    assert incl.error(values) + vol.error(values) == pytest.approx(factors.error(values), rel=1e-12)
+    assert vol.error(values) > 0
+    bulk = gtsam.GaussianFactorGraph()
+    bulk.push_back(incl.linearize(values))
+    bulk.push_back(vol.linearize(values))
+    assert bulk.size() == 6 + 3  # inside the box: no factor (zero error and Jacobian)
+    single = factors.linearize(values)
+    _same_quadratic(bulk, single, values, rng)
+
+    class Both:
+        def diagonal(self):
+            return incl.diagonal() + vol.diagonal()
+
+    _check_diagonal(Both(), single, values)

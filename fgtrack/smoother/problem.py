@@ -36,8 +36,8 @@ from scipy.ndimage import maximum_filter1d
 
 from factors import keys
 from factors.calibration import CalibrationLayout, insert_initial, prior_factors
-from factors.constraints import relative_zero_velocity_factor, volume_factor, zero_velocity_factor
-from factors.inertial import inclination_factor, relative_accelerometer_factor
+from factors.constraints import VolumeBatch, relative_zero_velocity_factor, zero_velocity_factor
+from factors.inertial import InclinationBatch, relative_accelerometer_factor
 from factors.magnetometer import MagnetometerBatch, magnetometer_noise
 from factors.relative import ImuDeltas, SamplePrediction
 from fgtrack.interpolation import cubic_hermite
@@ -69,9 +69,10 @@ class Problem:
         The same problem without calibration variables (magnetometer sigma
         without the calibrated reduction), solved first when ``options.staged``.
     batches : list
-        The magnetometer factors, evaluated together
-        (:class:`factors.magnetometer.MagnetometerBatch`): the optimiser asks
-        them for their linearisation and cost.
+        Factors evaluated together, each kind in one model call: the
+        magnetometers first (:class:`factors.magnetometer.MagnetometerBatch`),
+        the inclination and volume factors; the optimiser asks them for their
+        linearisation and cost.
     rest : gtsam.NonlinearFactorGraph
         The factors of ``graph`` that are not in ``batches`` (gtsam linearises them).
     counts : dict
@@ -673,6 +674,9 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     # --- Stillness of each unit (GLRT, centred window): inclination and zero velocity.
     # Never on fabricated (interpolated) samples. A still unit's residual velocity is correlated in time:
     # the zero-velocity factors of one still run share the information of a correlated error.
+    # Factors evaluated in bulk by the optimiser (not in ``rest``).
+    batched = gtsam.NonlinearFactorGraph()
+    inclination = InclinationBatch(g)
     still_b = detect_still(acc_b, gyr_b - guess.bias_base[:, 3:], g, options.glrt) & good_b & is_kf
     still_t = detect_still(acc_t, gyr_t - guess.bias_target[:, 3:], g, options.glrt) & good_t & is_kf
     counts["still_base"], counts["still_target"] = int(still_b.sum()), int(still_t.sum())
@@ -682,7 +686,7 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
                                         options.zupt_sigma):
             graph.add(zero_velocity_factor(kv(k), sigma))
         for k in np.flatnonzero(still)[::per_kf(options.inclination_stride)]:
-            graph.add(inclination_factor(kp(k), kb(k), acc[k], g, options.inclination_sigma))
+            batched.add(inclination.add(kp(k), kb(k), acc[k], options.inclination_sigma))
 
     # --- Hand at rest relative to the trunk: relative accelerometer and relative zero velocity,
     # each weighted per run of the gate like the zero-velocity factors.
@@ -703,21 +707,24 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
 
     # --- Soft measurement-volume bound.
     volume = MeasurementVolume.around(setup.mag_position, options.volume_reach)
+    volumes = VolumeBatch(volume, options.volume_sigma)
     for k in kfi[::per_kf(options.volume_stride)]:
-        graph.add(volume_factor(keys.trunk_pose(k), keys.hand_pose(k), volume, options.volume_sigma))
+        batched.add(volumes.add(keys.trunk_pose(k), keys.hand_pose(k)))
     # --- Magnetometers and calibration; without calibration first if staged.
     stage1 = None
     if options.staged and layout != CalibrationLayout():
         mag1, batch1 = magnetometer_factors(rec, guess, CalibrationLayout(), options, knot, exclude, kf)
         values1 = gtsam.Values(values)
-        stage1 = Problem(graph=_joined(graph, mag1), values=values1, knot=knot, bias_block=bias_block, batches=[batch1],
+        stage1 = Problem(graph=_joined(graph, batched, mag1), values=values1, knot=knot, bias_block=bias_block,
+                         batches=[batch1, inclination, volumes],
                          ordering=time_ordering(n, knot, bias_block, values1, is_kf), counts=dict(counts),
                          keyframes=kf, rest=_joined(graph))
     mag, batch = magnetometer_factors(rec, guess, layout, options, knot, exclude, kf)
     counts["magnetometer"] = len(batch)
     insert_initial(values, setup, layout, options.calibration_prior)
     priors = prior_factors(setup, layout, options.calibration_prior)
-    return Problem(graph=_joined(graph, mag, priors), values=values, knot=knot, layout=layout, batches=[batch],
+    return Problem(graph=_joined(graph, batched, mag, priors), values=values, knot=knot, layout=layout,
+                   batches=[batch, inclination, volumes],
                    counts=counts, ordering=time_ordering(n, knot, bias_block, values, is_kf), bias_block=bias_block,
                    stage1=stage1, keyframes=kf, rest=_joined(graph, priors))
 
