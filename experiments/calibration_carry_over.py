@@ -22,7 +22,7 @@ import sys
 
 import numpy as np
 
-from factors.calibration import CalibrationPrior
+from fgtrack.smoother.calibration import CalibrationPrior
 from fgtrack.ekf import run_ekf
 from fgtrack.evaluation import evaluate
 from fgtrack.simulation import SimulationOptions, simulate

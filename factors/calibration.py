@@ -1,7 +1,8 @@
 """Self-calibration variables of the magnetic model: which exist, their priors, initial values.
 
-``calibrate`` selects the variables (each with a prior from ``/setup/sigma`` or
-its documented default, :data:`fgtrack.recording.DEFAULT_SIGMA`):
+``calibrate`` selects the variables (each with a prior of the setup's 1-sigma,
+``/setup/sigma`` or its documented default, :data:`fgtrack.recording.DEFAULT_SIGMA`,
+passed in as ``sigma``: a mapping of those keys, resolved by the smoother):
 
 - ``"none"``: the setup values are used as they are;
 - ``"geometry"``: moment scale s (1-D: the moment's *direction* trades off
@@ -31,21 +32,14 @@ import gtsam
 import numpy as np
 
 from factors import keys
-
-from fgtrack.errors import InputError
 from fgtrack.models.magnetic import MagneticParams
-from fgtrack.recording import setup_sigma
 from fgtrack.rotations import skew
 
 #: Accepted values of ``calibrate``.
 CALIBRATE_MODES = ("none", "geometry", "full")
 
-
-def check_mode(mode: str) -> str:
-    """``mode`` if it is one of :data:`CALIBRATE_MODES`, else InputError."""
-    if mode not in CALIBRATE_MODES:
-        raise InputError(f"calibrate: {mode!r}, expected one of {', '.join(CALIBRATE_MODES)}")
-    return mode
+#: The setup uncertainties the calibration priors use (keys of ``sigma``).
+SIGMA_KEYS = ("magnet_moment", "magnet_position", "mag_position", "mag_gain", "mag_orientation")
 
 
 def _per_mag(value, n_mag: int) -> np.ndarray:
@@ -74,12 +68,18 @@ class CalibrationLayout:
     maps: bool = False
 
     @classmethod
-    def of(cls, setup, mode: str) -> "CalibrationLayout":
-        """The groups of ``mode`` whose prior sigma (from the setup) is positive."""
-        check_mode(mode)
+    def of(cls, sigma, mode: str) -> "CalibrationLayout":
+        """The groups of ``mode`` whose prior sigma (``sigma``, keys :data:`SIGMA_KEYS`) is positive.
+
+        Raises
+        ------
+        ValueError
+            ``mode`` not one of :data:`CALIBRATE_MODES`.
+        """
+        if mode not in CALIBRATE_MODES:
+            raise ValueError(f"calibrate: {mode!r}, expected one of {', '.join(CALIBRATE_MODES)}")
         geometry, full = mode in ("geometry", "full"), mode == "full"
-        L = setup.n_mag
-        positive = lambda key: bool(np.all(_per_mag(setup_sigma(setup, key), L) > 0))
+        positive = lambda key: bool(np.all(np.asarray(sigma[key], dtype=float) > 0))  # noqa: E731
         return cls(
             scale=geometry and positive("magnet_moment"),
             magnet=geometry and positive("magnet_position"),
@@ -97,97 +97,26 @@ def map_prior_covariance(gain: float, orientation: float) -> np.ndarray:
     return cov
 
 
-@dataclass
-class CalibrationPrior:
-    """Calibration carried over from an earlier smoothed trial of the same, unchanged setup.
-
-    A lab calibrates once in a trial whose motion separates the parameters
-    (the hand moving relative to the trunk, the trunk turning) and reuses the
-    result where the motion cannot (condition 2: the hand still relative to the
-    trunk). The earlier posterior replaces the ``/setup/sigma`` prior of each
-    group it holds: mean and marginal 1-sigma per entry (correlations dropped,
-    which leaves the prior no tighter than the posterior's diagonal).
-    Groups it lacks keep the setup's prior. Shapes as in ``Estimate.extra``
-    (``calibration/*`` and ``calibration_sigma/*``); None: group absent.
-
-    Attributes
-    ----------
-    moment_scale, moment_scale_sigma : float or None
-    magnet_position, magnet_position_sigma : (3,) arrays or None, m
-    mag_position, mag_position_sigma : (L, 3) arrays or None, m
-    mag_gain, mag_gain_sigma : (L, 3, 3) arrays or None
-        The maps A_l and the sigma of their entries.
-    """
-
-    moment_scale: float | None = None
-    moment_scale_sigma: float | None = None
-    magnet_position: np.ndarray | None = None
-    magnet_position_sigma: np.ndarray | None = None
-    mag_position: np.ndarray | None = None
-    mag_position_sigma: np.ndarray | None = None
-    mag_gain: np.ndarray | None = None
-    mag_gain_sigma: np.ndarray | None = None
-
-    _GROUPS = ("moment_scale", "magnet_position", "mag_position", "mag_gain")
-
-    @classmethod
-    def from_extra(cls, extra: dict, source: str = "estimate") -> "CalibrationPrior":
-        """From an estimate's ``extra`` (the smoother run with ``calibration_covariance`` or ``--covariance``).
-
-        Raises
-        ------
-        InputError
-            When it holds no calibration with its sigma, or a sigma that is not positive and finite.
-        """
-        kw = {}
-        for g in cls._GROUPS:
-            mean, sigma = extra.get(f"calibration/{g}"), extra.get(f"calibration_sigma/{g}")
-            if mean is None or sigma is None:
-                continue
-            mean, sigma = np.asarray(mean, dtype=float), np.asarray(sigma, dtype=float)
-            if sigma.size == mean.size:
-                sigma = sigma.reshape(mean.shape)
-            if mean.shape != sigma.shape or not np.all(np.isfinite(mean)) or not np.all(np.isfinite(sigma)) \
-                    or not np.all(sigma > 0):
-                raise InputError(f"{source}: calibration_sigma/{g} must be positive and finite, shaped like "
-                                 f"calibration/{g} {mean.shape}")
-            kw[g] = float(mean) if g == "moment_scale" else mean
-            kw[f"{g}_sigma"] = float(sigma) if g == "moment_scale" else sigma
-        if not kw:
-            raise InputError(f"{source}: no calibration/* with calibration_sigma/* (smooth that trial with "
-                             "--covariance to write them)")
-        return cls(**kw)
-
-    def check(self, n_mag: int) -> None:
-        """InputError unless the per-magnetometer groups have ``n_mag`` rows."""
-        for g, shape in (("mag_position", (n_mag, 3)), ("mag_gain", (n_mag, 3, 3))):
-            value = getattr(self, g)
-            if value is not None and np.shape(value) != shape:
-                raise InputError(f"calibration prior: {g} has shape {np.shape(value)}, the recording needs {shape}")
-
-    def select(self, indices) -> "CalibrationPrior":
-        """The prior of the magnetometers ``indices`` (as :meth:`Recording.select_magnetometers`)."""
-        idx = list(indices)
-        pick = lambda a: None if a is None else np.asarray(a)[idx]  # noqa: E731
-        return CalibrationPrior(self.moment_scale, self.moment_scale_sigma, self.magnet_position,
-                                self.magnet_position_sigma, pick(self.mag_position), pick(self.mag_position_sigma),
-                                pick(self.mag_gain), pick(self.mag_gain_sigma))
+def _get(prior, name: str):
+    """Attribute ``name`` of a carried-over calibration (:class:`fgtrack.smoother.calibration.CalibrationPrior`), or None."""
+    return None if prior is None else getattr(prior, name)
 
 
-def _means(setup, prior: CalibrationPrior | None) -> dict:
+def _means(setup, prior) -> dict:
     """Prior means of the variables: the carried-over calibration where given, else the setup (D_l = 0)."""
-    p = prior or CalibrationPrior()
+    p = lambda name: _get(prior, name)  # noqa: E731
     L = setup.n_mag
     return {
-        "scale": np.array([1.0 if p.moment_scale is None else p.moment_scale]),
-        "magnet": np.array(setup.magnet_position if p.magnet_position is None else p.magnet_position, dtype=float),
-        "positions": np.array(setup.mag_position if p.mag_position is None else p.mag_position, dtype=float),
-        "maps": np.zeros((L, 9)) if p.mag_gain is None else (np.asarray(p.mag_gain) - np.eye(3)).reshape(L, 9),
+        "scale": np.array([1.0 if p("moment_scale") is None else p("moment_scale")]),
+        "magnet": np.array(setup.magnet_position if p("magnet_position") is None else p("magnet_position"),
+                           dtype=float),
+        "positions": np.array(setup.mag_position if p("mag_position") is None else p("mag_position"), dtype=float),
+        "maps": (np.zeros((L, 9)) if p("mag_gain") is None
+                 else (np.asarray(p("mag_gain")) - np.eye(3)).reshape(L, 9)),
     }
 
 
-def insert_initial(values: gtsam.Values, setup, layout: CalibrationLayout,
-                   prior: CalibrationPrior | None = None) -> None:
+def insert_initial(values: gtsam.Values, setup, layout: CalibrationLayout, prior=None) -> None:
     """Insert the calibration variables of ``layout`` at their prior means (setup values, D_l = 0, or ``prior``)."""
     m = _means(setup, prior)
     if layout.scale:
@@ -202,33 +131,42 @@ def insert_initial(values: gtsam.Values, setup, layout: CalibrationLayout,
             values.insert(keys.mag_calibration(l), m["maps"][l])
 
 
-def prior_factors(setup, layout: CalibrationLayout,
-                  prior: CalibrationPrior | None = None) -> gtsam.NonlinearFactorGraph:
-    """C++ prior factors of the calibration variables of ``layout``: /setup/sigma about the setup, or ``prior``."""
+def prior_factors(setup, layout: CalibrationLayout, sigma, prior=None) -> gtsam.NonlinearFactorGraph:
+    """C++ prior factors of the calibration variables of ``layout``: ``sigma`` about the setup, or ``prior``.
+
+    Parameters
+    ----------
+    setup : fgtrack.types.Setup
+    layout : CalibrationLayout
+    sigma : mapping
+        The setup's 1-sigma of :data:`SIGMA_KEYS` (``mag_*`` scalar or per magnetometer).
+    prior : fgtrack.smoother.calibration.CalibrationPrior, optional
+        A carried-over calibration: its groups replace the setup's prior.
+    """
     graph = gtsam.NonlinearFactorGraph()
     L = setup.n_mag
-    p = prior or CalibrationPrior()
+    p = lambda name: _get(prior, name)  # noqa: E731
     m = _means(setup, prior)
-    diagonal = lambda sigma: gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float).ravel())  # noqa: E731
+    diagonal = lambda s: gtsam.noiseModel.Diagonal.Sigmas(np.asarray(s, dtype=float).ravel())  # noqa: E731
     if layout.scale:
-        s_moment = float(setup_sigma(setup, "magnet_moment")) if p.moment_scale_sigma is None else p.moment_scale_sigma
+        s_moment = float(sigma["magnet_moment"]) if p("moment_scale_sigma") is None else p("moment_scale_sigma")
         graph.add(gtsam.PriorFactorVector(keys.MOMENT_SCALE, m["scale"], gtsam.noiseModel.Isotropic.Sigma(1, s_moment)))
     if layout.magnet:
-        model = (gtsam.noiseModel.Isotropic.Sigma(3, float(setup_sigma(setup, "magnet_position")))
-                 if p.magnet_position_sigma is None else diagonal(p.magnet_position_sigma))
+        model = (gtsam.noiseModel.Isotropic.Sigma(3, float(sigma["magnet_position"]))
+                 if p("magnet_position_sigma") is None else diagonal(p("magnet_position_sigma")))
         graph.add(gtsam.PriorFactorVector(keys.MAGNET_OFFSET, m["magnet"], model))
     if layout.positions:
-        s_pos = _per_mag(setup_sigma(setup, "mag_position"), L)
+        s_pos = _per_mag(sigma["mag_position"], L)
         for l in range(L):
-            model = (gtsam.noiseModel.Isotropic.Sigma(3, s_pos[l]) if p.mag_position_sigma is None
-                     else diagonal(p.mag_position_sigma[l]))
+            model = (gtsam.noiseModel.Isotropic.Sigma(3, s_pos[l]) if p("mag_position_sigma") is None
+                     else diagonal(p("mag_position_sigma")[l]))
             graph.add(gtsam.PriorFactorVector(keys.mag_position(l), m["positions"][l], model))
     if layout.maps:
-        gain = _per_mag(setup_sigma(setup, "mag_gain"), L)
-        orient = _per_mag(setup_sigma(setup, "mag_orientation"), L)
+        gain = _per_mag(sigma["mag_gain"], L)
+        orient = _per_mag(sigma["mag_orientation"], L)
         for l in range(L):
             model = (gtsam.noiseModel.Gaussian.Covariance(map_prior_covariance(gain[l], orient[l]))
-                     if p.mag_gain_sigma is None else diagonal(p.mag_gain_sigma[l]))
+                     if p("mag_gain_sigma") is None else diagonal(p("mag_gain_sigma")[l]))
             graph.add(gtsam.PriorFactorVector(keys.mag_calibration(l), m["maps"][l], model))
     return graph
 

@@ -1,4 +1,4 @@
-"""Calibration carried over from an earlier trial of the same setup (factors.calibration.CalibrationPrior)."""
+"""Calibration carried over from an earlier trial of the same setup (fgtrack.smoother.calibration.CalibrationPrior)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from factors import keys
-from factors.calibration import CalibrationLayout, CalibrationPrior, insert_initial, prior_factors
+from factors.calibration import CalibrationLayout, insert_initial, prior_factors
+from fgtrack.smoother.calibration import CalibrationPrior, setup_sigmas
 from fgtrack.cli import main
 from fgtrack.errors import InputError
 from fgtrack.simulation import SimulationOptions, simulate
@@ -41,7 +42,7 @@ def test_prior_factors_centre_on_the_carried_over_values_with_their_sigmas():
     layout = CalibrationLayout(scale=True, magnet=True, positions=True, maps=True)
     values = gtsam.Values()
     insert_initial(values, rec.setup, layout, prior)
-    graph = prior_factors(rec.setup, layout, prior)
+    graph = prior_factors(rec.setup, layout, setup_sigmas(rec.setup), prior)
     assert graph.error(values) == pytest.approx(0.0, abs=1e-20)
     # One sigma off in one entry of each group: the cost is 1/2 per group.
     for key, index, sigma in ((keys.MOMENT_SCALE, 0, 0.004), (keys.MAGNET_OFFSET, 2, 5e-4),

@@ -18,6 +18,7 @@ from factors.constraints import relative_zero_velocity_factor, volume_factor, ze
 from factors.inertial import inclination_factor, relative_accelerometer_factor
 from factors.magnetometer import earth_field_3d, magnetometer_factor, magnetometer_noise
 from factors.relative import relative_pose, relative_velocity
+from fgtrack.smoother.calibration import setup_sigmas
 from fgtrack.models.constraints import MeasurementVolume
 from fgtrack.models.magnetic import MagneticParams, magnetometer_model
 from fgtrack.rotations import exp_so3, quat_to_rot
@@ -126,7 +127,7 @@ def test_magnetometer_factor_jacobians(mode, mags):
     values = gtsam.Values()
     trunk, hand = _state(rng, values)
     values.insert(keys.earth_field(2), np.array([0.4, -0.9]))
-    layout = CalibrationLayout.of(setup, mode)
+    layout = CalibrationLayout.of(setup_sigmas(setup), mode)
     insert_initial(values, setup, layout)
     # Move the calibration away from nominal so that every Jacobian term is exercised.
     if mode != "none":
@@ -213,9 +214,9 @@ def test_zero_velocity_factor_is_cpp_prior():
 def test_calibration_priors_and_readback():
     setup = _setup()
     setup.sigma = {"mag_gain": 0.01}
-    layout = CalibrationLayout.of(setup, "full")
+    layout = CalibrationLayout.of(setup_sigmas(setup), "full")
     assert layout == CalibrationLayout(True, True, True, True)
-    graph = prior_factors(setup, layout)
+    graph = prior_factors(setup, layout, setup_sigmas(setup))
     assert graph.size() == 1 + 1 + 4 + 4
     values = gtsam.Values()
     insert_initial(values, setup, layout)
@@ -236,10 +237,10 @@ def test_calibration_priors_and_readback():
 def test_calibration_layout_skips_exact_setup_values():
     setup = _setup()
     setup.sigma = {"magnet_moment": 0.0, "mag_gain": 0.0}
-    assert CalibrationLayout.of(setup, "full") == CalibrationLayout(False, True, True, False)
-    assert CalibrationLayout.of(setup, "none") == CalibrationLayout()
+    assert CalibrationLayout.of(setup_sigmas(setup), "full") == CalibrationLayout(False, True, True, False)
+    assert CalibrationLayout.of(setup_sigmas(setup), "none") == CalibrationLayout()
     with pytest.raises(ValueError):
-        CalibrationLayout.of(setup, "everything")
+        CalibrationLayout.of(setup_sigmas(setup), "everything")
 
 
 @pytest.mark.parametrize("mode", ["none", "geometry", "full"])
@@ -250,7 +251,7 @@ def test_magnetometer_batch_matches_single_factors(mode):
     rng = np.random.default_rng(7)
     setup = _setup()
     values = gtsam.Values()
-    layout = CalibrationLayout.of(setup, mode)
+    layout = CalibrationLayout.of(setup_sigmas(setup), mode)
     insert_initial(values, setup, layout)
     if layout.maps:
         for l in range(4):
@@ -334,7 +335,7 @@ def test_predicted_magnetometer_factor_jacobians(mode):
     values.insert(keys.trunk_vel(6), rng.normal(0, 0.5, 3))
     values.insert(keys.hand_vel(6), rng.normal(0, 0.5, 3))
     values.insert(keys.earth_field(1), np.array([0.4, -0.9]))
-    layout = CalibrationLayout.of(setup, mode)
+    layout = CalibrationLayout.of(setup_sigmas(setup), mode)
     insert_initial(values, setup, layout)
     if mode == "full":
         for l in range(4):
@@ -430,7 +431,7 @@ def test_magnetometer_batch_linearises_like_gtsam(mode, huber):
     rng = np.random.default_rng(21)
     setup = _setup()
     params = MagneticParams.from_setup(setup)
-    layout = CalibrationLayout.of(setup, mode)
+    layout = CalibrationLayout.of(setup_sigmas(setup), mode)
     values = gtsam.Values()
     insert_initial(values, setup, layout)
     if layout.maps:

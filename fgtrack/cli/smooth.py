@@ -56,7 +56,7 @@ def run(args) -> int:
     from fgtrack.recording import read_recording, write_estimate
     from fgtrack.smoother import SmootherOptions, run_smoother
 
-    from factors.calibration import CalibrationPrior
+    from fgtrack.smoother.calibration import CalibrationPrior
     from fgtrack.recording import read_estimate
 
     spacing = {} if args.keyframe_spacing is None else {"keyframe_spacing": args.keyframe_spacing}

@@ -163,7 +163,7 @@ class SmootherOptions:
         overlapping windows of this length, so memory stays bounded.
     overlap : float, s
         Overlap of consecutive windows; the switch is at its middle.
-    calibration_prior : factors.calibration.CalibrationPrior or None
+    calibration_prior : fgtrack.smoother.calibration.CalibrationPrior or None
         Calibration carried over from an earlier trial of the same setup
         (``fgtrack smooth --calibration-from ESTIMATE``): its posterior replaces
         the /setup/sigma prior of each group it holds. None: /setup/sigma.

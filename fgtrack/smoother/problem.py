@@ -36,6 +36,7 @@ from scipy.ndimage import maximum_filter1d
 
 from factors import keys
 from factors.calibration import CalibrationLayout, insert_initial, prior_factors
+from fgtrack.smoother.calibration import setup_sigmas
 from factors.constraints import VolumeBatch, relative_zero_velocity_factor, zero_velocity_factor
 from factors.inertial import InclinationBatch, relative_accelerometer_factor
 from factors.magnetometer import MagnetometerBatch, magnetometer_noise
@@ -584,7 +585,8 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     values = gtsam.Values()
     counts = {}
     noise = options.noise
-    layout = CalibrationLayout.of(setup, options.calibrate)
+    setup_sigma = setup_sigmas(setup)
+    layout = CalibrationLayout.of(setup_sigma, options.calibrate)
 
     spacing = max(1, int(options.keyframe_spacing))
     kf = Keyframes.of(n, spacing, g)
@@ -722,7 +724,7 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     mag, batch = magnetometer_factors(rec, guess, layout, options, knot, exclude, kf)
     counts["magnetometer"] = len(batch)
     insert_initial(values, setup, layout, options.calibration_prior)
-    priors = prior_factors(setup, layout, options.calibration_prior)
+    priors = prior_factors(setup, layout, setup_sigma, options.calibration_prior)
     return Problem(graph=_joined(graph, batched, mag, priors), values=values, knot=knot, layout=layout,
                    batches=[batch, inclination, volumes],
                    counts=counts, ordering=time_ordering(n, knot, bias_block, values, is_kf), bias_block=bias_block,

@@ -7,10 +7,11 @@ import time
 
 import numpy as np
 
-from factors.calibration import calibration_extra, check_mode
+from factors.calibration import calibration_extra
 from fgtrack.errors import InputError
 from fgtrack.models.noise import measured_mag_noise
 from fgtrack.smoother.batch import StretchResult, smooth_stretch
+from fgtrack.smoother.calibration import check_mode
 from fgtrack.smoother.gaps import bridge_total_gaps
 from fgtrack.smoother.initial import InitialGuess, from_estimate
 from fgtrack.smoother.options import SmootherOptions
