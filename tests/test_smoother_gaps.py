@@ -48,3 +48,19 @@ def test_bridge_total_gaps_replaces_only_the_gap():
     assert np.max(np.abs(p_gap[bridged] - p[bridged])) <= 0.1 * h**4 / 384
     _, _, none = bridge_total_gaps(rec, p, v, np.inf)
     assert not none.any()
+
+
+def test_cubic_hermite_reproduces_cubics_and_their_slopes():
+    """Any cubic is its own Hermite interpolant: values and d/ds at all fractions, one or many rows."""
+    from fgtrack.interpolation import cubic_hermite
+
+    rng = np.random.default_rng(4)
+    c = rng.normal(size=(4, 5, 3))  # (power, row, axis)
+    f = lambda s: sum(c[i] * s[:, None, None] ** i for i in range(4))  # noqa: E731
+    df = lambda s: sum(i * c[i] * s[:, None, None] ** (i - 1) for i in range(1, 4))  # noqa: E731
+    s = np.linspace(-0.2, 1.2, 15)
+    ends = np.array([0.0, 1.0])
+    (p0, p1), (m0, m1) = f(ends), df(ends)
+    np.testing.assert_allclose(cubic_hermite(s, p0, m0, p1, m1), f(s), atol=1e-12)
+    np.testing.assert_allclose(cubic_hermite(s, p0, m0, p1, m1, derivative=True), df(s), atol=1e-12)
+    np.testing.assert_allclose(cubic_hermite(s, p0[2], m0[2], p1[2], m1[2]), f(s)[:, 2], atol=1e-12)

@@ -204,7 +204,7 @@ def interpolation_errors(x: np.ndarray, good: np.ndarray, span: int) -> tuple[fl
     s = h / span
     line = x[k] + (x[k + span] - x[k]) * s
     ma, mb = x[k] - x[k - 1], x[k + span + 1] - x[k + span]
-    cubic = cubic_hermite(np.array([s]), x[k], span * ma, x[k + span], span * mb)
+    cubic = cubic_hermite(np.array([s]), x[k], span * ma, x[k + span], span * mb)[0]
     return (float(np.sqrt(np.mean(np.square(x[k + h] - line)))),
             float(np.sqrt(np.mean(np.square(x[k + h] - cubic)))))
 
