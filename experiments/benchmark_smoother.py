@@ -18,8 +18,16 @@ Keyframe spacing (``--keyframe-spacing 1 2 3``): each trial is run with every
 spacing in turn (same recording, same EKF start), and the summary adds, per
 spacing, the smoother's wall time and position RMS relative to spacing 1.
 
+Against a baseline (``--baseline DIR``: a checkout of an earlier commit with
+its own ``.venv``, e.g. ``git worktree add DIR <commit>``): every trial is
+smoothed by both, one process each, alternating which goes first, and the
+script prints each trial's wall and CPU time of both and their ratio, then per
+condition the mean position RMS of both (and the change) and the time ratio
+(sum over trials of baseline / this).
+
 Usage: ``python experiments/benchmark_smoother.py [--seeds 0 1 2 3 4]
-[--conditions 1 2 3] [--calibrate none geometry full] [--keyframe-spacing 1 2 3] [--long-minutes 10]``.
+[--conditions 1 2 3] [--calibrate none geometry full] [--keyframe-spacing 1 2 3] [--long-minutes 10]
+[--baseline DIR]``.
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -90,9 +99,15 @@ def one_trial(condition: int, seed: int, calibrate: str, duration: float, spacin
     return out
 
 
-def run_child(condition, seed, calibrate, duration, spacing=1) -> dict:
-    cmd = [sys.executable, __file__, "--child", str(condition), str(seed), calibrate, str(duration), str(spacing)]
-    res = subprocess.run(cmd, capture_output=True, text=True)
+def run_child(condition, seed, calibrate, duration, spacing=1, checkout: str | None = None) -> dict:
+    """One trial in its own process: this script, or the same script of the checkout ``checkout`` (its .venv)."""
+    args = ["--child", str(condition), str(seed), calibrate, str(duration), str(spacing)]
+    if checkout is None:
+        cmd, cwd = [sys.executable, __file__] + args, None
+    else:
+        root = Path(checkout)
+        cmd, cwd = [str(root / ".venv" / "bin" / "python"), str(root / "experiments" / "benchmark_smoother.py")] + args, root
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd)
     if res.returncode:
         raise RuntimeError(f"trial {condition}/{seed}/{calibrate} failed:\n{res.stderr[-3000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
@@ -159,6 +174,49 @@ def summary(rows: list[dict]) -> list[str]:
     return lines
 
 
+def compare(args) -> None:
+    """Each trial by the baseline checkout (A) and by this code (B), alternating which runs first."""
+    print(f"A: baseline {args.baseline}   B: this code ({Path(__file__).resolve().parents[1]})")
+    print("cond seed  calib. | A mm    B mm   | A wall  B wall  ratio | A cpu   B cpu   ratio | A it B it")
+    pairs = []
+    for cal in args.calibrate:
+        for c in args.conditions:
+            for s in args.seeds:
+                kf = args.keyframe_spacing[0]
+                order = ("A", "B") if len(pairs) % 2 == 0 else ("B", "A")
+                run = {w: None for w in order}
+                for w in order:
+                    run[w] = run_child(c, s, cal, args.duration, kf, args.baseline if w == "A" else None)
+                a, b = run["A"], run["B"]
+                pairs.append((a, b))
+                print(f"{c:>4} {s:>4} {cal:>7} | {a['smoother']['pos_mm']:6.2f} {b['smoother']['pos_mm']:6.2f} | "
+                      f"{a['smoother_s']:6.1f} {b['smoother_s']:6.1f} {a['smoother_s'] / b['smoother_s']:6.2f} | "
+                      f"{a['smoother_cpu_s']:6.1f} {b['smoother_cpu_s']:6.1f} "
+                      f"{a['smoother_cpu_s'] / b['smoother_cpu_s']:6.2f} | {a['iterations']:4d} {b['iterations']:4d}",
+                      flush=True)
+    print("\nsummary per condition (mean over trials; ratio: sum of A's smoother time / sum of B's)")
+    print("cond  calib. trials | A mm    B mm   change | wall ratio (min-max)  | cpu ratio (min-max)")
+    for cal in args.calibrate:
+        for c in args.conditions:
+            sel = [(a, b) for a, b in pairs if a["condition"] == c and a["calibrate"] == cal]
+            if not sel:
+                continue
+            pa = np.mean([a["smoother"]["pos_mm"] for a, _ in sel])
+            pb = np.mean([b["smoother"]["pos_mm"] for _, b in sel])
+            ratio = lambda key: (sum(a[key] for a, _ in sel) / sum(b[key] for _, b in sel),  # noqa: E731
+                                 [a[key] / b[key] for a, b in sel])
+            (w, ws), (u, us) = ratio("smoother_s"), ratio("smoother_cpu_s")
+            print(f"{c:>4} {cal:>7} {len(sel):6d} | {pa:6.2f} {pb:6.2f} {100 * (pb / pa - 1):+6.1f}% | "
+                  f"{w:5.2f} ({min(ws):4.2f}-{max(ws):4.2f})    | {u:5.2f} ({min(us):4.2f}-{max(us):4.2f})")
+    tot = lambda key, i: sum(p[i][key] for p in pairs)  # noqa: E731
+    print(f"all trials: wall {tot('smoother_s', 0):.1f} s / {tot('smoother_s', 1):.1f} s = "
+          f"{tot('smoother_s', 0) / tot('smoother_s', 1):.2f}x, CPU {tot('smoother_cpu_s', 0):.1f} s / "
+          f"{tot('smoother_cpu_s', 1):.1f} s = {tot('smoother_cpu_s', 0) / tot('smoother_cpu_s', 1):.2f}x", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump([dict(A=a, B=b) for a, b in pairs], f, indent=1)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
@@ -170,6 +228,8 @@ def main(argv=None) -> int:
     parser.add_argument("--long-minutes", type=float, default=10.0,
                         help="also smooth one recording this long in windows (0: skip)")
     parser.add_argument("--json", metavar="FILE", help="write all rows as JSON")
+    parser.add_argument("--baseline", metavar="DIR",
+                        help="checkout of a baseline commit with its own .venv: time both, trial by trial")
     parser.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.keyframe_spacing is None:
@@ -179,6 +239,9 @@ def main(argv=None) -> int:
     if args.child:
         c, s, cal, d, kf = args.child
         print(json.dumps(one_trial(int(c), int(s), cal, float(d), int(kf))))
+        return 0
+    if args.baseline:
+        compare(args)
         return 0
     rows = []
     print(HEADER, flush=True)
