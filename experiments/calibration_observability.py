@@ -127,7 +127,7 @@ def posterior(problem, values, k_mid: int) -> dict:
     variables known exactly (Schur complement of the joint marginal), which
     names the parameters p_tb's uncertainty comes from.
     """
-    gfg = linearize(problem.graph, values, problem.batches)
+    gfg = linearize(problem.rest, values, problem.batches)
     tree = gfg.eliminateMultifrontal(problem.ordering, gtsam.EliminateQR)
     L = problem.batches[0].params.n_mag
     groups = {"scale": [keys.MOMENT_SCALE], "magnet": [keys.MAGNET_OFFSET],

@@ -90,9 +90,20 @@ class VolumeBatch:
 
     def add(self, k_trunk: int, k_hand: int) -> gtsam.CustomFactor:
         """The factor on trunk pose ``k_trunk`` and hand pose ``k_hand``, served by this batch."""
+        self.record(k_trunk, k_hand)
+        return volume_factor(k_trunk, k_hand, self.volume, self.sigma)
+
+    def record(self, k_trunk: int, k_hand: int) -> None:
+        """A factor for :meth:`linearize` and :meth:`error` only (no gtsam factor is built)."""
         self._keys[0].append(k_trunk)
         self._keys[1].append(k_hand)
-        return volume_factor(k_trunk, k_hand, self.volume, self.sigma)
+
+    def factors(self) -> gtsam.NonlinearFactorGraph:
+        """gtsam factors of everything recorded (for optimisers that linearise factor by factor)."""
+        graph = gtsam.NonlinearFactorGraph()
+        for kt, kh in zip(*self._keys):
+            graph.add(volume_factor(kt, kh, self.volume, self.sigma))
+        return graph
 
     def _relative(self, values, jacobians: bool):
         kt, kh = (np.array(k, dtype=np.uint64) for k in self._keys)

@@ -113,11 +113,22 @@ class InclinationBatch:
 
     def add(self, k_pose: int, k_bias: int, acc: np.ndarray, sigma: float) -> gtsam.CustomFactor:
         """The factor of one still unit's reading ``acc`` (arguments as :func:`inclination_factor`)."""
+        self.record(k_pose, k_bias, acc, sigma)
+        return inclination_factor(k_pose, k_bias, acc, self.gravity, sigma)
+
+    def record(self, k_pose: int, k_bias: int, acc: np.ndarray, sigma: float) -> None:
+        """A factor for :meth:`linearize` and :meth:`error` only (no gtsam factor is built)."""
         self._pose.append(k_pose)
         self._bias.append(k_bias)
         self._acc.append(np.asarray(acc, dtype=float))
         self._sigma.append(float(sigma))
-        return inclination_factor(k_pose, k_bias, acc, self.gravity, sigma)
+
+    def factors(self) -> gtsam.NonlinearFactorGraph:
+        """gtsam factors of everything recorded (for optimisers that linearise factor by factor)."""
+        graph = gtsam.NonlinearFactorGraph()
+        for args in zip(self._pose, self._bias, self._acc, self._sigma):
+            graph.add(inclination_factor(*args[:3], self.gravity, args[3]))
+        return graph
 
     def _residual(self, values, jacobians: bool):
         R, _ = read_poses(values, np.array(self._pose, dtype=np.uint64))

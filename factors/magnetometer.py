@@ -54,9 +54,19 @@ def magnetometer_noise(sigma: np.ndarray, huber_k: float | None, axes: np.ndarra
     ``axes`` (L, 3) bool: the axes to use; the others (e.g. saturated) get
     ``UNUSED_AXIS_SCALE`` times their sigma, so the factor keeps its shape.
     """
+    return row_noise(row_sigma(sigma, axes), huber_k)
+
+
+def row_sigma(sigma: np.ndarray, axes: np.ndarray | None = None) -> np.ndarray:
+    """(3L,) sigma of each row of a factor: per-magnetometer ``sigma`` (L,), unused ``axes`` scaled out."""
     s = np.repeat(np.asarray(sigma, dtype=float), 3)
     if axes is not None:
         s = np.where(np.asarray(axes, dtype=bool).reshape(-1), s, s * UNUSED_AXIS_SCALE)
+    return s
+
+
+def row_noise(s: np.ndarray, huber_k: float | None):
+    """Diagonal noise of row sigmas ``s``, Huber-robust (``Scalar`` reweighting) if ``huber_k``."""
     base = gtsam.noiseModel.Diagonal.Sigmas(s)
     if not huber_k:
         return base
@@ -242,20 +252,42 @@ class MagnetometerBatch:
     def add(self, k: int, j: int, y: np.ndarray, mags, noise, pred: SamplePrediction | None = None
             ) -> gtsam.CustomFactor:
         """The factor of sample ``k`` (arguments as :func:`magnetometer_factor`), served by this batch."""
-        i = len(self._k)
-        mags = np.array([int(l) for l in mags])
-        kf = k if pred is None else int(pred.keyframe)
-        self._k.append(k)
-        self._j.append(j)
-        self._i.append(kf)
-        self._pred.append(pred)
-        self._mags.append(mags)
-        self._y.append(np.asarray(y, dtype=float).reshape(-1, 3))
         robust = isinstance(noise, gtsam.noiseModel.Robust)
         if robust != (self.huber_k is not None):
             raise ValueError("magnetometer batch: the noise model must be robust exactly when huber_k is set")
-        self._sigma.append(np.asarray((noise.noise() if robust else noise).sigmas(), dtype=float))
-        self._rows = self._groups = None
+        self.record(k, j, y, mags, (noise.noise() if robust else noise).sigmas(), pred)
+        return self.factor(len(self._k) - 1, noise)
+
+    def record(self, k: int, j: int, y: np.ndarray, mags, sigma, pred: SamplePrediction | None = None) -> None:
+        """Sample ``k``'s readings, for :meth:`linearize` and :meth:`error` only (no gtsam factor is built).
+
+        ``sigma`` (3 Lv,): the 1-sigma of each row (:func:`row_sigma`); the
+        noise is Huber-robust when the batch has ``huber_k``.
+        """
+        self._k.append(k)
+        self._j.append(j)
+        self._i.append(k if pred is None else int(pred.keyframe))
+        self._pred.append(pred)
+        self._mags.append(np.array([int(l) for l in mags]))
+        self._y.append(np.asarray(y, dtype=float).reshape(-1, 3))
+        self._sigma.append(np.asarray(sigma, dtype=float).reshape(-1))
+        self._rows = self._groups = self._state_keys = None
+
+    def noise(self, i: int):
+        """The noise model of factor ``i`` (diagonal, Huber-robust when the batch has ``huber_k``)."""
+        return row_noise(self._sigma[i], self.huber_k)
+
+    def factors(self) -> gtsam.NonlinearFactorGraph:
+        """gtsam factors of every recorded sample (for optimisers that linearise factor by factor, e.g. ISAM2)."""
+        graph = gtsam.NonlinearFactorGraph()
+        for i in range(len(self._k)):
+            graph.add(self.factor(i))
+        return graph
+
+    def factor(self, i: int, noise=None) -> gtsam.CustomFactor:
+        """The gtsam factor of recorded sample ``i``: served from :meth:`prepare`'s cache, else computed on its own."""
+        k, j, kf, pred, mags, y = self._k[i], self._j[i], self._i[i], self._pred[i], self._mags[i], self._y[i]
+        noise = self.noise(i) if noise is None else noise
         # The factor's own evaluation, only built when a callback finds no prepared cache (e.g. in ISAM2).
         direct = None
 
@@ -264,7 +296,7 @@ class MagnetometerBatch:
             if direct is None:
                 direct = _direct_error(k, j, y, mags, self.params, self.layout, pred)
             return direct(values, H)
-        y_flat = np.asarray(y, dtype=float).reshape(-1)
+        y_flat = y.reshape(-1)
         rows = (3 * mags[:, None] + np.arange(3)).reshape(-1)
         n = rows.size
         k_trunk, k_hand, k_vt = keys.trunk_pose(kf), keys.hand_pose(kf), keys.hand_vel(kf)

@@ -152,7 +152,7 @@ def smooth_stretch(rec, guess: InitialGuess, options: SmootherOptions) -> Stretc
                                   problem.ordering) if options.covariance or options.calibration_covariance else None
     info = dict(iterations=lm.iterations, initial_cost=lm.initial_cost, final_cost=lm.final_cost,
                 converged=lm.converged, solver=lm.solver, qr_steps=lm.qr_steps, build_seconds=t_build, lm_seconds=t_lm,
-                n_factors=problem.graph.size(), n_variables=problem.values.size(),
+                n_factors=problem.n_factors, n_variables=problem.values.size(),
                 mag_disturbed=int(disturbed.sum()), **{f"factors_{k}": v for k, v in problem.counts.items()})
     return StretchResult(params=read_params(lm.values, rec.setup, problem.layout), cov_p_tb=cov, info=info,
                          mag_disturbed=disturbed, calibration_sigma=cal_sigma, **states)

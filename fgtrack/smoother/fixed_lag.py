@@ -157,7 +157,7 @@ def smooth_fixed_lag(rec, guess: InitialGuess, options: SmootherOptions) -> Stre
         recorded.insert(key, _value(estimate, key))
     states = read_states(recorded, problem, rec, n)
     info = dict(iterations=n_steps, initial_cost=float("nan"), final_cost=float("nan"), converged=True, solver="isam2-qr",
-                n_factors=problem.graph.size(), n_variables=problem.values.size(),
+                n_factors=problem.n_factors, n_variables=problem.values.size(),
                 **{f"factors_{k}": v for k, v in problem.counts.items()})
     return StretchResult(params=read_params(recorded, rec.setup, problem.layout), info=info, **states)
 

@@ -39,7 +39,7 @@ from factors.calibration import CalibrationLayout, insert_initial, prior_factors
 from fgtrack.smoother.calibration import setup_sigmas
 from factors.constraints import VolumeBatch, relative_zero_velocity_factor, zero_velocity_factor
 from factors.inertial import InclinationBatch, relative_accelerometer_factor
-from factors.magnetometer import MagnetometerBatch, magnetometer_noise
+from factors.magnetometer import MagnetometerBatch, row_sigma
 from factors.relative import ImuDeltas, SamplePrediction
 from fgtrack.interpolation import cubic_hermite
 from fgtrack.models.constraints import MeasurementVolume
@@ -56,8 +56,8 @@ class Problem:
 
     Attributes
     ----------
-    graph : gtsam.NonlinearFactorGraph
-        All factors.
+    rest : gtsam.NonlinearFactorGraph
+        The factors not in ``batches`` (gtsam linearises them).
     values : gtsam.Values
     knot : (N,) int array
         Earth-field knot of each sample.
@@ -74,15 +74,13 @@ class Problem:
         magnetometers first (:class:`factors.magnetometer.MagnetometerBatch`),
         the inclination and volume factors; the optimiser asks them for their
         linearisation and cost.
-    rest : gtsam.NonlinearFactorGraph
-        The factors of ``graph`` that are not in ``batches`` (gtsam linearises them).
     counts : dict
         Number of factors of each kind.
     keyframes : Keyframes or None
         Which samples have variables, and how the others are predicted.
     """
 
-    graph: gtsam.NonlinearFactorGraph
+    rest: gtsam.NonlinearFactorGraph
     values: gtsam.Values
     knot: np.ndarray
     bias_block: np.ndarray
@@ -92,7 +90,19 @@ class Problem:
     batches: list = field(default_factory=list)
     counts: dict = field(default_factory=dict)
     keyframes: "Keyframes | None" = None
-    rest: gtsam.NonlinearFactorGraph | None = None
+    _graph: gtsam.NonlinearFactorGraph | None = field(default=None, repr=False)
+
+    @property
+    def graph(self) -> gtsam.NonlinearFactorGraph:
+        """All factors as gtsam factors: ``rest`` and the batches' (built on first use, e.g. for ISAM2)."""
+        if self._graph is None:
+            self._graph = _joined(self.rest, *(b.factors() for b in self.batches))
+        return self._graph
+
+    @property
+    def n_factors(self) -> int:
+        """Number of factors, batched ones included."""
+        return self.rest.size() + sum(len(b) for b in self.batches)
 
 
 @dataclass
@@ -516,7 +526,7 @@ def time_ordering(n: int, knot: np.ndarray, bias_block: np.ndarray, values: gtsa
 
 def magnetometer_factors(rec, guess: InitialGuess, layout: CalibrationLayout, options: SmootherOptions,
                          knot: np.ndarray, exclude: np.ndarray | None = None, keyframes: Keyframes | None = None
-                         ) -> tuple[gtsam.NonlinearFactorGraph, MagnetometerBatch]:
+                         ) -> MagnetometerBatch:
     """One magnetometer factor per sample with a valid reading, sigma at the initial guess.
 
     A sample between ``keyframes`` is predicted from its keyframe (:meth:`Keyframes.prediction`).
@@ -539,14 +549,12 @@ def magnetometer_factors(rec, guess: InitialGuess, layout: CalibrationLayout, op
     sigma = magnetometer_sigma(earth, y_hat - earth, noise, unit)      # (N, L)
     batch = MagnetometerBatch(mp, layout, options.huber_k)
     batch.sigma = sigma
-    graph = gtsam.NonlinearFactorGraph()
     for k in range(rec.n):
         mags = np.flatnonzero(ok[k])
         if mags.size:
             pred = None if keyframes is None else keyframes.prediction(k)
-            graph.add(batch.add(k, int(knot[k]), rec.mag[k, mags], mags,
-                                magnetometer_noise(sigma[k, mags], options.huber_k, ~sat[k, mags]), pred))
-    return graph, batch
+            batch.record(k, int(knot[k]), rec.mag[k, mags], mags, row_sigma(sigma[k, mags], ~sat[k, mags]), pred)
+    return batch
 
 
 def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: np.ndarray | None = None) -> Problem:
@@ -677,7 +685,6 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     # Never on fabricated (interpolated) samples. A still unit's residual velocity is correlated in time:
     # the zero-velocity factors of one still run share the information of a correlated error.
     # Factors evaluated in bulk by the optimiser (not in ``rest``).
-    batched = gtsam.NonlinearFactorGraph()
     inclination = InclinationBatch(g)
     still_b = detect_still(acc_b, gyr_b - guess.bias_base[:, 3:], g, options.glrt) & good_b & is_kf
     still_t = detect_still(acc_t, gyr_t - guess.bias_target[:, 3:], g, options.glrt) & good_t & is_kf
@@ -688,7 +695,7 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
                                         options.zupt_sigma):
             graph.add(zero_velocity_factor(kv(k), sigma))
         for k in np.flatnonzero(still)[::per_kf(options.inclination_stride)]:
-            batched.add(inclination.add(kp(k), kb(k), acc[k], options.inclination_sigma))
+            inclination.record(kp(k), kb(k), acc[k], options.inclination_sigma)
 
     # --- Hand at rest relative to the trunk: relative accelerometer and relative zero velocity,
     # each weighted per run of the gate like the zero-velocity factors.
@@ -711,24 +718,23 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     volume = MeasurementVolume.around(setup.mag_position, options.volume_reach)
     volumes = VolumeBatch(volume, options.volume_sigma)
     for k in kfi[::per_kf(options.volume_stride)]:
-        batched.add(volumes.add(keys.trunk_pose(k), keys.hand_pose(k)))
+        volumes.record(keys.trunk_pose(k), keys.hand_pose(k))
     # --- Magnetometers and calibration; without calibration first if staged.
     stage1 = None
     if options.staged and layout != CalibrationLayout():
-        mag1, batch1 = magnetometer_factors(rec, guess, CalibrationLayout(), options, knot, exclude, kf)
+        batch1 = magnetometer_factors(rec, guess, CalibrationLayout(), options, knot, exclude, kf)
         values1 = gtsam.Values(values)
-        stage1 = Problem(graph=_joined(graph, batched, mag1), values=values1, knot=knot, bias_block=bias_block,
+        stage1 = Problem(rest=_joined(graph), values=values1, knot=knot, bias_block=bias_block,
                          batches=[batch1, inclination, volumes],
                          ordering=time_ordering(n, knot, bias_block, values1, is_kf), counts=dict(counts),
-                         keyframes=kf, rest=_joined(graph))
-    mag, batch = magnetometer_factors(rec, guess, layout, options, knot, exclude, kf)
+                         keyframes=kf)
+    batch = magnetometer_factors(rec, guess, layout, options, knot, exclude, kf)
     counts["magnetometer"] = len(batch)
     insert_initial(values, setup, layout, options.calibration_prior)
-    priors = prior_factors(setup, layout, setup_sigma, options.calibration_prior)
-    return Problem(graph=_joined(graph, batched, mag, priors), values=values, knot=knot, layout=layout,
-                   batches=[batch, inclination, volumes],
+    graph.push_back(prior_factors(setup, layout, setup_sigma, options.calibration_prior))
+    return Problem(rest=graph, values=values, knot=knot, layout=layout, batches=[batch, inclination, volumes],
                    counts=counts, ordering=time_ordering(n, knot, bias_block, values, is_kf), bias_block=bias_block,
-                   stage1=stage1, keyframes=kf, rest=_joined(graph, priors))
+                   stage1=stage1, keyframes=kf)
 
 
 def _joined(*graphs) -> gtsam.NonlinearFactorGraph:
