@@ -203,21 +203,19 @@ def magnetometer_factor(k: int, j: int, y: np.ndarray, mags, params: MagneticPar
 class MagnetometerBatch:
     """All magnetometer factors of one problem, evaluated together in one vectorised model call.
 
-    A Python factor spends about 60-250 us per call in numpy overhead;
-    evaluating :func:`magnetometer_model` once for all samples and letting each
-    factor's callback look its rows up costs a few us per factor. The
-    optimiser calls :meth:`prepare` with the Values it is about to linearise
-    (or evaluate) and :meth:`clear` afterwards. Without a prepared cache, or
-    when the poses in the callback's Values are not the prepared ones, a factor
-    computes its own value exactly as :func:`magnetometer_factor` does: same
-    model, same chain rule, so both paths agree (tested).
-
-    For the optimiser, :meth:`linearize` and :meth:`error` evaluate all
-    factors at once without any per-factor callback into the model: the
+    A Python factor spends about 60-250 us per call in numpy overhead. For
+    the optimiser, :meth:`linearize` and :meth:`error` evaluate all factors at
+    once, in one call of :func:`magnetometer_model` and its Jacobians: the
     whitened, Huber-reweighted rows of the factors that share a keyframe and an
     earth-field knot are handed to gtsam as one Jacobian factor (the same
     quadratic form as gtsam's own linearisation of those factors, tested), and
     the robust cost is summed in numpy.
+
+    For optimisers that call factors one by one (ISAM2), :meth:`factor` and
+    :meth:`factors` give gtsam factors: each looks its rows up in the cache of
+    :meth:`prepare` (when called with the Values about to be linearised) and
+    otherwise computes its own value exactly as :func:`magnetometer_factor`
+    does: same model, same chain rule, so both paths agree (tested).
 
     Parameters
     ----------

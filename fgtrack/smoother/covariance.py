@@ -24,12 +24,13 @@ def p_tb_covariance(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: 
     Parameters
     ----------
     graph : gtsam.NonlinearFactorGraph
+        The factors gtsam linearises (``Problem.rest``).
     values : gtsam.Values
         The solution (the linearisation point).
     n : int
         Number of samples.
     batches : sequence
-        Vectorised factor evaluators to prepare (see :mod:`fgtrack.smoother.lm`).
+        Factors linearised in bulk, not in ``graph`` (see :mod:`fgtrack.smoother.lm`).
     ordering : gtsam.Ordering, optional
         Elimination order; default COLAMD.
     samples : (K,) int array, optional

@@ -2,9 +2,12 @@
 
 gtsam's own optimizers hand every Python ``CustomFactor`` callback a copy of
 the whole ``Values`` (cost grows with the problem: 44-50 s per LM iteration on
-a 70 s trial). Driving the iteration here avoids it: ``graph.linearize(values)``,
-solve the damped Gaussian factor graph, ``values.retract(delta)``, accept or
-reject with our own damping schedule (Nielsen's). Damping is Marquardt's,
+a 70 s trial). Driving the iteration here avoids it: ``graph.linearize(values)``
+for the C++ factors, each batch's own linearisation of its Python factors
+(one vectorised model call for all of them, no per-factor callback into the
+model: :class:`factors.magnetometer.MagnetometerBatch`), solve the damped
+Gaussian factor graph, ``values.retract(delta)``, accept or reject with our own
+damping schedule (Nielsen's); costs likewise. Damping is Marquardt's,
 ``lambda * diag(J^T J)`` (floored), added as unary Jacobian factors. Steps are
 solved with Cholesky on a fixed ordering and, if that reports an
 indeterminate system (it can at small damping on long IMU chains), that step
