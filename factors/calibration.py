@@ -184,13 +184,3 @@ def read_params(values: gtsam.Values, setup, layout: CalibrationLayout) -> Magne
         params.calibration = np.eye(3) + np.stack(
             [values.atVector(keys.mag_calibration(l)).reshape(3, 3) for l in range(setup.n_mag)])
     return params
-
-
-def calibration_extra(params: MagneticParams) -> dict:
-    """Estimate.extra entries of the calibration (names ``calibration/...``)."""
-    return {
-        "calibration/moment_scale": np.array(params.moment_scale),
-        "calibration/magnet_position": np.array(params.magnet_position),
-        "calibration/mag_position": np.array(params.mag_position),
-        "calibration/mag_gain": np.array(params.calibration),
-    }

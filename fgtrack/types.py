@@ -199,6 +199,39 @@ class Recording:
         )
 
 
+class Extra:
+    """Names of the ``Estimate.extra`` datasets, declared once; both estimators write them alike.
+
+    The smoother reads an EKF estimate's entries under the same names (its initial guess).
+    Calibration entries are ``CALIBRATION + group`` and, with their posterior 1-sigma,
+    ``CALIBRATION_SIGMA + group``, for the groups in :data:`CALIBRATION_GROUPS`.
+
+    ======================  ===========  =====================================================
+    name                    shape        meaning
+    ======================  ===========  =====================================================
+    ``bias/base_acc``       (N, 3)       base accelerometer bias [m/s^2] (smoother only)
+    ``bias/base_gyr``       (N, 3)       base gyroscope bias [rad/s]
+    ``bias/target_acc``     (N, 3)       target accelerometer bias [m/s^2]
+    ``bias/target_gyr``     (N, 3)       target gyroscope bias [rad/s]
+    ``mag_disturbed``       (N, L) bool  magnetometer l left out as locally disturbed
+    ``lost``                (N,) int8    no fix on the magnet (position held)
+    ``calibration/...``     see group    the magnetic calibration (EKF: at the last sample)
+    ======================  ===========  =====================================================
+    """
+
+    BIAS_BASE_ACC = "bias/base_acc"
+    BIAS_BASE_GYR = "bias/base_gyr"
+    BIAS_TARGET_ACC = "bias/target_acc"
+    BIAS_TARGET_GYR = "bias/target_gyr"
+    MAG_DISTURBED = "mag_disturbed"
+    LOST = "lost"
+    CALIBRATION = "calibration/"
+    CALIBRATION_SIGMA = "calibration_sigma/"
+    #: (group, shape): moment scale (), magnet offset p^t_m (3,) [m], magnetometer positions (L, 3) [m],
+    #: residual calibration maps (L, 3, 3).
+    CALIBRATION_GROUPS = ("moment_scale", "magnet_position", "mag_position", "mag_gain")
+
+
 @dataclass
 class Estimate:
     """One estimated trajectory (the estimate file).

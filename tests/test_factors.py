@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 
 from factors import keys
-from factors.calibration import (CalibrationLayout, calibration_extra, insert_initial, map_prior_covariance,
+from factors.calibration import (CalibrationLayout, insert_initial, map_prior_covariance,
                                  prior_factors, read_params)
 from factors.constraints import relative_zero_velocity_factor, volume_factor, zero_velocity_factor
 from factors.inertial import inclination_factor, relative_accelerometer_factor
 from factors.magnetometer import earth_field_3d, magnetometer_factor, magnetometer_noise
 from factors.relative import relative_pose, relative_velocity
-from fgtrack.smoother.calibration import setup_sigmas
+from fgtrack.smoother.calibration import calibration_extra, setup_sigmas
 from fgtrack.models.constraints import MeasurementVolume
 from fgtrack.models.magnetic import MagneticParams, magnetometer_model
 from fgtrack.rotations import exp_so3, quat_to_rot

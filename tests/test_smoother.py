@@ -370,3 +370,21 @@ def test_zero_velocity_information_follows_the_still_time_not_the_keyframe_rate(
         ks0, info0 = result[spacing, 0.0]
         assert info0 == pytest.approx(ks0.size / sigma**2)
     assert result[1, 0.0][1] > 3 * info1
+
+
+def test_smoother_reads_the_ekf_estimates_under_the_declared_names():
+    # One set of names (fgtrack.types.Extra): the EKF's biases reach the smoother's initial guess.
+    from fgtrack.ekf import run_ekf
+    from fgtrack.simulation import SimulationOptions, simulate
+    from fgtrack.smoother.initial import from_estimate
+    from fgtrack.types import Extra
+
+    rec = simulate(SimulationOptions(condition=3, seed=1, duration=6.0))
+    est = run_ekf(rec)
+    for name in (Extra.BIAS_TARGET_GYR, Extra.BIAS_TARGET_ACC, Extra.BIAS_BASE_GYR, Extra.LOST,
+                 Extra.MAG_DISTURBED, Extra.CALIBRATION + "mag_gain", Extra.CALIBRATION + "moment_scale"):
+        assert name in est.extra, name
+    guess = from_estimate(est, rec.n)
+    assert np.array_equal(guess.bias_target[:, 3:], est.extra[Extra.BIAS_TARGET_GYR])
+    assert np.array_equal(guess.bias_base[:, 3:], est.extra[Extra.BIAS_BASE_GYR])
+    assert np.any(guess.bias_target[:, 3:] != 0)

@@ -10,7 +10,7 @@ from fgtrack.ekf.loop import Outputs, record, run_until_event
 from fgtrack.ekf.options import EkfOptions
 from fgtrack.ekf.state import MAG_UNUSED
 from fgtrack.rotations import rot_to_quat
-from fgtrack.types import Estimate, Recording
+from fgtrack.types import Estimate, Extra, Recording
 
 
 def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate:
@@ -26,8 +26,9 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate
     Estimate
         ``method="ekf"``; one finite row per sample: ``p_tb``, ``v_tb`` (N, 3),
         ``q_bt``, ``q_gb`` (N, 4), ``earth_field`` (N, 3), ``cov_p_tb``
-        (N, 3, 3). ``extra``: ``target_gyr_bias``, ``target_acc_bias``,
-        ``base_gyr_bias`` (N, 3); ``cov_diag`` (N, n) the error-state
+        (N, 3, 3). ``extra`` (names of :class:`fgtrack.types.Extra` where they are shared):
+        ``bias/target_gyr``, ``bias/target_acc``,
+        ``bias/base_gyr`` (N, 3); ``cov_diag`` (N, n) the error-state
         variances (n = 24, plus 9 L + 1 with ``calibrate``; it and
         ``cov_p_tb`` are views of one buffer); ``mag_status`` (N, L) int8 (0 unused, 1 accepted,
         2 rejected, 3 inflated), ``mag_nis`` (N, L) the normalised innovation
@@ -39,7 +40,9 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate
         ``zupt``, ``still_base``, ``still_target`` (N,) int8; ``lost`` (N,) int8
         (no position fix: start out of reach or with one magnetometer, before the magnet was
         located; the position is then held);
-        ``visible`` (N,) int8 (the magnet's field showed in the readings).
+        ``visible`` (N,) int8 (the magnet's field showed in the readings); with ``calibrate``,
+        ``calibration/mag_gain`` (L, 3, 3) and ``calibration/moment_scale`` () at the last sample,
+        and ``moment_scale_series`` (N,).
 
     Raises
     ------
@@ -91,15 +94,18 @@ def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
     out_cov, cov_p = out.P[:, :nx], out.P[:, nx:].reshape(n, 3, 3)
     inp = ekf.inputs
     extra = {
-        "target_gyr_bias": x[:, col["b_gt"]], "target_acc_bias": x[:, col["b_at"]], "base_gyr_bias": x[:, col["b_gb"]],
-        "cov_diag": out_cov, "mag_status": status, "mag_nis": nis, "mag_disturbed": out.disturbed,
-        "acc_mode": out.acc_mode, "zupt": out.zupt, "lost": out.lost,
+        Extra.BIAS_TARGET_GYR: x[:, col["b_gt"]], Extra.BIAS_TARGET_ACC: x[:, col["b_at"]],
+        Extra.BIAS_BASE_GYR: x[:, col["b_gb"]],
+        "cov_diag": out_cov, "mag_status": status, "mag_nis": nis, Extra.MAG_DISTURBED: out.disturbed,
+        "acc_mode": out.acc_mode, "zupt": out.zupt, Extra.LOST: out.lost,
         "visible": data.visible.astype(np.int8),
         "still_base": inp.still_b.astype(np.int8), "still_target": inp.still_t.astype(np.int8),
     }
     if ekf.layout.calibrate:
-        extra["mag_calibration"] = ekf.x[ekf.layout.cal].reshape(L, 3, 3).copy()     # at the last sample
-        extra["moment_scale"] = x[:, col["s"][0]]
+        # at the last sample (a causal estimate); the moment scale's course over time as well
+        extra[Extra.CALIBRATION + "mag_gain"] = ekf.x[ekf.layout.cal].reshape(L, 3, 3).copy()
+        extra[Extra.CALIBRATION + "moment_scale"] = np.array(x[-1, col["s"][0]])
+        extra["moment_scale_series"] = x[:, col["s"][0]]
     floor_max = max(float(np.max(data.noise_floor_sq, initial=0.0)),
                     (ekf.options.noise.mag_noise_uT * ekf.unit_per_uT) ** 2)
     return Estimate(

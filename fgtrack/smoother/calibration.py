@@ -14,6 +14,7 @@ import numpy as np
 from factors.calibration import CALIBRATE_MODES, SIGMA_KEYS
 from fgtrack.errors import InputError
 from fgtrack.recording import setup_sigma
+from fgtrack.types import Extra
 
 
 def check_mode(mode: str) -> str:
@@ -26,6 +27,13 @@ def check_mode(mode: str) -> str:
 def setup_sigmas(setup) -> dict:
     """The setup's 1-sigma of each calibration group (``/setup/sigma`` or the documented default)."""
     return {key: setup_sigma(setup, key) for key in SIGMA_KEYS}
+
+
+def calibration_extra(params) -> dict:
+    """``Estimate.extra`` entries of a calibration (:class:`fgtrack.models.magnetic.MagneticParams`)."""
+    values = {"moment_scale": params.moment_scale, "magnet_position": params.magnet_position,
+              "mag_position": params.mag_position, "mag_gain": params.calibration}
+    return {Extra.CALIBRATION + g: np.array(values[g]) for g in Extra.CALIBRATION_GROUPS}
 
 
 @dataclass
@@ -59,8 +67,6 @@ class CalibrationPrior:
     mag_gain: np.ndarray | None = None
     mag_gain_sigma: np.ndarray | None = None
 
-    _GROUPS = ("moment_scale", "magnet_position", "mag_position", "mag_gain")
-
     @classmethod
     def from_extra(cls, extra: dict, source: str = "estimate") -> "CalibrationPrior":
         """From an estimate's ``extra`` (the smoother run with ``calibration_covariance`` or ``--covariance``).
@@ -71,8 +77,8 @@ class CalibrationPrior:
             When it holds no calibration with its sigma, or a sigma that is not positive and finite.
         """
         kw = {}
-        for g in cls._GROUPS:
-            mean, sigma = extra.get(f"calibration/{g}"), extra.get(f"calibration_sigma/{g}")
+        for g in Extra.CALIBRATION_GROUPS:
+            mean, sigma = extra.get(Extra.CALIBRATION + g), extra.get(Extra.CALIBRATION_SIGMA + g)
             if mean is None or sigma is None:
                 continue
             mean, sigma = np.asarray(mean, dtype=float), np.asarray(sigma, dtype=float)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fgtrack.rotations import quat_to_rot
+from fgtrack.types import Extra
 
 
 @dataclass
@@ -45,22 +46,13 @@ class InitialGuess:
         return InitialGuess(*(getattr(self, f)[k0:k1] for f in self.__dataclass_fields__))
 
 
-# Names the EKF may use for its bias estimates in Estimate.extra, (N, 3) each.
-_BIAS_NAMES = {
-    ("base", "acc"): ("bias/base_acc", "base_acc_bias", "b_a_b"),
-    ("base", "gyr"): ("bias/base_gyr", "base_gyr_bias", "b_g_b"),
-    ("target", "acc"): ("bias/target_acc", "target_acc_bias", "b_a_t"),
-    ("target", "gyr"): ("bias/target_gyr", "target_gyr_bias", "b_g_t"),
-}
-
-
-def _extra_bias(extra: dict, unit: str, kind: str, n: int) -> np.ndarray:
-    for name in _BIAS_NAMES[(unit, kind)]:
-        if name in extra:
-            b = np.asarray(extra[name], dtype=float)
-            b = np.broadcast_to(b, (n, 3)) if b.ndim == 1 else b
-            if b.shape == (n, 3) and np.all(np.isfinite(b)):
-                return np.array(b)
+def _extra_bias(extra: dict, name: str, n: int) -> np.ndarray:
+    """An estimate's bias ``extra[name]`` as (n, 3) (zeros where it has none or it is unusable)."""
+    if name in extra:
+        b = np.asarray(extra[name], dtype=float)
+        b = np.broadcast_to(b, (n, 3)) if b.ndim == 1 else b
+        if b.shape == (n, 3) and np.all(np.isfinite(b)):
+            return np.array(b)
     return np.zeros((n, 3))
 
 
@@ -84,10 +76,11 @@ def from_estimate(estimate, n: int) -> InitialGuess:
     B = np.asarray(estimate.earth_field, dtype=float)
     B = np.broadcast_to(B, (n, 3)) if B.ndim == 1 else B
     extra = estimate.extra or {}
-    bias_base = np.hstack([_extra_bias(extra, "base", "acc", n), _extra_bias(extra, "base", "gyr", n)])
-    bias_target = np.hstack([_extra_bias(extra, "target", "acc", n), _extra_bias(extra, "target", "gyr", n)])
+    bias_base = np.hstack([_extra_bias(extra, Extra.BIAS_BASE_ACC, n), _extra_bias(extra, Extra.BIAS_BASE_GYR, n)])
+    bias_target = np.hstack([_extra_bias(extra, Extra.BIAS_TARGET_ACC, n),
+                             _extra_bias(extra, Extra.BIAS_TARGET_GYR, n)])
     p_tb, v_tb = np.array(estimate.p_tb, dtype=float), np.array(estimate.v_tb, dtype=float)
-    lost = np.asarray(extra.get("lost", np.zeros(n)), dtype=bool).reshape(-1)
+    lost = np.asarray(extra.get(Extra.LOST, np.zeros(n)), dtype=bool).reshape(-1)
     if lost.shape == (n,) and lost.any() and not lost.all():
         # No position fix yet (e.g. the magnet out of reach at the start): hold the nearest fix, at rest.
         found = np.flatnonzero(~lost)

@@ -7,15 +7,14 @@ import time
 
 import numpy as np
 
-from factors.calibration import calibration_extra
 from fgtrack.errors import InputError
 from fgtrack.models.noise import measured_mag_noise
 from fgtrack.smoother.batch import StretchResult, smooth_stretch
-from fgtrack.smoother.calibration import check_mode
+from fgtrack.smoother.calibration import calibration_extra, check_mode
 from fgtrack.smoother.gaps import bridge_total_gaps
 from fgtrack.smoother.initial import InitialGuess, from_estimate
 from fgtrack.smoother.options import SmootherOptions
-from fgtrack.types import Estimate, Recording
+from fgtrack.types import Estimate, Extra, Recording
 
 
 def _check_options(rec: Recording, options: SmootherOptions) -> None:
@@ -109,7 +108,7 @@ def _calibration(parts) -> dict:
     extras = [calibration_extra(res.params) for _, res in parts]
     if all(res.calibration_sigma for _, res in parts):
         for e, (_, res) in zip(extras, parts):
-            e.update({f"calibration_sigma/{k}": v for k, v in res.calibration_sigma.items()})
+            e.update({Extra.CALIBRATION_SIGMA + k: v for k, v in res.calibration_sigma.items()})
     return {k: np.tensordot(w / w.sum(), np.stack([e[k] for e in extras]), axes=1) for k in extras[0]}
 
 
@@ -167,14 +166,14 @@ def run_smoother(recording: Recording, options: SmootherOptions | None = None, i
     min_gap = np.inf if options.gap_bridge is None else options.gap_bridge
     c["p_tb"], c["v_tb"], bridged = bridge_total_gaps(rec, c["p_tb"], c["v_tb"], min_gap)
     extra = {
-        "bias/base_acc": c["bias_base"][:, :3], "bias/base_gyr": c["bias_base"][:, 3:],
-        "bias/target_acc": c["bias_target"][:, :3], "bias/target_gyr": c["bias_target"][:, 3:],
+        Extra.BIAS_BASE_ACC: c["bias_base"][:, :3], Extra.BIAS_BASE_GYR: c["bias_base"][:, 3:],
+        Extra.BIAS_TARGET_ACC: c["bias_target"][:, :3], Extra.BIAS_TARGET_GYR: c["bias_target"][:, 3:],
         **_calibration(parts),
     }
     if bridged.any():
         extra["gap_bridged"] = bridged
     if c["mag_disturbed"] is not None:
-        extra["mag_disturbed"] = c["mag_disturbed"].astype(bool)
+        extra[Extra.MAG_DISTURBED] = c["mag_disturbed"].astype(bool)
     infos = [res.info for _, res in parts]
     attrs = {
         "iterations": int(sum(i["iterations"] for i in infos)),
