@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fgtrack.models.jit import njit
+
 
 @dataclass
 class NoiseParameters:
@@ -124,6 +126,13 @@ def magnetometer_sigma(earth_part, magnet_part, noise: NoiseParameters, unit_per
     return np.sqrt(floor**2 + noise.mag_earth_relative**2 * e2 + noise.mag_magnet_relative**2 * m2)
 
 
+@njit
+def magnetometer_variance(earth_sq, magnet_sq, floor_sq, earth_relative_sq, magnet_relative_sq):
+    """:func:`magnetometer_sigma` squared for one magnetometer, compiled, from the squared norms
+    of the reading's earth and magnet parts and the squared coefficients (the EKF's form)."""
+    return floor_sq + earth_relative_sq * earth_sq + magnet_relative_sq * magnet_sq
+
+
 #: At least this many finite second differences per magnetometer for :func:`white_noise_sigma`.
 MIN_NOISE_SAMPLES = 30
 
@@ -148,13 +157,26 @@ def white_noise_sigma(y: np.ndarray) -> np.ndarray:
         NaN for a magnetometer with fewer than :data:`MIN_NOISE_SAMPLES`
         finite second differences.
     """
+    return windowed_white_noise(y, np.array([len(y) - 1]), len(y))[0]
+
+
+def windowed_white_noise(y: np.ndarray, ends: np.ndarray, window: int) -> np.ndarray:
+    """:func:`white_noise_sigma` of ``y[k + 1 - window : k + 1]`` for every ``k`` in ``ends``, (len(ends), L).
+
+    The second differences are taken once for all windows (a window then
+    holds those whose three rows it holds).
+    """
     y = np.asarray(y, dtype=float)
-    d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]                      # (N-2, L, 3)
-    out = np.full(y.shape[1], np.nan)
-    for l in range(y.shape[1]):
-        d = d2[:, l][np.all(np.isfinite(d2[:, l]), axis=1)]
-        if d.shape[0] >= MIN_NOISE_SAMPLES:
-            out[l] = 1.4826 * np.median(np.abs(d)) / np.sqrt(6.0)
+    L = y.shape[1]
+    d = np.abs(y[2:] - 2.0 * y[1:-1] + y[:-2])              # (N-2, L, 3): row i is centred on sample i + 1
+    good = np.all(np.isfinite(d), axis=2)                    # (N-2, L)
+    out = np.full((len(ends), L), np.nan)
+    for i, k in enumerate(np.asarray(ends).tolist()):
+        lo, hi = max(0, k + 1 - window), max(0, k - 1)       # rows lo+1 .. k-1 of y are centres in the window
+        for l in range(L):
+            v = d[lo:hi, l][good[lo:hi, l]]
+            if v.shape[0] >= MIN_NOISE_SAMPLES:
+                out[i, l] = 1.4826 * np.median(v) / np.sqrt(6.0)
     return out
 
 
