@@ -112,15 +112,21 @@ def _load(path: str) -> tuple[dict, dict]:
 def _load_hdf5(path: str) -> tuple[dict, dict]:
     import h5py
 
+    from fgtrack.recording import check_stored
+
     try:
         with h5py.File(path, "r") as f:
             datasets = {name: f[name] for name in f if isinstance(f[name], h5py.Dataset)}
             matlab = {name: _plain_text(ds.attrs["MATLAB_class"]) for name, ds in datasets.items()
                       if "MATLAB_class" in ds.attrs}
+            for name, ds in datasets.items():  # each declared size against the storage the file holds
+                check_stored(f"/{name}", ds)
             fields = {name: ds[()] for name, ds in datasets.items()}
             attrs = {k: f.attrs[k] for k in ("sampling_rate", "info") if k in f.attrs}
     except OSError as exc:
         raise InputError(f"{path}: truncated or corrupt HDF5 file ({exc})") from exc
+    except InputError as exc:
+        raise InputError(f"{exc} (in {path})") from None
     _require_trial(fields, path)
     if matlab:  # MATLAB v7.3: column-major arrays come back transposed, text as UTF-16 codes
         fields = {name: ("".join(map(chr, v.ravel())) if matlab.get(name) == "char" else np.asarray(v).T)

@@ -337,10 +337,10 @@ def _read_numeric(f, path: str, specs, sizes: _Sizes, required: bool = True) -> 
     return np.asarray(ds[()], dtype=float)
 
 
-#: Largest accepted ratio of a chunked dataset's declared bytes to the bytes the file
-#: stores for it. Compressed sensor data shrink by a few times, a constant array by up to
-#: about a thousand; a bound keeps the memory a reader allocates proportional to the file.
-MAX_COMPRESSION_RATIO = 256
+#: Largest accepted ratio of a chunked dataset's declared bytes to the bytes the file stores for
+#: it: deflate (gzip, HDF5's usual filter) cannot compress more than 1032:1 (a mask of long runs
+#: reaches several hundred), so this bounds what a reader allocates to about a thousand times the file.
+MAX_COMPRESSION_RATIO = 1100
 
 
 def check_stored(path: str, ds: h5py.Dataset) -> None:

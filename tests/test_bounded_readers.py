@@ -11,7 +11,7 @@ import pytest
 
 from fgtrack.cli import main
 from fgtrack.errors import InputError
-from fgtrack.recording import MAX_COMPRESSION_RATIO, read_estimate, read_recording, write_estimate, write_recording
+from fgtrack.recording import read_estimate, read_recording, write_estimate, write_recording
 from fgtrack.types import Estimate
 from test_recording import synthetic_recording
 
@@ -71,7 +71,6 @@ HOSTILE = {
     "unwritten /time chunks": (_unwritten_time, "/time: declares shape (4000000000,)"),
     "unwritten /base/gyr chunks": (_unwritten_gyr, "/base/gyr: declares shape"),
     "unallocated contiguous": (_unallocated_contiguous, "/target/acc: declares shape"),
-    "implausible compression": (_too_compressed, "/reference/zeros: declares shape (1000000,)"),
     "external storage": (_external, "/reference/outside: declares shape (1000,) (8000 bytes) stored outside"),
     "virtual dataset": (_virtual, "/time: declares shape (10000000000,)"),
 }
@@ -120,14 +119,19 @@ def test_chunked_and_compressed_valid_file_still_reads(valid_file, tmp_path):
     np.testing.assert_array_equal(again.base_gyr, rec.base_gyr)
 
 
-def test_dataset_compressed_beyond_the_bound_refused(valid_file, tmp_path):
-    """A constant dataset gzip shrinks more than MAX_COMPRESSION_RATIO times is refused, naming it."""
-    def edit(f):
-        n = 40_000
-        d = _replace(f, "reference/ones", data=np.ones(n), chunks=(n,), compression="gzip", compression_opts=9)
-        assert d.nbytes > MAX_COMPRESSION_RATIO * d.id.get_storage_size()  # the data of this test are too compressible
-    with pytest.raises(InputError, match="/reference/ones"):
-        read_recording(_variant(valid_file, tmp_path, edit))
+def test_dataset_compressed_beyond_the_bound_refused(valid_file, tmp_path, monkeypatch):
+    """A dataset stored more than MAX_COMPRESSION_RATIO times smaller than it declares is refused, naming it.
+
+    Deflate stays below the bound (1032:1 at most), so the bound is lowered here to reach it.
+    """
+    import fgtrack.recording as recording
+
+    path = _variant(valid_file, tmp_path, _too_compressed)
+    read_recording(path)  # a constant array gzip shrinks about a thousand times: accepted
+    monkeypatch.setattr(recording, "MAX_COMPRESSION_RATIO", 100)
+    with pytest.raises(InputError, match=r"^/reference/zeros: declares shape \(1000000,\) \(8000000 bytes\) but the "
+                                         r"file stores only \d+ bytes for it"):
+        read_recording(path)
 
 
 def _estimate(n):
@@ -156,3 +160,25 @@ def test_hostile_estimate_extra_refused_before_reading(tmp_path):
         f.create_dataset("diagnostics/big", shape=(10**10,), dtype="f8", chunks=(10**6,))
     with pytest.raises(InputError, match=r"^/diagnostics/big: declares shape"):
         read_estimate(path)
+
+
+def test_hostile_broad_trial_refused_before_reading(tmp_path):
+    """A BROAD trial whose array declares 10^10 rows in unwritten chunks: one message, no allocation."""
+    from test_broad import simulated_trial, write_hdf5
+
+    from fgtrack.broad import read_broad
+
+    fields, attrs, _ = simulated_trial()
+    path = tmp_path / "trial.hdf5"
+    write_hdf5(path, fields, attrs)
+    with h5py.File(path, "a") as f:
+        name = next(iter(f))
+        del f[name]
+        f.create_dataset(name, shape=(10**10, 3), dtype="f8", chunks=(4096, 3))
+    tracemalloc.start()
+    try:
+        with pytest.raises(InputError, match=rf"^/{name}: declares shape \(10000000000, 3\)"):
+            read_broad(path)
+        assert tracemalloc.get_traced_memory()[1] < 20 * 2**20
+    finally:
+        tracemalloc.stop()

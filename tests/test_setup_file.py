@@ -9,7 +9,8 @@ import pytest
 
 from factors.calibration import CalibrationLayout, map_prior_covariance, prior_factors
 from fgtrack.cli import main
-from fgtrack.ekf import calibration_prior
+from fgtrack.ekf.layout import calibration_prior
+from fgtrack.smoother.calibration import setup_sigmas
 from fgtrack.errors import InputError
 from fgtrack.simulation.setup import MU0
 from fgtrack.recording import mag_map_prior_sigma, read_recording, write_recording
@@ -171,6 +172,6 @@ def test_both_estimators_take_the_mag_map_prior():
     sigma_map = np.random.default_rng(0).uniform(0.001, 0.01, size=(L, 3, 3))
     setup.sigma = {"mag_gain": 0.004, "mag_orientation": 0.01, "magnet_moment": 0.03, "mag_map": sigma_map}
     np.testing.assert_allclose(calibration_prior(setup)[:-1], sigma_map.ravel())
-    graph = prior_factors(setup, CalibrationLayout(maps=True))
+    graph = prior_factors(setup, CalibrationLayout(maps=True), setup_sigmas(setup))
     for l in range(L):
         np.testing.assert_allclose(graph.at(l).noiseModel().sigmas(), sigma_map[l].ravel())
