@@ -435,7 +435,11 @@ def import_csv(config_path) -> ImportResult:
     max_gap = top.number("max_gap_s", default=DEFAULT_MAX_GAP_S, positive=True)
     max_offset = top.number("max_clock_offset_s", default=AlignmentOptions().max_offset, positive=True)
     base = _device(top.table("base"), "base", ("acc", "gyr", "mag"), setup)
-    target = _device(top.table("target"), "target", ("acc", "gyr"), setup)
+    target_t = top.table("target", required=False)   # absent: a trunk-only recording
+    target = None if target_t is None else _device(target_t, "target", ("acc", "gyr"), setup)
+    if (target is None) != (setup.magnet_position is None):
+        raise InputError(f"{top.file}: " + ("no [target] (hand IMU) but the setup has a magnet" if target is None
+                                            else "a [target] (hand IMU) but the setup has no [magnet]"))
     boards = [_device(t, f"magnetometers[{i}]", ("mag",), setup) for i, t in enumerate(top.tables("magnetometers",
                                                                                                   required=False))]
     top.finish()
@@ -470,7 +474,8 @@ def import_csv(config_path) -> ImportResult:
     orientation = setup.mag_orientation.copy()
     orientation_sigma = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_orientation"), float),
                                         (setup.n_mag,)).copy()
-    for dev in [target] + boards:
+    target_acc = target_gyr = None
+    for dev in ([] if target is None else [target]) + boards:
         idx = [l for l, (d, _) in enumerate(sources) if d is dev]
         t_base = dev.time
         if dev.clock == "estimate":
@@ -509,7 +514,9 @@ def import_csv(config_path) -> ImportResult:
         target_acc=target_acc, target_gyr=target_gyr, mag=mag, setup=setup,
         attrs={"importer": "fgtrack import csv", "import_config": os.path.abspath(top.file)},
     )
-    for name, what in (("target", target_gyr), *((f"magnetometer {l}", mag[:, l]) for l in range(setup.n_mag))):
+    units = ([] if target is None else [("target", target_gyr)]) + [(f"magnetometer {l}", mag[:, l])
+                                                                    for l in range(setup.n_mag)]
+    for name, what in units:
         missing = int(np.sum(~np.isfinite(what[:, 0])))
         if missing:
             report.append(f"  {name}: {missing} rows NaN on the time base ({100 * missing / grid.size:.1f} %)")

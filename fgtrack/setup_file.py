@@ -12,7 +12,7 @@ Layout (SI units, quaternions (w, x, y, z); every key is checked, unknown keys r
     position = [0.0, 0.0, 0.0]     # p^b_l [m]
     orientation = [1.0, 0.0, 0.0, 0.0]   # q_bl, optional (identity, or the calibration's)
 
-    [magnet]
+    [magnet]                       # absent for a trunk-only setup (no hand unit, no magnet)
     position = [0.035, 0.010, -0.004]    # p^t_m [m]
     orientation = [1.0, 0.0, 0.0, 0.0]   # q_tm, optional; the moment lies along z_m
     moment = [0.0, 0.0, 0.61]            # A m^2, in frame m ...
@@ -129,11 +129,13 @@ def read_setup_file(path) -> SetupFile:
         given.append("orientation" in t)
         orientations.append(_quaternion(t, "orientation"))
         t.finish()
-    magnet = top.table("magnet")
-    magnet_position = magnet.array("position", (3,))
-    magnet_orientation = _quaternion(magnet, "orientation")
-    moment = _magnet_moment(magnet)
-    magnet.finish()
+    magnet = top.table("magnet", required=False)  # absent: a trunk-only setup (the base unit alone)
+    magnet_position = magnet_orientation = moment = None
+    if magnet is not None:
+        magnet_position = magnet.array("position", (3,))
+        magnet_orientation = _quaternion(magnet, "orientation")
+        moment = _magnet_moment(magnet)
+        magnet.finish()
     L = len(mags)
     sigma = _read_sigma(top.table("sigma", required=False), L)
     calibration = None
@@ -247,8 +249,9 @@ def write_setup_file(path, setup: Setup, calibration: str | None = None, orienta
         lines.append(f'calibration = "{calibration}"')
     for p, q in zip(setup.mag_position, setup.mag_orientation):
         lines += ["", "[[magnetometer]]", f"position = {vec(p)}"] + ([f"orientation = {vec(q)}"] if orientations else [])
-    lines += ["", "[magnet]", f"position = {vec(setup.magnet_position)}",
-              f"orientation = {vec(setup.magnet_orientation)}", f"moment = {vec(setup.magnet_moment)}"]
+    if setup.magnet_position is not None:
+        lines += ["", "[magnet]", f"position = {vec(setup.magnet_position)}",
+                  f"orientation = {vec(setup.magnet_orientation)}", f"moment = {vec(setup.magnet_moment)}"]
     scalar = {key: v for key, v in setup.sigma.items() if key in DEFAULT_SIGMA}
     if scalar:
         lines += ["", "[sigma]"] + [f"{key} = {vec(v) if np.ndim(v) else repr(float(v))}" for key, v in scalar.items()]

@@ -231,3 +231,26 @@ def test_malformed_text_files(tmp_path):
         read_columns(str(p), ["t", "x"], None, None, 0)
     p.write_text("t,x\n0,1\n1,\n2,3\n")
     np.testing.assert_array_equal(np.isnan(read_columns(str(p), ["t", "x"], None, None, 0)["x"]), [0, 1, 0])
+
+
+def test_trunk_only_nine_axis_imu(tmp_path):
+    """One 9-axis IMU (an Xsens export with its magnetometer) and a setup without a magnet: a trunk-only recording."""
+    from fgtrack.setup_file import write_setup_file
+    from fgtrack.simulation.exports import IMU_TABLE
+
+    from fgtrack.simulation import simulate_trunk_only
+
+    truth = simulate_trunk_only(SimulationOptions(n_mag=1, seed=2, duration=10.0, mag_unit="uT"))
+    t = truth.time - truth.time[0]
+    xsens_export(tmp_path / "imu.txt", t, truth.base_acc, truth.base_gyr, truth.mag[:, 0],
+                 mag_uT_per_unit=truth.setup.earth_field_uT)
+    write_setup_file(tmp_path / "setup.toml", truth.setup)
+    mag = 'mag = { columns = ["Mag_X", "Mag_Y", "Mag_Z"], unit = "normalized" }\n'
+    (tmp_path / "import.toml").write_text(f'setup = "setup.toml"\n[base]\nfiles = "imu.txt"\n{IMU_TABLE.format(mag=mag)}')
+    assert main(["import", "csv", str(tmp_path / "import.toml"), "-o", str(tmp_path / "r.h5")]) == 0
+    rec = read_recording(tmp_path / "r.h5")
+    assert rec.trunk_only and rec.n == truth.n
+    ok = np.isfinite(truth.base_gyr[:, 0])
+    np.testing.assert_allclose(rec.base_gyr[ok], truth.base_gyr[ok], rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(rec.mag[ok, 0], truth.mag[ok, 0], rtol=1e-8, atol=1e-7)
+    np.testing.assert_array_equal(np.isnan(rec.base_gyr[:, 0]), ~ok)
