@@ -48,7 +48,7 @@ import numpy as np
 
 from fgtrack.errors import InputError
 from fgtrack.evaluation import average_quaternion, estimate_time_offset, interpolate_slerp
-from fgtrack.rotations import quat_conj, quat_mul, quat_to_rot, quat_to_rotvec, rot_to_quat
+from fgtrack.rotations import nearest_rotation, quat_conj, quat_mul, quat_to_rot, quat_to_rotvec, rot_to_quat
 from fgtrack.toml_config import read_toml
 from fgtrack.types import Recording, Reference
 
@@ -255,9 +255,7 @@ def cluster_poses(points: np.ndarray, cluster: Cluster) -> tuple[np.ndarray, np.
         v = visible[k]
         a, b = cluster.positions[v], points[k, v]
         ca, cb = a.mean(axis=0), b.mean(axis=0)
-        U, _, Vt = np.linalg.svd((b - cb).T @ (a - ca))
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-        R = U @ D @ Vt                      # R_oc: b = R a + t
+        R = nearest_rotation((b - cb).T @ (a - ca))      # R_oc: b = R a + t
         p[k] = cb - R @ ca
         q[k] = rot_to_quat(R)
     return p, q
@@ -279,14 +277,21 @@ def _body_rate(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * (t[:-k] + t[k:]), w
 
 
-def _rate_mismatch(t_ref, q_oc, t_imu, gyr):
-    """Mean squared mismatch of the gyroscope against the best-rotated cluster rate (for the offset's refinement)."""
+def _rate_fit(t_ref, q_oc, t_imu, gyr):
+    """The rotation R_xc best mapping the cluster's mean-removed angular velocity ``a`` onto the
+    gyroscope's ``b`` (Wahba's problem; a constant gyroscope bias drops out with the mean), and both."""
     tm, w_c = _body_rate(t_ref, q_oc)
     w_x = np.column_stack([np.interp(tm, t_imu, gyr[:, i], left=np.nan, right=np.nan) for i in range(3)])
     ok = np.all(np.isfinite(w_c), axis=1) & np.all(np.isfinite(w_x), axis=1)
+    if ok.sum() < 20:
+        raise InputError("c3d import: fewer than 20 frames where the cluster and its IMU overlap")
     a, b = w_c[ok] - w_c[ok].mean(axis=0), w_x[ok] - w_x[ok].mean(axis=0)
-    U, _, Vt = np.linalg.svd(b.T @ a)
-    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    return nearest_rotation(b.T @ a), a, b
+
+
+def _rate_mismatch(t_ref, q_oc, t_imu, gyr) -> float:
+    """Mean squared mismatch of the gyroscope against the best-rotated cluster rate (for the offset's refinement)."""
+    R, a, b = _rate_fit(t_ref, q_oc, t_imu, gyr)
     return float(np.mean((b - a @ R.T) ** 2))
 
 
@@ -308,14 +313,7 @@ def imu_rotation(t_ref: np.ndarray, q_oc: np.ndarray, t_imu: np.ndarray, gyr: np
     Wahba's problem on the mean-removed rates (a constant gyroscope bias drops
     out): the SVD solution, with the attitude uncertainty from the residual.
     """
-    tm, w_c = _body_rate(t_ref, q_oc)
-    w_x = np.column_stack([np.interp(tm, t_imu, gyr[:, i], left=np.nan, right=np.nan) for i in range(3)])
-    ok = np.all(np.isfinite(w_c), axis=1) & np.all(np.isfinite(w_x), axis=1)
-    if ok.sum() < 20:
-        raise InputError("c3d import: fewer than 20 frames where the cluster and its IMU overlap")
-    a, b = w_c[ok] - w_c[ok].mean(axis=0), w_x[ok] - w_x[ok].mean(axis=0)
-    U, _, Vt = np.linalg.svd(b.T @ a)
-    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt      # b ~ R a: R_xc
+    R, a, b = _rate_fit(t_ref, q_oc, t_imu, gyr)                          # b ~ R a: R_xc
     r = b - a @ R.T
     var = float(np.mean(r**2))
     # Attitude covariance of Wahba's problem: sigma^2 (sum |a|^2 I - a a^T)^-1.

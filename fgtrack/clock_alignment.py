@@ -34,7 +34,7 @@ from scipy.optimize import least_squares
 from scipy.signal import savgol_filter
 
 from fgtrack.errors import InputError
-from fgtrack.rotations import exp_so3, quat_to_rot, rot_to_quat, skew
+from fgtrack.rotations import exp_so3, nearest_rotation, quat_to_rot, rot_to_quat, skew
 
 
 @dataclass
@@ -192,13 +192,7 @@ def _correlation_factor(series: np.ndarray, max_lag: int) -> float:
 def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """R minimising sum |R^T (a_k - mean a) - (b_k - mean b)|^2, i.e. R_lb with a in frame l, b in frame b."""
     H = (a - a.mean(axis=0)).T @ (b - b.mean(axis=0))      # sum a b^T
-    return _nearest_rotation(H)
-
-
-def _nearest_rotation(M: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
+    return nearest_rotation(H)
 
 
 def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.ndarray,
@@ -299,7 +293,7 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
                          "use a recording in which it turns")
     if reference_mag is None:
         _, M0 = _linear_cost(Bs[good], dB[good], w0[good])
-        R0 = np.array([_nearest_rotation(M) for M in M0])              # R_lb
+        R0 = np.array([nearest_rotation(M) for M in M0])              # R_lb
     else:
         rb = _interp_rows(t_gyr_ref, ref_s, tau + offset0)
         both = np.all(np.isfinite(rb), axis=1)

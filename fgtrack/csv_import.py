@@ -437,12 +437,12 @@ def import_csv(config_path) -> ImportResult:
     base = _device(top.table("base"), "base", ("acc", "gyr", "mag"), setup)
     target_t = top.table("target", required=False)   # absent: a trunk-only recording
     target = None if target_t is None else _device(target_t, "target", ("acc", "gyr"), setup)
-    if (target is None) != (setup.magnet_position is None):
-        raise InputError(f"{top.file}: " + ("no [target] (hand IMU) but the setup has a magnet" if target is None
-                                            else "a [target] (hand IMU) but the setup has no [magnet]"))
     boards = [_device(t, f"magnetometers[{i}]", ("mag",), setup) for i, t in enumerate(top.tables("magnetometers",
                                                                                                   required=False))]
     top.finish()
+    if (target is None) != (setup.magnet_position is None):
+        raise InputError(f"{top.file}: " + ("no [target] (hand IMU) but the setup has a magnet" if target is None
+                                            else "a [target] (hand IMU) but the setup has no [magnet]"))
     if base.clock != "base":
         raise InputError(f"{top.file}: base.clock: the base IMU is the time base, its clock cannot be {base.clock!r}")
     sources = [(base, k) for k in sorted(k for k in base.arrays if k.startswith("mag"))]

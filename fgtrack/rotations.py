@@ -219,3 +219,12 @@ def quat_angle(q_a: np.ndarray, q_b: np.ndarray) -> np.ndarray:
     """Smallest rotation angle [rad] between two unit quaternions, (..., 4) -> (...)."""
     dq = quat_mul(quat_conj(q_a), q_b)
     return 2.0 * np.arctan2(np.linalg.norm(dq[..., 1:], axis=-1), np.abs(dq[..., 0]))
+
+
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation matrix nearest to ``M`` (3, 3) in the Frobenius norm (SVD, determinant forced to +1).
+
+    With ``M = sum_k b_k a_k^T`` it is the R minimising ``sum_k |b_k - R a_k|^2`` (Wahba's problem, Kabsch).
+    """
+    U, _, Vt = np.linalg.svd(M)
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt

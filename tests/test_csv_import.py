@@ -195,7 +195,7 @@ def test_xsens_counter_wrap_and_gaps():
     (lambda c: c.replace('"Gyr_Z"], unit = "deg/s"', '"Gyr_Q"], unit = "deg/s"'), r"trunk.txt: line 6: no column 'Gyr_Q'"),
     (lambda c: c.replace("uT_per_count", "uT_per_cnt", 1), r"import.toml: magnetometers\[0\].mag\[0\].uT_per_count: missing"),
     (lambda c: c.replace('setup = "setup.toml"', 'setup = "nosetup.toml"'), r"nosetup.toml: no such file"),
-    (lambda c: c.replace("[target]", "[targett]"), r"import.toml: target: missing"),
+    (lambda c: c.replace("[target]", "[targett]"), r"import.toml: targett: unknown key"),
     (lambda c: c.replace('comment = "//"\n', "", 1), r"trunk.txt: line 1: no column"),
     (lambda c: c + "\nmax_gap = 3\n", r"magnetometers\[0\].max_gap: unknown key"),
     (lambda c: c.replace("wrap = 4294967296 }", "wrap = 4294967296, unit = \"s\" }", 1),
