@@ -23,6 +23,7 @@ optionally ``orientation`` and its sigma, and the fit's report.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -265,7 +266,7 @@ def write_calibration(path, cal: Calibration) -> None:
     path = os.fspath(path)
     lines = ["# Magnetometer calibration (fgtrack calibrate magnetometers): calibrated = map (raw - offset), uT.",
              "# map_sigma: per-entry 1-sigma of the residual map, written to /setup/sigma/mag_map at import.",
-             f"earth_field_uT = {cal.earth_field_uT!r}", f"source = {str(cal.source)!r}".replace("'", '"'), ""]
+             f"earth_field_uT = {cal.earth_field_uT!r}", f"source = {json.dumps(str(cal.source))}", ""]  # a JSON string is a TOML basic string
     for f in cal.magnetometers:
         lines += ["[[magnetometer]]", f"map = {_fmt(f.map)}", f"offset = {_fmt(f.offset)}",
                   f"offset_sigma = {_fmt(f.offset_sigma)}", f"map_sigma = {_fmt(f.map_sigma)}"]

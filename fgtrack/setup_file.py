@@ -36,6 +36,7 @@ the map that remains, written as ``/setup/sigma/mag_map`` (L, 3, 3).
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 
@@ -246,7 +247,7 @@ def write_setup_file(path, setup: Setup, calibration: str | None = None, orienta
     if setup.mag_range is not None:
         lines.append(f"mag_range_uT = {setup.mag_range * k!r}")
     if calibration is not None:
-        lines.append(f'calibration = "{calibration}"')
+        lines.append(f"calibration = {json.dumps(str(calibration))}")  # a JSON string is a TOML basic string
     for p, q in zip(setup.mag_position, setup.mag_orientation):
         lines += ["", "[[magnetometer]]", f"position = {vec(p)}"] + ([f"orientation = {vec(q)}"] if orientations else [])
     if setup.magnet_position is not None:
