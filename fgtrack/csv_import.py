@@ -23,6 +23,7 @@ import csv
 import io
 import math
 import os
+from array import array
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -120,7 +121,8 @@ def read_columns(path: str, columns: list[str], delimiter: str | None, comment: 
                  header_row: int | None, names: list[str] | None = None) -> dict:
     """The named numeric columns of a delimited text file, streamed line by line.
 
-    Memory is proportional to the columns asked for (at most the file's size);
+    Memory is 8 bytes per value of the columns asked for (below the file's size, each value
+    taking at least two characters there);
     an empty field reads as NaN (a lost sample).
 
     Parameters
@@ -146,7 +148,7 @@ def read_columns(path: str, columns: list[str], delimiter: str | None, comment: 
     InputError
         Naming the file and line: a missing column, a row too short, a field that is no number.
     """
-    out = {c: [] for c in columns}
+    out = {c: array("d") for c in columns}  # 8 bytes a value: memory below the file's own size
     with _open_text(path) as fh:
         index = None
         content = -1
@@ -189,7 +191,7 @@ def read_columns(path: str, columns: list[str], delimiter: str | None, comment: 
             raise InputError(f"{path}: not UTF-8 text ({exc.reason})") from None
     if index is None or not out[columns[0]]:
         raise InputError(f"{path}: no data rows")
-    return {c: np.array(v, dtype=float) for c, v in out.items()}
+    return {c: np.frombuffer(v, dtype=float).copy() for c, v in out.items()}
 
 
 # --------------------------------------------------------------------------- configuration
