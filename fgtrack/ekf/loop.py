@@ -68,13 +68,13 @@ def needs_python(model, data, s, k):
 
 
 @njit
-def run_until_event(model, data, s, out, k0):
-    """Filter samples k0, k0+1, ... (time update of each but the first of the recording); stop at an event.
+def run_until_event(model, data, s, out, k0, k_stop):
+    """Filter samples k0, k0+1, ..., k_stop - 1 (time update of each but the first of the recording); stop at an event.
 
     Returns the event's sample (its time update done, its update and outputs
-    not), or N when the recording is done.
+    not), or ``k_stop`` when those samples are done.
     """
-    n = data.step.shape[0]
+    n = min(k_stop, data.step.shape[0])
     for k in range(k0, n):
         if k > 0:
             propagate(model, data, s, k)

@@ -13,13 +13,15 @@ from fgtrack.rotations import rot_to_quat
 from fgtrack.types import Estimate, Extra, Recording
 
 
-def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate:
+def run_ekf(recording: Recording, options: EkfOptions | None = None, progress=None) -> Estimate:
     """Run the causal EKF over a recording.
 
     Parameters
     ----------
     recording : Recording
     options : EkfOptions, optional
+    progress : callable, optional
+        ``progress(n)``: told of every ``n`` samples filtered (e.g. a progress bar's ``update``).
 
     Returns
     -------
@@ -54,7 +56,11 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None) -> Estimate
     rec = recording
     if options.magnetometers is not None:
         rec = recording.select_magnetometers([int(m) for m in options.magnetometers])
-    return _run(ErrorStateEkf(rec, options), rec)
+    return _run(ErrorStateEkf(rec, options), rec, progress)
+
+
+#: Samples per stretch of the compiled loop when progress is reported.
+PROGRESS_STRIDE = 2000
 
 
 def _outputs(ekf: ErrorStateEkf, n: int) -> Outputs:
@@ -67,8 +73,10 @@ def _outputs(ekf: ErrorStateEkf, n: int) -> Outputs:
                    zupt=np.empty(n, dtype=np.int8), lost=np.empty(n, dtype=np.int8))
 
 
-def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
+def _run(ekf: ErrorStateEkf, rec: Recording, progress=None) -> Estimate:
     """The loop over the samples: compiled, but for the samples whose update needs Python.
+
+    ``progress(n)`` (optional) is told of every ``n`` samples done.
 
     Memory: the output arrays, preallocated, plus a constant.
     """
@@ -77,12 +85,19 @@ def _run(ekf: ErrorStateEkf, rec: Recording) -> Estimate:
     model, data, state = ekf.model, ekf.inputs.data, ekf.state
     k = 0
     while k < n:
-        k = run_until_event(model, data, ekf.state, out, k)
-        if k == n:
-            break
-        ekf.update(k)                    # its time update is done
-        record(model, ekf.state, out, k)
-        k += 1
+        # in stretches, so that a progress report sees the filter move
+        stop = min(n, k + PROGRESS_STRIDE) if progress is not None else n
+        k_next = run_until_event(model, data, ekf.state, out, k, stop)
+        if k_next == stop:
+            if progress is not None:
+                progress(stop - k)
+            k = stop
+            continue
+        ekf.update(k_next)               # its time update is done
+        record(model, ekf.state, out, k_next)
+        if progress is not None:
+            progress(k_next + 1 - k)
+        k = k_next + 1
     del state
     status, nis = out.status, out.nis
     nis[status == MAG_UNUSED] = -1.0
