@@ -2,31 +2,19 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 import scipy.io
 
+from conftest import broad_dir
 from fgtrack.broad import BROAD_RATE_HZ, Q_G_ENU, read_broad
 from fgtrack.cli import main
 from fgtrack.errors import InputError
 from fgtrack.recording import read_recording, write_recording
 from fgtrack.rotations import quat_conj, quat_mul, quat_to_rot
 from fgtrack.simulation import SimulationOptions, simulate_trunk_only
-
-
-def broad_dir() -> Path | None:
-    """The shared BROAD trials: $FGTRACK_BROAD_DIR, else shared/data/broad beside the repository (or higher up)."""
-    if os.environ.get("FGTRACK_BROAD_DIR"):
-        return Path(os.environ["FGTRACK_BROAD_DIR"])
-    here = Path(__file__).resolve().parents[1]
-    for parent in [here.parent, *here.parent.parents]:
-        if (parent / "shared/data/broad").is_dir():
-            return parent / "shared/data/broad"
-    return None
 
 
 DATA = broad_dir()

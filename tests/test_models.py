@@ -4,32 +4,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import numeric_jacobian, random_rotation, rot_right
 from fgtrack.models import constraints, inertial, kinematics, magnetic, stillness
 from fgtrack.rotations import (exp_so3, log_so3, quat_mul, quat_to_rot, quat_to_rotvec, right_jacobian,
                                rot_to_quat, rotation_angle, rotvec_to_quat)
-
-EPS = 1e-6
-
-
-def random_rotation(rng, n=None):
-    q = rng.normal(size=(4,) if n is None else (n, 4))
-    return quat_to_rot(q / np.linalg.norm(q, axis=-1, keepdims=True))
-
-
-def numeric_jacobian(f, x, retract=lambda x, d: x + d, dim=None):
-    """Central differences of f at x along the tangent directions of ``retract``."""
-    dim = dim or np.size(x)
-    cols = []
-    for i in range(dim):
-        d = np.zeros(dim)
-        d[i] = EPS
-        cols.append((f(retract(x, d)) - f(retract(x, -d))) / (2 * EPS))
-    return np.stack(cols, axis=-1)
-
-
-def rot_right(R, d):
-    return R @ exp_so3(d)
-
 
 def random_params(rng, L=4):
     return magnetic.MagneticParams(
