@@ -1,0 +1,91 @@
+"""The earth field as a magnetometer reads it through its calibration map and hard-iron offset.
+
+A magnetometer l rigidly mounted on the base (orientation ``R_bl``) reads
+
+    h = D_l R_bl^T R_gb^T B_g + o_l
+
+with ``B_g`` the earth field in frame g, ``D_l`` its residual 3x3 calibration
+map (soft iron, scale and cross-axis error; identity when perfectly calibrated)
+and ``o_l`` its hard-iron offset (a magnet or magnetised part fixed to the
+board: a constant field in the sensor frame). Perturbations of ``R_gb`` are on
+the right (``R_gb Exp(dtheta)``), as everywhere in fgtrack.
+
+The kernel is compiled with numba and evaluates one sample; the EKF calls it
+per update and the smoother's factor wraps it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def earth_field_reading(R_gb, B_g, D, offset, R_bl):
+    """Predicted reading of one magnetometer in the earth field, with Jacobians.
+
+    Parameters
+    ----------
+    R_gb : (3, 3) float array
+        Global orientation of the base.
+    B_g : (3,) float array, unit of /mag
+        Earth field in frame g (the heading gauge makes its y component 0;
+        callers keep only the x and z columns of ``H_B``).
+    D : (3, 3) float array
+        Calibration map of the magnetometer (dimensionless).
+    offset : (3,) float array, unit of /mag
+        Hard-iron offset in the magnetometer's frame.
+    R_bl : (3, 3) float array
+        Orientation of the magnetometer on the base.
+
+    Returns
+    -------
+    h : (3,) array, unit of /mag
+        Predicted reading in frame l.
+    H_theta : (3, 3) array
+        d h / d theta for ``R_gb Exp(theta)`` (unit of /mag per rad).
+    H_B : (3, 3) array
+        d h / d B_g (dimensionless).
+    H_D : (3, 9) array
+        d h / d vec(D), D flattened row-major (unit of /mag).
+    """
+    v = R_gb.T @ B_g                       # field in frame b
+    w = R_bl.T @ v                         # field in frame l
+    h = D @ w + offset
+    # R_gb Exp(d) gives (I - [d]x) R_gb^T B = v + [v]x d.
+    S = np.zeros((3, 3))
+    S[0, 1] = -v[2]
+    S[0, 2] = v[1]
+    S[1, 0] = v[2]
+    S[1, 2] = -v[0]
+    S[2, 0] = -v[1]
+    S[2, 1] = v[0]
+    DR = D @ R_bl.T
+    H_theta = DR @ S
+    H_B = DR @ R_gb.T
+    H_D = np.zeros((3, 9))
+    for i in range(3):
+        for j in range(3):
+            H_D[i, 3 * i + j] = w[j]
+    return h, H_theta, H_B, H_D
+
+
+def field_in_global(R_gb, y, D, offset, R_bl):
+    """Invert the reading: the field in frame g that reading ``y`` implies, ``R_gb R_bl D^-1 (y - o)``.
+
+    Used to judge a reading's norm and dip (heading-free) against the
+    estimated earth field.
+
+    Parameters
+    ----------
+    R_gb : (3, 3) array
+    y : (3,) array, unit of /mag
+    D : (3, 3) array
+    offset : (3,) array
+    R_bl : (3, 3) array
+
+    Returns
+    -------
+    (3,) array, unit of /mag
+    """
+    return R_gb @ (R_bl @ np.linalg.solve(D, y - offset))
