@@ -1,7 +1,9 @@
 """``fgtrack filter RECORDING -o ESTIMATE [--magnetometers 0,1,...] [--kinematics full|paper]``.
 
 Runs the causal EKF (:func:`fgtrack.ekf.run_ekf`) with its documented
-defaults and writes the estimate file (with ``/cov/p_tb``). ``--magnetometers 0``
+defaults and writes the estimate file (with ``/cov/p_tb``); a trunk-only
+recording goes to the orientation EKF
+(:func:`fgtrack.orientation.run_orientation_ekf`: ``/q_gb``, ``/cov/q_gb``). ``--magnetometers 0``
 is the paper's single-magnetometer case. Bad input raises InputError, which the
 CLI framework turns into one line on stderr and exit status 2.
 """
@@ -55,14 +57,16 @@ def run(args) -> int:
     """Read ``args.recording``, filter it, write ``args.output``; 0 on success."""
     mags = parse_indices(args.magnetometers)
     rec = read_recording(args.recording, check_units=not args.no_unit_check)
-    if rec.trunk_only:
-        raise InputError(f"{args.recording}: a trunk-only recording (no /target); the EKF estimates the hand's "
-                         "pose and needs the hand unit and its magnet")
     if mags is not None and any(m >= rec.setup.n_mag for m in mags):
         raise InputError(f"--magnetometers {args.magnetometers}: the recording has magnetometers "
                          f"0..{rec.setup.n_mag - 1}")
     start = time.perf_counter()
-    est = run_ekf(rec, EkfOptions(magnetometers=mags, kinematics=args.kinematics))
+    if rec.trunk_only:
+        from fgtrack.orientation import OrientationOptions, run_orientation_ekf
+
+        est = run_orientation_ekf(rec, OrientationOptions(magnetometers=mags))
+    else:
+        est = run_ekf(rec, EkfOptions(magnetometers=mags, kinematics=args.kinematics))
     elapsed = time.perf_counter() - start
     write_estimate(args.output, est)
     duration = float(rec.time[-1] - rec.time[0]) if rec.n > 1 else 0.0

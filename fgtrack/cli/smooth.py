@@ -5,7 +5,9 @@ Options map one to one onto :class:`fgtrack.smoother.SmootherOptions`:
 ``--covariance`` (marginal covariance of p_tb), ``--calibrate none|geometry|full``,
 ``--keyframe-spacing N`` (samples per keyframe).
 The initial guess is the EKF's (:func:`fgtrack.ekf.run_ekf`), run on the same
-magnetometers. Bad values raise InputError: one line on stderr, exit status 2.
+magnetometers. A trunk-only recording goes to the orientation smoother
+(:func:`fgtrack.orientation.run_orientation_smoother`; ``--magnetometers`` and
+``--verbose`` apply). Bad values raise InputError: one line on stderr, exit status 2.
 """
 
 from __future__ import annotations
@@ -71,15 +73,32 @@ def run(args) -> int:
                               calibration_prior=prior, **spacing)
     rec = read_recording(args.recording, check_units=not args.no_unit_check)
     if rec.trunk_only:
-        from fgtrack.errors import InputError
-
-        raise InputError(f"{args.recording}: a trunk-only recording (no /target); the smoother estimates the "
-                         "hand's pose and needs the hand unit and its magnet")
+        return _run_trunk_only(args, rec)
     est = run_smoother(rec, options)
     write_estimate(args.output, est)
     a = est.attrs
     kf = f", keyframe every {a['keyframe_spacing']} samples" if a.get("keyframe_spacing", 1) != 1 else ""
     print(f"{args.output}: smoother ({a['mode']}, calibrate {a['calibrate']}{kf}), {est.time.size} samples, "
+          f"{a['iterations']} iterations, cost {a['final_cost']:.6g}, {a['smoother_seconds']:.1f} s"
+          + ("" if a["converged"] else " (not converged: stopped at the iteration limit)"))
+    return 0
+
+
+def _run_trunk_only(args, rec) -> int:
+    """The orientation smoother (:func:`fgtrack.orientation.run_orientation_smoother`) for a trunk-only recording."""
+    from fgtrack.errors import InputError
+    from fgtrack.orientation import OrientationOptions, run_orientation_smoother
+    from fgtrack.recording import write_estimate
+
+    if args.lag is not None or args.calibration_from is not None or args.keyframe_spacing is not None:
+        raise InputError(f"{args.recording}: a trunk-only recording; --lag, --calibration-from and "
+                         "--keyframe-spacing apply to the hand-pose smoother only")
+    mags = parse_magnetometers(args.magnetometers)
+    est = run_orientation_smoother(rec, OrientationOptions(magnetometers=None if mags is None else tuple(mags)),
+                                   verbose=args.verbose)
+    write_estimate(args.output, est)
+    a = est.attrs
+    print(f"{args.output}: orientation smoother, {est.time.size} samples, {a['keyframes']} keyframes, "
           f"{a['iterations']} iterations, cost {a['final_cost']:.6g}, {a['smoother_seconds']:.1f} s"
           + ("" if a["converged"] else " (not converged: stopped at the iteration limit)"))
     return 0

@@ -20,11 +20,11 @@ def run_orientation_ekf(rec, options=None):
     return run(rec, options)
 
 
-def run_orientation_smoother(rec, options=None, initial=None):
+def run_orientation_smoother(rec, options=None, initial=None, **kwargs):
     """See :func:`fgtrack.orientation.smoother.run_orientation_smoother`."""
     from fgtrack.orientation.smoother import run_orientation_smoother as run
 
-    return run(rec, options, initial)
+    return run(rec, options, initial, **kwargs)
 
 
 __all__ = ["OrientationOptions", "mems_noise", "run_orientation_ekf", "run_orientation_smoother"]

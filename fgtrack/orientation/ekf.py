@@ -135,7 +135,8 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
     Estimate
         ``q_gb`` (N, 4), ``cov_q_gb`` (N, 3, 3) [rad^2], ``earth_field`` (N, 3);
         no relative pose. ``extra``: at the update instants ``keyframe_time``,
-        ``gyr_bias``, ``acc_bias``, ``mag_disturbed`` (K, L); the final
+        ``gyr_bias``, ``acc_bias``, ``mag_disturbed`` and ``mag_offset_reset``
+        (K, L; the offset was learned afresh), ``mag_offset_history`` (K, L, 3); the final
         ``mag_offset`` (L, 3) and ``mag_map`` (L, 3, 3).
 
     Raises
@@ -164,6 +165,8 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
     kf_bias = np.zeros((K, 3))
     kf_acc_bias = np.zeros((K, 3))
     disturbed = np.zeros((K, L), dtype=bool)
+    resets = np.zeros((K, L), dtype=bool)
+    kf_offset = np.zeros((K, L, 3))
     fail_since = np.full(L, np.inf)
     last_rate = np.zeros(3)
     finite_gyr = np.all(np.isfinite(inp.gyr), axis=1)
@@ -221,6 +224,7 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
                 # A lasting change: the board's own field changed (a magnet attached or removed) or a
                 # field source is near. Learn the offset afresh; the gyroscope holds the heading meanwhile.
                 f.reset_offset(l, (options.hard_iron_sigma * inp.field_norm) ** 2)
+                resets[j, l] = True
                 fail_since[l] = np.inf
                 S = f.innovation_covariance(cols, blocks, np.full(3, sigma**2))
             else:
@@ -239,6 +243,7 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
     measure(0, 0, inp.acc[0] if np.all(np.isfinite(inp.acc[0])) else np.full(3, np.nan), 1, -1)
     q_R[0], cov[0], field[0] = f.R, f.P[_TH, _TH], f.B_g
     kf_bias[0], kf_acc_bias[0] = f.x[_BG], f.x[_BA]
+    kf_offset[0] = [f.x[_mag_slices(l)[0]] for l in range(L)]
     for j in range(1, K):
         i0, i1 = int(kf[j - 1]), int(kf[j])
         dR, J_b, C, dR_seq, J_seq, cov_seq, acc_mean = integrate_window(
@@ -252,6 +257,7 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
         measure(j, i1, acc_mean, n_acc, i0)
         q_R[i1], cov[i1], field[i1] = f.R, f.P[_TH, _TH], f.B_g
         kf_bias[j], kf_acc_bias[j] = f.x[_BG], f.x[_BA]
+        kf_offset[j] = [f.x[_mag_slices(l)[0]] for l in range(L)]
 
     offsets = np.array([f.x[_mag_slices(l)[0]] for l in range(L)])
     maps = np.array([f.x[_mag_slices(l)[1]].reshape(3, 3) for l in range(L)])
@@ -260,7 +266,8 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
         time=inp.time.copy(), p_tb=None, v_tb=None, q_bt=None, q_gb=rot_to_quat(q_R), method="ekf",
         earth_field=field, cov_q_gb=cov,
         extra={"keyframe_time": inp.time[kf], "gyr_bias": kf_bias, "acc_bias": kf_acc_bias,
-               "mag_disturbed": disturbed, "mag_offset": offsets, "mag_map": maps},
+               "mag_disturbed": disturbed, "mag_offset_reset": resets, "mag_offset_history": kf_offset,
+               "mag_offset": offsets, "mag_map": maps},
         attrs={"estimator": "orientation-ekf", "magnetometers": list(inp.mags),
                "update_interval": float(interval), "ekf_seconds": float(elapsed),
                "gyr_noise_density": float(inp.noise.gyr_noise_density),

@@ -1,0 +1,107 @@
+"""Factors of the trunk-orientation smoother: thin GTSAM wrappers over the shared model kernels.
+
+- :func:`earth_field_factor`: one magnetometer reading of the earth field
+  (:func:`fgtrack.models.earth_field.earth_field_reading`); variables the
+  orientation ``R_gb`` (Rot3), the earth field ``(B_x, B_z)``, the residual
+  calibration map ``D_l - I`` (9, row-major) and the hard-iron offset (3).
+- :func:`gravity_factor`: the accelerometer as gravity
+  (:func:`fgtrack.models.inertial.inclination_model`, 3-D residual); variables
+  ``R_gb`` and the accelerometer bias (3).
+
+Keys of the orientation graph are defined here, one letter per meaning
+(none reused from :mod:`factors.keys` except ``earth_field`` and ``mag_calibration``).
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from factors.keys import earth_field, mag_calibration
+from fgtrack.models.earth_field import earth_field_reading
+from fgtrack.models.inertial import inclination_model
+
+__all__ = ["earth_field", "mag_calibration", "orientation", "gyr_bias", "acc_bias", "mag_offset",
+           "earth_field_factor", "gravity_factor"]
+
+_EYE3 = np.eye(3)
+
+
+def _symbol(letter: str):
+    def key(index: int) -> int:
+        return gtsam.Symbol(letter, int(index)).key()
+    key.__doc__ = f"Key ``{letter}(index)``."
+    return key
+
+
+#: ``r(k)``: R_gb at keyframe k (Rot3).
+orientation = _symbol("r")
+#: ``g(j)``: gyroscope bias of bias block j (3,), rad/s.
+gyr_bias = _symbol("g")
+#: ``k(0)``: accelerometer bias (3,), m/s^2.
+acc_bias = _symbol("k")
+
+
+def mag_offset(l: int, segment: int) -> int:
+    """Key ``o(...)``: hard-iron offset of magnetometer l in its segment (3,), unit of /mag."""
+    return gtsam.Symbol("o", int(l) * 100000 + int(segment)).key()
+
+
+def earth_field_factor(k_rot: int, k_field: int, k_map: int, k_offset: int, y: np.ndarray, R_bl: np.ndarray,
+                       noise_model) -> gtsam.CustomFactor:
+    """One magnetometer reading ``y`` of the earth field; error ``h - y`` (3,).
+
+    Parameters
+    ----------
+    k_rot, k_field, k_map, k_offset : int
+        Keys of R_gb (Rot3), (B_x, B_z) (2,), D - I (9,), offset (3,).
+    y : (3,) array, unit of /mag
+    R_bl : (3, 3) array
+        Orientation of the magnetometer on the base.
+    noise_model : gtsam.noiseModel.Base
+        3-D (robust where readings may be disturbed).
+    """
+    y = np.ascontiguousarray(y, dtype=float)
+    R_bl = np.ascontiguousarray(R_bl, dtype=float)
+
+    def error(this, values, H):
+        R = values.atRot3(k_rot).matrix()
+        b = values.atVector(k_field)
+        D = values.atVector(k_map).reshape(3, 3) + _EYE3
+        o = values.atVector(k_offset)
+        h, H_th, H_B, H_D = earth_field_reading(R, np.array([b[0], 0.0, b[1]]), D, o, R_bl)
+        if H is not None:
+            H[0] = H_th
+            H[1] = np.ascontiguousarray(H_B[:, [0, 2]])
+            H[2] = H_D
+            H[3] = _EYE3
+        return h - y
+
+    return gtsam.CustomFactor(noise_model, [k_rot, k_field, k_map, k_offset], error)
+
+
+def gravity_factor(k_rot: int, k_bias: int, acc: np.ndarray, gravity: float, noise_model) -> gtsam.CustomFactor:
+    """The accelerometer (mean over an interval, in the keyframe's frame) as gravity; error ``h - acc`` (3,).
+
+    Parameters
+    ----------
+    k_rot, k_bias : int
+        Keys of R_gb (Rot3) and the accelerometer bias (3,).
+    acc : (3,) array, m/s^2
+    gravity : float, m/s^2
+    noise_model : gtsam.noiseModel.Base
+    """
+    acc = np.ascontiguousarray(acc, dtype=float)
+    g = float(gravity)
+
+    def error(this, values, H):
+        R = values.atRot3(k_rot).matrix()
+        b = values.atVector(k_bias)
+        if H is None:
+            return inclination_model(R, g, bias=b) - acc
+        h, H_rot, _, H_b = inclination_model(R, g, bias=b, jacobians=True)
+        H[0] = H_rot
+        H[1] = np.array(H_b)
+        return h - acc
+
+    return gtsam.CustomFactor(noise_model, [k_rot, k_bias], error)

@@ -1,0 +1,241 @@
+"""Offline GTSAM smoother of a body segment's global orientation (trunk-only recordings).
+
+Keyframes every ``update_interval``; between them the gyroscope is
+preintegrated sample by sample (:mod:`fgtrack.orientation.preintegration`)
+into gtsam's ``AHRSFactor`` (C++). Variables: ``R_gb`` per keyframe, the
+gyroscope bias per block of ``bias_block`` seconds (a random walk between
+blocks), one accelerometer bias, the earth field ``(B_x, B_z)``, and per
+magnetometer its residual calibration map and a hard-iron offset per segment
+(segments split where the causal EKF found the board's own field changed:
+a magnet attached or removed). Measurements per keyframe: the accelerometer
+averaged over a centred window as gravity and each magnetometer reading of the
+earth field (robust Huber loss: disturbances the tests let through are
+down-weighted), both thin factors over the kernels the EKF calls
+(:mod:`factors.orientation`); readings the EKF found disturbed are left out,
+and the gyroscope carries the heading through them. The zero-rate of still
+periods enters as a prior on the bias block. Levenberg-Marquardt is driven
+from Python (:func:`fgtrack.smoother.lm.levenberg_marquardt`), started from
+the EKF's estimate.
+"""
+
+from __future__ import annotations
+
+import time as _time
+
+import gtsam
+import numpy as np
+
+from factors import orientation as fo
+from fgtrack.models.noise import correlated_sigma, magnetometer_sigma
+from fgtrack.orientation.ekf import run_orientation_ekf
+from fgtrack.orientation.inputs import prepare, still
+from fgtrack.orientation.options import OrientationOptions
+from fgtrack.orientation.preintegration import _exp, integrate_all, integrate_window, rotated_means
+from fgtrack.rotations import quat_to_rot, rot_to_quat
+from fgtrack.smoother.lm import levenberg_marquardt
+from fgtrack.types import Estimate
+
+#: Seconds per gyroscope-bias block.
+BIAS_BLOCK = 10.0
+#: Huber threshold of the magnetometer factors, in sigmas.
+HUBER_K = 1.345
+
+
+def run_orientation_smoother(rec, options: OrientationOptions | None = None, initial: Estimate | None = None,
+                             max_iterations: int = 20, verbose: bool = False) -> Estimate:
+    """Smooth the trunk's global orientation offline.
+
+    Parameters
+    ----------
+    rec : fgtrack.types.Recording
+    options : OrientationOptions, optional
+    initial : Estimate, optional
+        The causal EKF's estimate of the same recording and options (run here if not given).
+    max_iterations : int
+    verbose : bool
+
+    Returns
+    -------
+    Estimate
+        ``q_gb`` (N, 4), ``cov_q_gb`` (N, 3, 3) [rad^2, marginals of the
+        keyframes, held between them], ``earth_field`` (3,); ``extra``:
+        ``gyr_bias`` per block, ``acc_bias``, ``mag_offset`` (L, S, 3) per
+        segment, ``mag_map`` (L, 3, 3).
+
+    Raises
+    ------
+    InputError
+        For malformed input or options.
+    """
+    options = options or OrientationOptions()
+    clock = _time.perf_counter()
+    inp = prepare(rec, options)
+    if initial is None:
+        initial = run_orientation_ekf(rec, options)
+    uT_per_unit = float(rec.setup.earth_field_uT) / inp.field_norm
+    noise = inp.noise
+    kf = inp.keyframes
+    K, L = kf.shape[0], inp.n_mag
+    t_kf = inp.time[kf]
+    interval = float(np.median(np.diff(t_kf))) if K > 1 else 1.0 / inp.rate
+    acc_factor = float(correlated_sigma(1.0, K, interval, options.acc_correlation))
+    mag_factor = float(correlated_sigma(1.0, K, interval, options.mag_correlation))
+    rest_factor = float(correlated_sigma(1.0, K, interval, options.rest_window))
+
+    # Initial values from the EKF.
+    ekf_R = quat_to_rot(initial.q_gb[kf])
+    ekf_kf_time = initial.extra["keyframe_time"]
+    ekf_bias = initial.extra["gyr_bias"]
+    blocks = np.minimum((t_kf - t_kf[0]) // BIAS_BLOCK, max(0, (t_kf[-1] - t_kf[0]) // BIAS_BLOCK - 1)).astype(int)
+    blocks = np.maximum(blocks, 0)
+    n_blocks = int(blocks.max()) + 1
+    resets = initial.extra["mag_offset_reset"]
+    segments = np.cumsum(resets, axis=0)                                   # (K, L)
+    off_hist = initial.extra["mag_offset_history"]
+
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for j in range(K):
+        values.insert(fo.orientation(j), gtsam.Rot3(ekf_R[j]))
+    for b in range(n_blocks):
+        values.insert(fo.gyr_bias(b), np.asarray(ekf_bias[np.searchsorted(blocks, b, side="right") - 1], float))
+    values.insert(fo.acc_bias(0), np.asarray(initial.extra["acc_bias"][-1], float))
+    B = np.asarray(initial.earth_field[-1] if np.ndim(initial.earth_field) == 2 else initial.earth_field, float)
+    values.insert(fo.earth_field(0), np.array([B[0], B[2]]))
+    for l in range(L):
+        values.insert(fo.mag_calibration(l), (initial.extra["mag_map"][l] - np.eye(3)).ravel())
+        for s in range(int(segments[-1, l]) + 1):
+            last = np.flatnonzero(segments[:, l] == s)[-1]
+            values.insert(fo.mag_offset(l, s), np.asarray(off_hist[last, l], float))
+
+    # Priors.
+    graph.add(gtsam.PriorFactorVector(fo.earth_field(0), np.array([B[0], B[2]]),
+                                      gtsam.noiseModel.Isotropic.Sigma(2, options.earth_field_sigma * inp.field_norm)))
+    graph.add(gtsam.PriorFactorVector(fo.acc_bias(0), np.zeros(3),
+                                      gtsam.noiseModel.Isotropic.Sigma(3, noise.acc_bias_initial)))
+    graph.add(gtsam.PriorFactorVector(fo.gyr_bias(0), np.zeros(3),
+                                      gtsam.noiseModel.Isotropic.Sigma(3, noise.gyr_bias_initial)))
+    for b in range(1, n_blocks):
+        graph.add(gtsam.BetweenFactorVector(fo.gyr_bias(b - 1), fo.gyr_bias(b), np.zeros(3),
+                                            gtsam.noiseModel.Isotropic.Sigma(3, noise.gyr_bias_walk * np.sqrt(BIAS_BLOCK))))
+    for l in range(L):
+        graph.add(gtsam.PriorFactorVector(fo.mag_calibration(l), np.zeros(9),
+                                          gtsam.noiseModel.Isotropic.Sigma(9, options.mag_map_sigma)))
+        for s in range(int(segments[-1, l]) + 1):
+            graph.add(gtsam.PriorFactorVector(fo.mag_offset(l, s), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
+                3, options.hard_iron_sigma * inp.field_norm)))
+
+    # Gyroscope chain.
+    params = gtsam.PreintegratedRotationParams()
+    params.setGyroscopeCovariance(np.eye(3) * noise.gyr_noise_density**2)
+    last_rate = np.zeros(3)
+    finite_gyr = np.all(np.isfinite(inp.gyr), axis=1)
+    last_rate[:] = inp.gyr[np.argmax(finite_gyr)]
+    for j in range(1, K):
+        i0, i1 = int(kf[j - 1]), int(kf[j])
+        bias_hat = values.atVector(fo.gyr_bias(int(blocks[j - 1])))
+        dR, J_b, C, _, _, _, _ = integrate_window(inp.gyr, inp.acc, inp.dt, bias_hat.copy(), i0, i1,
+                                                  inp.density_sq, last_rate)
+        C = C + np.eye(3) * 1e-12
+        pim = gtsam.PreintegratedAhrsMeasurements(params, bias_hat, float(inp.time[i1] - inp.time[i0]),
+                                                  gtsam.Rot3(dR), J_b, C)
+        graph.add(gtsam.AHRSFactor(fo.orientation(j - 1), fo.orientation(j), fo.gyr_bias(int(blocks[j - 1])), pim))
+
+    # Measurements at keyframes: centred windows.
+    half = max(1, int(round(0.5 * options.update_interval * inp.rate)))
+    starts = np.maximum(kf - half, 0)
+    ends = np.minimum(kf + half + 1, inp.n)
+    mean_bias = np.nanmean(ekf_bias, axis=0)
+    R_all = integrate_all(inp.gyr, inp.dt, mean_bias)
+    acc_mean, acc_count = rotated_means(inp.acc, R_all, kf, starts, ends)
+    bias_at = ekf_bias[np.clip(np.searchsorted(ekf_kf_time, inp.time, side="right") - 1, 0, len(ekf_bias) - 1)]
+    is_still = still(inp, options, inp.acc, inp.gyr, bias_at, float(noise.gyr_bias_walk**2 * BIAS_BLOCK), False)
+    acc_var = noise.acc_noise_density**2 * inp.rate
+    gyr_var = noise.gyr_noise_density**2 * inp.rate
+    a_bias = values.atVector(fo.acc_bias(0))
+    disturbed = initial.extra["mag_disturbed"]
+    unit_per_uT = 1.0 / uT_per_unit
+    mag_ok = np.all(np.isfinite(inp.mag), axis=2)
+    for j in range(K):
+        k = int(kf[j])
+        st = bool(is_still[k])
+        if st:
+            w = inp.gyr[starts[j]:ends[j]]
+            w = w[np.all(np.isfinite(w), axis=1)]
+            if w.shape[0]:
+                sigma = np.sqrt(options.zero_rate_sigma**2 + gyr_var / w.shape[0]) * rest_factor
+                graph.add(gtsam.PriorFactorVector(fo.gyr_bias(int(blocks[j])), w.mean(axis=0),
+                                                  gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
+        a = acc_mean[j]
+        if acc_count[j] > 0 and np.all(np.isfinite(a)):
+            dev = abs(np.linalg.norm(a - a_bias) - inp.gravity)
+            if dev < 0.5 * inp.gravity:
+                dyn = options.acc_still_sigma**2 if st else options.acc_motion_sigma**2 + dev**2
+                sigma = np.sqrt(acc_var / acc_count[j] + dyn) * acc_factor
+                graph.add(fo.gravity_factor(fo.orientation(j), fo.acc_bias(0), a, inp.gravity,
+                                            gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
+        for l in range(L):
+            if disturbed[j, l] or not mag_ok[k, l]:
+                continue
+            y = inp.mag[k, l]
+            Dl = values.atVector(fo.mag_calibration(l)).reshape(3, 3) + np.eye(3)
+            h_earth = Dl @ (inp.R_bl[l].T @ (ekf_R[j].T @ B))
+            sigma = float(magnetometer_sigma(h_earth, np.zeros(3), noise, unit_per_uT)) * mag_factor
+            model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K),
+                                                   gtsam.noiseModel.Isotropic.Sigma(3, sigma))
+            graph.add(fo.earth_field_factor(fo.orientation(j), fo.earth_field(0), fo.mag_calibration(l),
+                                            fo.mag_offset(l, int(segments[j, l])), y, inp.R_bl[l], model))
+
+    result = levenberg_marquardt(graph, values, max_iterations=max_iterations, verbose=verbose)
+    v = result.values
+    R_kf = np.array([v.atRot3(fo.orientation(j)).matrix() for j in range(K)])
+    gb = np.array([v.atVector(fo.gyr_bias(b)) for b in range(n_blocks)])
+    q, R_samples = _interpolate(inp, R_kf, gb[np.clip(blocks, 0, n_blocks - 1)])
+    cov_kf = _keyframe_covariances(graph, v, K)
+    idx = np.clip(np.searchsorted(kf, np.arange(inp.n), side="left"), 0, K - 1)
+    b = v.atVector(fo.earth_field(0))
+    offsets = [np.array([v.atVector(fo.mag_offset(l, s)) for s in range(int(segments[-1, l]) + 1)]) for l in range(L)]
+    elapsed = _time.perf_counter() - clock
+    return Estimate(
+        time=inp.time.copy(), p_tb=None, v_tb=None, q_bt=None, q_gb=q, method="smoother",
+        earth_field=np.array([b[0], 0.0, b[1]]), cov_q_gb=cov_kf[idx],
+        extra={"gyr_bias": gb, "acc_bias": v.atVector(fo.acc_bias(0)),
+               "mag_offset": np.array([o[-1] for o in offsets]),
+               "mag_map": np.array([v.atVector(fo.mag_calibration(l)).reshape(3, 3) + np.eye(3) for l in range(L)])},
+        attrs={"estimator": "orientation-smoother", "magnetometers": list(inp.mags), "iterations": result.iterations,
+               "initial_cost": float(result.initial_cost), "final_cost": float(result.final_cost),
+               "converged": bool(result.converged), "keyframes": int(K), "smoother_seconds": float(elapsed)},
+    )
+
+
+def _interpolate(inp, R_kf, bias_kf):
+    """Orientation of every sample: preintegrated from the keyframe before, its mismatch at the next spread linearly."""
+    kf = inp.keyframes
+    R = np.zeros((inp.n, 3, 3))
+    last_rate = np.zeros(3)
+    last_rate[:] = inp.gyr[np.argmax(np.all(np.isfinite(inp.gyr), axis=1))]
+    R[kf[0]] = R_kf[0]
+    for j in range(1, kf.shape[0]):
+        i0, i1 = int(kf[j - 1]), int(kf[j])
+        dR, _, _, dR_seq, _, _, _ = integrate_window(inp.gyr, inp.acc, inp.dt, np.asarray(bias_kf[j - 1], float),
+                                                     i0, i1, inp.density_sq, last_rate)
+        mismatch = _log((R_kf[j - 1] @ dR).T @ R_kf[j])
+        for m in range(1, i1 - i0 + 1):
+            E, _ = _exp(mismatch * (m / (i1 - i0)))
+            R[i0 + m] = R_kf[j - 1] @ dR_seq[m] @ E
+    return rot_to_quat(R), R
+
+
+def _log(R):
+    """Rotation vector of a rotation matrix (angles below pi)."""
+    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    th = np.arccos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return 0.5 * w if th < 1e-8 else th / (2.0 * np.sin(th)) * w
+
+
+def _keyframe_covariances(graph, values, K):
+    """Marginal covariance of each keyframe's rotation, from the graph linearised from Python."""
+    gfg = graph.linearize(values)
+    marginals = gtsam.Marginals(gfg, values)
+    return np.array([marginals.marginalCovariance(fo.orientation(j)) for j in range(K)])
