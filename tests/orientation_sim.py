@@ -18,8 +18,13 @@ def _exp(phi):
     return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * K @ K
 
 
-def trunk_recording(duration=60.0, rate=100.0, seed=0, noise=True, offset=(0.0, 0.0, 0.0), gyr_bias=(0.0, 0.0, 0.0)):
-    """Smooth random rotation with rests at the start; exact or noisy gyro/acc/mag; a hard-iron offset."""
+def trunk_recording(duration=60.0, rate=100.0, seed=0, noise=True, offset=(0.0, 0.0, 0.0), gyr_bias=(0.0, 0.0, 0.0),
+                    timing="preceding"):
+    """Smooth random rotation with rests at the start; exact or noisy gyro/acc/mag; a hard-iron offset.
+
+    ``timing``: the gyroscope sample is the mean rate over the period ending at it (``"preceding"``)
+    or the rate at its instant (``"instant"``, integrated by the trapezoid).
+    """
     rng = np.random.default_rng(seed)
     n = int(duration * rate)
     t = np.arange(n) / rate
@@ -34,8 +39,8 @@ def trunk_recording(duration=60.0, rate=100.0, seed=0, noise=True, offset=(0.0, 
     R[0] = _exp(np.array([0.1, -0.2, 0.7]))
     dt = 1.0 / rate
     for k in range(n - 1):
-        # Rate held over the step, as the estimators assume.
-        R[k + 1] = R[k] @ _exp(w[k] * dt)
+        step = w[k + 1] if timing == "preceding" else 0.5 * (w[k] + w[k + 1])
+        R[k + 1] = R[k] @ _exp(step * dt)
     g = 9.81
     acc = np.einsum("nji,j->ni", R, [0.0, 0.0, g])
     mag = np.einsum("nji,j->ni", R, B_UT) + np.asarray(offset)

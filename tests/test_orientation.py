@@ -10,9 +10,9 @@ import pytest
 
 from factors import orientation as fo
 from fgtrack import InputError
-from fgtrack.models.earth_field import earth_field_reading
+from fgtrack.models.segment import earth_field_reading, velocity_increment
 from fgtrack.orientation import OrientationOptions, mems_noise, run_orientation_ekf, run_orientation_smoother
-from fgtrack.orientation.preintegration import _exp, integrate_window
+from fgtrack.orientation.preintegration import PRECEDING, _exp, integrate_window
 from orientation_sim import rms_errors, trunk_recording
 
 RNG = np.random.default_rng(3)
@@ -51,6 +51,21 @@ def test_earth_field_reading_jacobians_match_numerical_differences_on_the_manifo
     np.testing.assert_allclose(H_D, num_D, atol=1e-6)
 
 
+def test_velocity_increment_jacobians_match_numerical_differences_on_the_manifold():
+    R = _rand_rot(RNG)
+    f, b = RNG.normal(size=3) * 5, RNG.normal(size=3) * 0.1
+    dv, H_th, H_b = velocity_increment(R, f, b, 9.81, 0.05)
+    np.testing.assert_allclose(dv, (R @ (f - b) - [0, 0, 9.81]) * 0.05, atol=1e-12)
+    eps = 1e-6
+    num_th = np.column_stack([(velocity_increment(R @ _exp(eps * e)[0], f, b, 9.81, 0.05)[0]
+                               - velocity_increment(R @ _exp(-eps * e)[0], f, b, 9.81, 0.05)[0]) / (2 * eps)
+                              for e in np.eye(3)])
+    num_b = np.column_stack([(velocity_increment(R, f, b + eps * e, 9.81, 0.05)[0]
+                              - velocity_increment(R, f, b - eps * e, 9.81, 0.05)[0]) / (2 * eps) for e in np.eye(3)])
+    np.testing.assert_allclose(H_th, num_th, atol=1e-8)
+    np.testing.assert_allclose(H_b, num_b, atol=1e-8)
+
+
 def test_preintegration_bias_jacobian_matches_numerical_differences():
     n = 30
     gyr = RNG.normal(size=(n, 3))
@@ -58,9 +73,10 @@ def test_preintegration_bias_jacobian_matches_numerical_differences():
     dt = np.full(n, 0.01)
     b = np.array([0.01, -0.02, 0.03])
     dens = np.full(n, 1e-6)
-    dR, J_b, C, *_ = integrate_window(gyr, acc, dt, b, 0, n - 1, dens, np.zeros(3))
+    dR, J_b, C, *_ = integrate_window(gyr, acc, dt, b, 0, n - 1, dens, np.zeros(3), PRECEDING)
     eps = 1e-6
-    num = np.column_stack([_log(dR.T @ integrate_window(gyr, acc, dt, b + eps * e, 0, n - 1, dens, np.zeros(3))[0])
+    num = np.column_stack([_log(dR.T @ integrate_window(gyr, acc, dt, b + eps * e, 0, n - 1, dens, np.zeros(3),
+                                                            PRECEDING)[0])
                            / eps for e in np.eye(3)])
     np.testing.assert_allclose(J_b, num, atol=1e-6)
     assert np.all(np.linalg.eigvalsh(C) > 0)
@@ -120,6 +136,21 @@ def test_gravity_factor_jacobians_shapes_and_values():
         np.testing.assert_allclose(a, b, atol=1e-6)
 
 
+def test_velocity_factor_jacobians_shapes_and_values():
+    v = gtsam.Values()
+    v.insert(fo.orientation(1), gtsam.Rot3(_rand_rot(RNG)))
+    v.insert(fo.trunk_vel(0), RNG.normal(size=3))
+    v.insert(fo.trunk_vel(1), RNG.normal(size=3))
+    v.insert(fo.acc_bias(0), 0.1 * RNG.normal(size=3))
+    f = fo.velocity_factor(fo.orientation(1), fo.trunk_vel(0), fo.trunk_vel(1), fo.acc_bias(0), RNG.normal(size=3) * 5,
+                           9.81, 0.04, gtsam.noiseModel.Unit.Create(3))
+    ana = _analytic_factor_jacobians(f, v)
+    num = _numerical_factor_jacobians(f, v)
+    assert [a.shape for a in ana] == [(3, 3)] * 4
+    for a, b in zip(ana, num):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+
+
 def _ideal_options():
     return OrientationOptions(noise=dataclasses.replace(mems_noise(), gyr_scale_sigma=0.0), noise_from_data=False)
 
@@ -141,6 +172,14 @@ def test_ekf_noise_free_matches_truth(noise_free):
     np.testing.assert_allclose(est.extra["gyr_bias"][-1], [0.003, -0.002, 0.004], atol=2e-4)
     assert est.q_gb.shape == (noise_free.n, 4) and est.cov_q_gb.shape == (noise_free.n, 3, 3)
     assert est.p_tb is None and est.q_bt is None
+
+
+def test_ekf_noise_free_with_instant_gyro_samples():
+    rec = trunk_recording(duration=30.0, noise=False, timing="instant")
+    opt = dataclasses.replace(_ideal_options(), gyr_timing="instant")
+    assert rms_errors(run_orientation_ekf(rec, opt).q_gb, rec.reference.q_gb)[0] < 0.1
+    # The other timing model lags by half a sample: a measurable error.
+    assert rms_errors(run_orientation_ekf(rec, _ideal_options()).q_gb, rec.reference.q_gb)[0] > 0.1
 
 
 def test_ekf_noisy_within_one_degree(noisy):
@@ -169,6 +208,8 @@ def test_bad_input_is_refused_with_input_error(noise_free):
         run_orientation_ekf(short)
     with pytest.raises(InputError, match="magnetometers"):
         run_orientation_ekf(noise_free, OrientationOptions(magnetometers=(1,)))
+    with pytest.raises(InputError, match="gyr_timing"):
+        run_orientation_ekf(noise_free, OrientationOptions(gyr_timing="late"))
     with pytest.raises(InputError, match="update_interval"):
         run_orientation_smoother(noise_free, OrientationOptions(update_interval=0.0))
     lost = dataclasses.replace(noise_free, mag=np.full_like(noise_free.mag, np.nan))

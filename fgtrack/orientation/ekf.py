@@ -1,7 +1,8 @@
 """Causal error-state EKF of a body segment's global orientation (an IMU with rigidly mounted magnetometers).
 
 State: ``R_gb`` (error ``theta``, right perturbation, frame b), gyroscope bias
-``b_g``, accelerometer bias ``b_a``, the earth field ``B_g = (B_x, 0, B_z)``
+``b_g``, accelerometer bias ``b_a``, the earth field ``B_g = (B_x, 0, B_z)``,
+the velocity ``v_g``
 (the heading gauge: frame g's x axis is the horizontal field) and per
 magnetometer l its hard-iron offset ``o_l`` and calibration map ``D_l``
 (row-major). Between updates the gyroscope is preintegrated sample by sample
@@ -9,14 +10,21 @@ magnetometer l its hard-iron offset ``o_l`` and calibration map ``D_l``
 ``update_interval`` the filter takes
 
 - a zero-rate update of the gyroscope bias while the unit is still (causal GLRT),
-- the accelerometer averaged over the interval as gravity (inclination,
-  :func:`fgtrack.models.inertial.inclination_model`), its noise raised with
-  the evidence of linear acceleration,
-- each magnetometer through :func:`fgtrack.models.earth_field.earth_field_reading`,
-  unless its reading fails the heading-free disturbance test (norm and dip
-  against the estimated field, with the estimate's uncertainty); after a
-  disturbance the magnetometer is used again once it has passed the test for
-  ``undisturbed_time``; meanwhile the gyroscope carries the heading.
+- the velocity in g, integrated from the accelerometer
+  (:func:`fgtrack.models.segment.velocity_increment`), as zero
+  while still and as bounded (``velocity_sigma``) in motion: a wrong
+  inclination makes it grow, so the linear acceleration averages out,
+- while still, the accelerometer averaged over the interval as gravity
+  (:func:`fgtrack.models.inertial.inclination_model`),
+- each magnetometer through :func:`fgtrack.models.segment.earth_field_reading`,
+  unless its reading fails either disturbance test: the heading-free one (norm
+  and dip against the estimated field, with the estimate's uncertainty) or
+  the field-change one (the reading against a trusted reading of the last
+  ``reference_interval`` rotated by the gyroscope: offset-free, it sees a
+  field that changes while the body does not turn). A failure lasting
+  ``undisturbed_time`` means the board's own field changed (a magnet attached
+  or removed): the offset is learned afresh. Meanwhile the gyroscope carries
+  the heading.
 """
 
 from __future__ import annotations
@@ -26,7 +34,7 @@ import time as _time
 import numpy as np
 from scipy.stats import chi2
 
-from fgtrack.models.earth_field import earth_field_reading
+from fgtrack.models.segment import earth_field_reading, velocity_increment
 from fgtrack.models.inertial import inclination_model
 from fgtrack.models.noise import correlated_sigma, magnetometer_sigma
 from fgtrack.orientation.inputs import OrientationInputs, initial_orientation, prepare, still
@@ -35,13 +43,20 @@ from fgtrack.orientation.preintegration import _exp, integrate_window
 from fgtrack.rotations import rot_to_quat
 from fgtrack.types import Estimate
 
-_TH, _BG, _BA, _B = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 11)
+_TH, _BG, _BA, _B, _V = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 11), slice(11, 14)
 _EZ = np.array([0.0, 0.0, 1.0])
 
 
 def _mag_slices(l: int) -> tuple[slice, slice]:
-    base = 11 + 12 * l
+    base = 14 + 12 * l
     return slice(base, base + 3), slice(base + 3, base + 12)
+
+
+class _Reference:
+    """A trusted magnetometer reading, the orientation then, and the gyroscope's rotation variance since."""
+
+    def __init__(self, y, R, time):
+        self.y, self.R, self.time, self.rot_var = y.copy(), R.copy(), float(time), 0.0
 
 
 class _Filter:
@@ -50,7 +65,7 @@ class _Filter:
     def __init__(self, inp: OrientationInputs, options: OrientationOptions, uT_per_unit: float):
         self.inp, self.options, self.uT_per_unit = inp, options, uT_per_unit
         L = inp.n_mag
-        self.dim = 11 + 12 * L
+        self.dim = 14 + 12 * L
         R0, B0 = initial_orientation(inp)
         self.R = R0
         self.x = np.zeros(self.dim)
@@ -62,6 +77,7 @@ class _Filter:
         P[_BG, _BG] = np.eye(3) * noise.gyr_bias_initial**2
         P[_BA, _BA] = np.eye(3) * noise.acc_bias_initial**2
         P[_B, _B] = np.eye(2) * (options.earth_field_sigma * inp.field_norm) ** 2
+        P[_V, _V] = np.eye(3) * options.velocity_sigma**2
         for l in range(L):
             so, sd = _mag_slices(l)
             self.x[sd] = np.eye(3).ravel()
@@ -106,6 +122,15 @@ class _Filter:
         self.R = self.R @ E
         self.x[3:] += dx[3:]
 
+    def propagate_velocity(self, f_mean, T, acc_var_mean):
+        """Strapdown velocity over the interval from the mean specific force ``f_mean`` in the frame at its end."""
+        dv, G_th, G_ba = velocity_increment(self.R, f_mean, self.x[_BA].copy(), self.inp.gravity, T)
+        self.x[_V] += dv
+        P = self.P
+        P[_V, :] += G_th @ P[_TH, :] + G_ba @ P[_BA, :]
+        P[:, _V] += P[:, _TH] @ G_th.T + P[:, _BA] @ G_ba.T
+        P[_V, _V] += np.eye(3) * acc_var_mean * T * T
+
     def reset_offset(self, l: int, var: float):
         """Forget magnetometer l's hard-iron offset: prior variance ``var`` per axis, no correlations."""
         so, _ = _mag_slices(l)
@@ -136,7 +161,7 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
         ``q_gb`` (N, 4), ``cov_q_gb`` (N, 3, 3) [rad^2], ``earth_field`` (N, 3);
         no relative pose. ``extra``: at the update instants ``keyframe_time``,
         ``gyr_bias``, ``acc_bias``, ``mag_disturbed`` and ``mag_offset_reset``
-        (K, L; the offset was learned afresh), ``mag_offset_history`` (K, L, 3); the final
+        (K, L; the offset was learned afresh), ``mag_offset_history`` (K, L, 3), ``velocity`` (K, 3) in g; the final
         ``mag_offset`` (L, 3) and ``mag_map`` (L, 3, 3).
 
     Raises
@@ -154,6 +179,7 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
     acc_factor = float(correlated_sigma(1.0, K, interval, options.acc_correlation))
     mag_factor = float(correlated_sigma(1.0, K, interval, options.mag_correlation))
     rest_factor = float(correlated_sigma(1.0, K, interval, options.rest_window))
+    velocity_factor = float(correlated_sigma(1.0, K, interval, options.velocity_correlation))
     gate = chi2.isf(options.disturbance_probability, 2)
     acc_var = inp.noise.acc_noise_density**2 * inp.rate
     gyr_var = inp.noise.gyr_noise_density**2 * inp.rate
@@ -167,7 +193,11 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
     disturbed = np.zeros((K, L), dtype=bool)
     resets = np.zeros((K, L), dtype=bool)
     kf_offset = np.zeros((K, L, 3))
+    kf_velocity = np.zeros((K, 3))
     fail_since = np.full(L, np.inf)
+    refs = [None] * L
+    gate_change = chi2.isf(options.disturbance_probability, 3)
+    noise_floor = inp.noise.mag_noise_uT * unit_per_uT
     last_rate = np.zeros(3)
     finite_gyr = np.all(np.isfinite(inp.gyr), axis=1)
     if np.any(finite_gyr):
@@ -185,14 +215,16 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
             if w.shape[0]:
                 var = (options.zero_rate_sigma**2 + gyr_var / w.shape[0]) * rest_factor**2
                 f.update(w.mean(axis=0) - f.x[_BG], [_BG], [np.eye(3)], np.full(3, var))
-        # Gravity.
-        if n_acc > 0 and np.all(np.isfinite(acc_mean)):
-            dev = abs(np.linalg.norm(acc_mean - f.x[_BA]) - inp.gravity)
-            if dev < 0.5 * inp.gravity:
-                dyn = options.acc_still_sigma**2 if is_still else options.acc_motion_sigma**2 + dev**2
-                var = (acc_var / n_acc + dyn) * acc_factor**2
-                h, H_th, _, H_b = inclination_model(f.R, inp.gravity, bias=f.x[_BA], jacobians=True)
-                f.update(acc_mean - h, [_TH, _BA], [H_th, H_b], np.full(3, var))
+        # Velocity: zero while still; otherwise bounded (a body segment does not travel far).
+        if is_still:
+            f.update(-f.x[_V], [_V], [np.eye(3)], np.full(3, (options.still_velocity_sigma * rest_factor) ** 2))
+        else:
+            f.update(-f.x[_V], [_V], [np.eye(3)], np.full(3, (options.velocity_sigma * velocity_factor) ** 2))
+        # Gravity while still.
+        if is_still and n_acc > 0 and np.all(np.isfinite(acc_mean)):
+            var = (acc_var / n_acc + options.acc_still_sigma**2) * acc_factor**2
+            h, H_th, _, H_b = inclination_model(f.R, inp.gravity, bias=f.x[_BA], jacobians=True)
+            f.update(acc_mean - h, [_TH, _BA], [H_th, H_b], np.full(3, var))
         # Magnetometers.
         for l in range(L):
             y = None
@@ -215,7 +247,22 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
             U = _orthonormal_complement(d)
             zu = U.T @ z
             stat = float(zu @ np.linalg.solve(U.T @ S @ U, zu))
-            if stat > gate:
+            # The reading predicted from a recent trusted one, rotated by the gyroscope: the offset
+            # is constant in the sensor frame, so a field that changes without a turn is no earth field.
+            ref = refs[l]
+            if ref is None:
+                ref = refs[l] = _Reference(y, f.R, inp.time[k])
+            o = f.x[so]
+            dR_ref = ref.R.T @ f.R
+            M = D @ inp.R_bl[l].T @ dR_ref.T @ inp.R_bl[l] @ np.linalg.inv(D)
+            e = y - (o + M @ (ref.y - o))
+            A = np.eye(3) - M
+            angle = float(np.arccos(np.clip((np.trace(dR_ref) - 1.0) / 2.0, -1.0, 1.0)))
+            var_e = (2.0 * noise_floor**2 + (inp.noise.mag_earth_relative * angle) ** 2 * float(h @ h)
+                     + float(h @ h) * ref.rot_var)
+            S_e = A @ f.P[so, so] @ A.T + np.eye(3) * var_e
+            stat_e = float(e @ np.linalg.solve(S_e, e))
+            if stat > gate or stat_e > gate_change:
                 disturbed[j, l] = True
                 if not np.isfinite(fail_since[l]):
                     fail_since[l] = inp.time[k]
@@ -223,12 +270,14 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
                     continue
                 # A lasting change: the board's own field changed (a magnet attached or removed) or a
                 # field source is near. Learn the offset afresh; the gyroscope holds the heading meanwhile.
-                f.reset_offset(l, (options.hard_iron_sigma * inp.field_norm) ** 2)
+                f.reset_offset(l, (options.hard_iron_change_sigma * inp.field_norm) ** 2)
                 resets[j, l] = True
                 fail_since[l] = np.inf
-                S = f.innovation_covariance(cols, blocks, np.full(3, sigma**2))
+                refs[l] = _Reference(y, f.R, inp.time[k])
             else:
                 fail_since[l] = np.inf
+                if inp.time[k] - ref.time >= options.reference_interval:
+                    refs[l] = _Reference(y, f.R, inp.time[k])
             f.update(z, cols, blocks, np.full(3, (sigma * mag_factor) ** 2))
 
     def record(k_from: int, k_to: int, R_start, P_th, P_thb, P_b, dR_seq, J_seq, cov_seq):
@@ -247,17 +296,23 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
     for j in range(1, K):
         i0, i1 = int(kf[j - 1]), int(kf[j])
         dR, J_b, C, dR_seq, J_seq, cov_seq, acc_mean = integrate_window(
-            inp.gyr, inp.acc, inp.dt, f.x[_BG].copy(), i0, i1, inp.density_sq, last_rate)
+            inp.gyr, inp.acc, inp.dt, f.x[_BG].copy(), i0, i1, inp.density_sq, last_rate, inp.timing)
         R_start = f.R
         P_th, P_thb, P_b = f.P[_TH, _TH].copy(), f.P[_TH, _BG].copy(), f.P[_BG, _BG].copy()
         record(i0 + 1, i1, R_start, P_th, P_thb, P_b, dR_seq[1:], J_seq[1:], cov_seq[1:])
         f.R = R_start @ dR
         f.propagate(dR, J_b, C, inp.time[i1] - inp.time[i0])
+        for ref in refs:
+            if ref is not None:
+                ref.rot_var += float(np.trace(C)) / 3.0
         n_acc = int(np.count_nonzero(np.all(np.isfinite(inp.acc[i0 + 1:i1 + 1]), axis=1)))
+        if n_acc:
+            f.propagate_velocity(acc_mean, inp.time[i1] - inp.time[i0], acc_var / n_acc)
         measure(j, i1, acc_mean, n_acc, i0)
         q_R[i1], cov[i1], field[i1] = f.R, f.P[_TH, _TH], f.B_g
         kf_bias[j], kf_acc_bias[j] = f.x[_BG], f.x[_BA]
         kf_offset[j] = [f.x[_mag_slices(l)[0]] for l in range(L)]
+        kf_velocity[j] = f.x[_V]
 
     offsets = np.array([f.x[_mag_slices(l)[0]] for l in range(L)])
     maps = np.array([f.x[_mag_slices(l)[1]].reshape(3, 3) for l in range(L)])
@@ -267,6 +322,7 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
         earth_field=field, cov_q_gb=cov,
         extra={"keyframe_time": inp.time[kf], "gyr_bias": kf_bias, "acc_bias": kf_acc_bias,
                "mag_disturbed": disturbed, "mag_offset_reset": resets, "mag_offset_history": kf_offset,
+               "velocity": kf_velocity,
                "mag_offset": offsets, "mag_map": maps},
         attrs={"estimator": "orientation-ekf", "magnetometers": list(inp.mags),
                "update_interval": float(interval), "ekf_seconds": float(elapsed),

@@ -12,6 +12,7 @@ from fgtrack.errors import InputError
 from fgtrack.models.noise import NoiseParameters, turn_noise_density, white_noise_sigma
 from fgtrack.models.stillness import GlrtOptions, detect_still, glrt_threshold
 from fgtrack.orientation.options import OrientationOptions
+from fgtrack.orientation.preintegration import INSTANT, PRECEDING
 from fgtrack.rotations import quat_to_rot
 
 #: Fewest samples a recording must have.
@@ -44,6 +45,8 @@ class OrientationInputs:
         Sample indices of the update instants / keyframes (first and last sample included).
     rest_samples : int
         Samples in the stillness detector's window.
+    timing : int
+        Gyroscope sample timing code (:mod:`fgtrack.orientation.preintegration`).
     """
 
     time: np.ndarray
@@ -60,6 +63,7 @@ class OrientationInputs:
     density_sq: np.ndarray
     keyframes: np.ndarray
     rest_samples: int = 3
+    timing: int = 1
 
     @property
     def n(self) -> int:
@@ -105,15 +109,21 @@ def prepare(rec, options: OrientationOptions) -> OrientationInputs:
     if not np.all(np.diff(time) > 0):
         raise InputError("/time: not strictly increasing")
     for name, value, lo in (("update_interval", options.update_interval, 0.0),
-                            ("acc_motion_sigma", options.acc_motion_sigma, 0.0),
+                            ("velocity_sigma", options.velocity_sigma, 0.0),
+                            ("velocity_correlation", options.velocity_correlation, 0.0),
+                            ("still_velocity_sigma", options.still_velocity_sigma, 0.0),
                             ("acc_still_sigma", options.acc_still_sigma, 0.0),
                             ("hard_iron_sigma", options.hard_iron_sigma, 0.0),
+                            ("hard_iron_change_sigma", options.hard_iron_change_sigma, 0.0),
                             ("mag_map_sigma", options.mag_map_sigma, 0.0),
                             ("earth_field_sigma", options.earth_field_sigma, 0.0),
                             ("zero_rate_sigma", options.zero_rate_sigma, 0.0),
-                            ("rest_window", options.rest_window, 0.0)):
+                            ("rest_window", options.rest_window, 0.0),
+                            ("reference_interval", options.reference_interval, 0.0)):
         if not (np.isfinite(value) and value > lo):
             raise InputError(f"OrientationOptions.{name} = {value!r}: must be a positive number")
+    if options.gyr_timing not in ("preceding", "instant"):
+        raise InputError(f"OrientationOptions.gyr_timing = {options.gyr_timing!r}: expected 'preceding' or 'instant'")
     if not 0.0 < options.disturbance_probability < 1.0:
         raise InputError(f"OrientationOptions.disturbance_probability = {options.disturbance_probability!r}: "
                          "must be in (0, 1)")
@@ -146,6 +156,7 @@ def prepare(rec, options: OrientationOptions) -> OrientationInputs:
                             mags=mags, rate=rate, gravity=float(rec.setup.gravity), field_norm=field_norm,
                             noise=noise, density_sq=density_sq, keyframes=keyframes.astype(np.int64))
     out.rest_samples = max(3, int(round(options.rest_window * rate)))
+    out.timing = INSTANT if options.gyr_timing == "instant" else PRECEDING
     return out
 
 
@@ -199,7 +210,10 @@ def _noise_from_data(options, gyr, acc, mag, rate, uT_per_unit) -> NoiseParamete
     a = white_noise_sigma(acc[:, None, :])[0]
     if np.isfinite(a):
         changes["acc_noise_density"] = max(noise.acc_noise_density, a / sqrt_rate)
-    m = white_noise_sigma(mag)
+    # A magnetometer resampled from a slower output rate (linear interpolation) shows no second
+    # differences between its own samples: measure also at the strides of outputs down to 100 Hz.
+    strides = range(1, max(1, int(round(0.01 * rate))) + 1)
+    m = np.nanmax(np.array([white_noise_sigma(mag[::d]) for d in strides]), axis=0)
     m = m[np.isfinite(m)]
     if m.size:
         changes["mag_noise_uT"] = max(noise.mag_noise_uT, float(m.max()) * uT_per_unit)

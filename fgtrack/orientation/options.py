@@ -51,22 +51,34 @@ class OrientationOptions:
         Time between measurement updates (EKF) and keyframes (smoother); the
         gyroscope is integrated at every sample in between and the
         accelerometer averaged over the interval.
-    acc_motion_sigma : float, m/s^2
-        Linear acceleration of a moving body that the inclination measurement
-        must tolerate (1-sigma per axis); it is added, with the deviation of
-        the specific force's norm from gravity, to the accelerometer noise.
+    velocity_sigma : float, m/s
+        Speed of a body segment (1-sigma per axis, in frame g). The
+        accelerometer enters through the strapdown velocity: a segment does
+        not travel far, so its velocity stays bounded, and a wrong inclination
+        would make it grow by ``g sin(error)`` per second. This averages the
+        linear acceleration out over seconds (its integral is bounded), where
+        treating each reading as gravity would not.
+    velocity_correlation : float, s
+        Correlation time of the velocity (a movement's duration):
+        consecutive pseudo-measurements share one error
+        (:func:`fgtrack.models.noise.correlated_sigma`).
+    still_velocity_sigma : float, m/s
+        Velocity of a unit declared still.
     acc_still_sigma : float, m/s^2
-        The same while the unit is still (sway, tremor, table vibration).
+        Linear acceleration of a still unit (sway, tremor, table vibration):
+        while still the accelerometer is also taken as gravity.
     acc_correlation : float, s
-        Correlation time of the linear acceleration: consecutive updates share
-        one error (:func:`fgtrack.models.noise.correlated_sigma`).
+        Correlation time of a still unit's residual acceleration.
     mag_correlation : float, s
         Correlation time of the magnetometer's model error (it changes as the
         body turns).
     hard_iron_sigma : float
         Prior 1-sigma of each magnetometer's hard-iron offset per axis,
-        relative to the earth field's norm (a magnet or magnetised part on the
-        board can exceed the earth field).
+        relative to the earth field's norm: what a calibration leaves (the
+        recording's /mag is calibrated).
+    hard_iron_change_sigma : float
+        The same after the board's own field changed (a magnet or magnetised
+        part attached: it can exceed the earth field).
     mag_map_sigma : float
         Prior 1-sigma of each entry of a magnetometer's residual calibration map.
     earth_field_sigma : float
@@ -80,25 +92,37 @@ class OrientationOptions:
         False-alarm probability of the heading-free magnetic disturbance test
         (norm and dip of a reading against the estimated earth field).
     undisturbed_time : float, s
-        After a disturbance, a magnetometer is used again only when its
-        readings have passed the test this long.
+        A magnetometer that fails the disturbance tests this long is taken to
+        have a new hard-iron offset (learned afresh).
+    reference_interval : float, s
+        Age at which the field-change test's trusted reading is renewed.
     initial_inclination_sigma, initial_heading_sigma : float, rad
+    gyr_timing : str
+        ``"preceding"``: a gyroscope sample is the mean rate over the sample
+        period that ends at it (what a MEMS IMU's averaging and decimating
+        output filter delivers; default); ``"instant"``: the rate at the
+        sample's instant (a simulator's ideal samples).
     """
 
     noise: NoiseParameters = field(default_factory=mems_noise)
     noise_from_data: bool = True
     magnetometers: tuple | None = None
     update_interval: float = 1.0 / 30.0
-    acc_motion_sigma: float = 2.0
+    velocity_sigma: float = 0.5
+    velocity_correlation: float = 1.0
+    still_velocity_sigma: float = 0.01
     acc_still_sigma: float = 0.05
     acc_correlation: float = 0.3
     mag_correlation: float = 1.0
-    hard_iron_sigma: float = 1.0
+    hard_iron_sigma: float = 0.05
+    hard_iron_change_sigma: float = 1.0
     mag_map_sigma: float = 0.02
     earth_field_sigma: float = 0.2
     zero_rate_sigma: float = np.deg2rad(0.1)
     rest_window: float = 0.2
     disturbance_probability: float = 1e-3
     undisturbed_time: float = 0.5
+    reference_interval: float = 2.0
     initial_inclination_sigma: float = np.deg2rad(5.0)
     initial_heading_sigma: float = np.deg2rad(30.0)
+    gyr_timing: str = "preceding"

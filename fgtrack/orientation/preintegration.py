@@ -1,6 +1,11 @@
 """Gyroscope preintegration between keyframes, compiled with numba (the per-sample loop of both estimators).
 
-Sample k's rate is held from ``t_k`` to ``t_{k+1}``: ``R_{k+1} = R_k Exp((w_k - b) dt_k)``.
+How a sample relates to the rate between samples is the sensor's: either the
+rate at its instant (a simulator; integrated by the trapezoid,
+``R_{k+1} = R_k Exp(((w_k + w_{k+1}) / 2 - b) dt_k)``) or the mean over the
+sample period ending at it (a MEMS output filter that averages and decimates;
+``R_{k+1} = R_k Exp((w_{k+1} - b) dt_k)``). The two differ by half a sample,
+about a degree at 10 rad/s and 285 Hz.
 Between keyframes i and j the preintegrated rotation ``dR_ij``, its Jacobian
 w.r.t. the gyroscope bias and its noise covariance follow Forster et al.
 (2017, "On-manifold preintegration"): with right perturbations,
@@ -38,8 +43,31 @@ def _exp(phi):
     return R, Jr
 
 
+#: Sample timing codes of :func:`integrate_window` and :func:`integrate_all` (see ``OrientationOptions.gyr_timing``).
+INSTANT, PRECEDING = 0, 1
+
+
 @njit(cache=True)
-def integrate_window(gyr, acc, dt, bias, start, end, density_sq, last_rate):
+def _step_rate(gyr, k, last_rate, timing):
+    """Mean rate over ``[t_k, t_k+1]``; a lost sample is replaced by the last valid rate (updated in place).
+
+    ``timing`` INSTANT: samples are rates at their instants (trapezoid of
+    samples k and k+1); PRECEDING: sample k+1 is the mean over the period
+    that ends at it (a sensor's decimation filter).
+    """
+    w = gyr[k]
+    if np.isfinite(w[0]) and np.isfinite(w[1]) and np.isfinite(w[2]):
+        last_rate[:] = w
+    a = last_rate.copy()
+    if k + 1 < gyr.shape[0]:
+        w1 = gyr[k + 1]
+        if np.isfinite(w1[0]) and np.isfinite(w1[1]) and np.isfinite(w1[2]):
+            return 0.5 * (a + w1) if timing == INSTANT else w1.copy()
+    return a
+
+
+@njit(cache=True)
+def integrate_window(gyr, acc, dt, bias, start, end, density_sq, last_rate, timing):
     """Preintegrate samples ``start .. end-1`` and average the accelerometer in the frame at ``end``.
 
     Parameters
@@ -57,6 +85,8 @@ def integrate_window(gyr, acc, dt, bias, start, end, density_sq, last_rate):
         plus turn noise).
     last_rate : (3,) array, rad/s
         Rate to hold if ``gyr[start]`` is lost; updated in place.
+    timing : int
+        :data:`INSTANT` or :data:`PRECEDING` (how a sample relates to the rate over time).
 
     Returns
     -------
@@ -82,10 +112,7 @@ def integrate_window(gyr, acc, dt, bias, start, end, density_sq, last_rate):
     dR_seq[0] = dR
     for m in range(n):
         k = start + m
-        w = gyr[k]
-        if np.isfinite(w[0]) and np.isfinite(w[1]) and np.isfinite(w[2]):
-            last_rate[:] = w
-        phi = (last_rate - bias) * dt[k]
+        phi = (_step_rate(gyr, k, last_rate, timing) - bias) * dt[k]
         E, Jr = _exp(phi)
         Et = E.T
         C = Et @ C @ E + (density_sq[k] * dt[k]) * (Jr @ Jr.T)
@@ -107,7 +134,7 @@ def integrate_window(gyr, acc, dt, bias, start, end, density_sq, last_rate):
 
 
 @njit(cache=True)
-def integrate_all(gyr, dt, bias):
+def integrate_all(gyr, dt, bias, timing):
     """Dead-reckoned orientation of every sample relative to the first, (N, 3, 3).
 
     Used to rotate samples around a keyframe into its frame (windows of a few
@@ -119,10 +146,7 @@ def integrate_all(gyr, dt, bias):
     rate = np.zeros(3)
     out[0] = R
     for k in range(n - 1):
-        w = gyr[k]
-        if np.isfinite(w[0]) and np.isfinite(w[1]) and np.isfinite(w[2]):
-            rate[:] = w
-        E, _ = _exp((rate - bias) * dt[k])
+        E, _ = _exp((_step_rate(gyr, k, rate, timing) - bias) * dt[k])
         R = R @ E
         out[k + 1] = R
     return out

@@ -3,13 +3,14 @@
 Keyframes every ``update_interval``; between them the gyroscope is
 preintegrated sample by sample (:mod:`fgtrack.orientation.preintegration`)
 into gtsam's ``AHRSFactor`` (C++). Variables: ``R_gb`` per keyframe, the
-gyroscope bias per block of ``bias_block`` seconds (a random walk between
-blocks), one accelerometer bias, the earth field ``(B_x, B_z)``, and per
+gyroscope bias per block of ``BIAS_BLOCK`` seconds (a random walk between
+blocks), the velocity in g per keyframe, one accelerometer bias, the earth field ``(B_x, B_z)``, and per
 magnetometer its residual calibration map and a hard-iron offset per segment
 (segments split where the causal EKF found the board's own field changed:
 a magnet attached or removed). Measurements per keyframe: the accelerometer
-averaged over a centred window as gravity and each magnetometer reading of the
-earth field (robust Huber loss: disturbances the tests let through are
+averaged over a centred window as gravity while still, the strapdown velocity
+(zero while still, bounded in motion: :class:`OrientationOptions`), and each
+magnetometer reading of the earth field (robust Huber loss: disturbances the tests let through are
 down-weighted), both thin factors over the kernels the EKF calls
 (:mod:`factors.orientation`); readings the EKF found disturbed are left out,
 and the gyroscope carries the heading through them. The zero-rate of still
@@ -100,6 +101,9 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     for b in range(n_blocks):
         values.insert(fo.gyr_bias(b), np.asarray(ekf_bias[np.searchsorted(blocks, b, side="right") - 1], float))
     values.insert(fo.acc_bias(0), np.asarray(initial.extra["acc_bias"][-1], float))
+    ekf_v = initial.extra["velocity"]
+    for j in range(K):
+        values.insert(fo.trunk_vel(j), np.asarray(ekf_v[j], float))
     B = np.asarray(initial.earth_field[-1] if np.ndim(initial.earth_field) == 2 else initial.earth_field, float)
     values.insert(fo.earth_field(0), np.array([B[0], B[2]]))
     for l in range(L):
@@ -122,10 +126,13 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
         graph.add(gtsam.PriorFactorVector(fo.mag_calibration(l), np.zeros(9),
                                           gtsam.noiseModel.Isotropic.Sigma(9, options.mag_map_sigma)))
         for s in range(int(segments[-1, l]) + 1):
-            graph.add(gtsam.PriorFactorVector(fo.mag_offset(l, s), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
-                3, options.hard_iron_sigma * inp.field_norm)))
+            rel = options.hard_iron_sigma if s == 0 else options.hard_iron_change_sigma
+            graph.add(gtsam.PriorFactorVector(fo.mag_offset(l, s), np.zeros(3),
+                                              gtsam.noiseModel.Isotropic.Sigma(3, rel * inp.field_norm)))
 
-    # Gyroscope chain.
+    # Gyroscope chain and strapdown velocity.
+    acc_var = noise.acc_noise_density**2 * inp.rate
+    gyr_var = noise.gyr_noise_density**2 * inp.rate
     params = gtsam.PreintegratedRotationParams()
     params.setGyroscopeCovariance(np.eye(3) * noise.gyr_noise_density**2)
     last_rate = np.zeros(3)
@@ -134,8 +141,17 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     for j in range(1, K):
         i0, i1 = int(kf[j - 1]), int(kf[j])
         bias_hat = values.atVector(fo.gyr_bias(int(blocks[j - 1])))
-        dR, J_b, C, _, _, _, _ = integrate_window(inp.gyr, inp.acc, inp.dt, bias_hat.copy(), i0, i1,
-                                                  inp.density_sq, last_rate)
+        dR, J_b, C, _, _, _, f_mean = integrate_window(inp.gyr, inp.acc, inp.dt, bias_hat.copy(), i0, i1,
+                                                       inp.density_sq, last_rate, inp.timing)
+        n_acc = int(np.count_nonzero(np.all(np.isfinite(inp.acc[i0 + 1:i1 + 1]), axis=1)))
+        T = float(inp.time[i1] - inp.time[i0])
+        if n_acc:
+            sigma_v = max(np.sqrt(acc_var / n_acc) * T, 1e-9)
+            graph.add(fo.velocity_factor(fo.orientation(j), fo.trunk_vel(j - 1), fo.trunk_vel(j), fo.acc_bias(0),
+                                         f_mean, inp.gravity, T, gtsam.noiseModel.Isotropic.Sigma(3, sigma_v)))
+        else:
+            graph.add(gtsam.BetweenFactorVector(fo.trunk_vel(j - 1), fo.trunk_vel(j), np.zeros(3),
+                                                gtsam.noiseModel.Isotropic.Sigma(3, options.velocity_sigma)))
         C = C + np.eye(3) * 1e-12
         pim = gtsam.PreintegratedAhrsMeasurements(params, bias_hat, float(inp.time[i1] - inp.time[i0]),
                                                   gtsam.Rot3(dR), J_b, C)
@@ -146,13 +162,11 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     starts = np.maximum(kf - half, 0)
     ends = np.minimum(kf + half + 1, inp.n)
     mean_bias = np.nanmean(ekf_bias, axis=0)
-    R_all = integrate_all(inp.gyr, inp.dt, mean_bias)
+    R_all = integrate_all(inp.gyr, inp.dt, mean_bias, inp.timing)
     acc_mean, acc_count = rotated_means(inp.acc, R_all, kf, starts, ends)
     bias_at = ekf_bias[np.clip(np.searchsorted(ekf_kf_time, inp.time, side="right") - 1, 0, len(ekf_bias) - 1)]
     is_still = still(inp, options, inp.acc, inp.gyr, bias_at, float(noise.gyr_bias_walk**2 * BIAS_BLOCK), False)
-    acc_var = noise.acc_noise_density**2 * inp.rate
-    gyr_var = noise.gyr_noise_density**2 * inp.rate
-    a_bias = values.atVector(fo.acc_bias(0))
+    velocity_factor = float(correlated_sigma(1.0, K, interval, options.velocity_correlation))
     disturbed = initial.extra["mag_disturbed"]
     unit_per_uT = 1.0 / uT_per_unit
     mag_ok = np.all(np.isfinite(inp.mag), axis=2)
@@ -166,14 +180,14 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
                 sigma = np.sqrt(options.zero_rate_sigma**2 + gyr_var / w.shape[0]) * rest_factor
                 graph.add(gtsam.PriorFactorVector(fo.gyr_bias(int(blocks[j])), w.mean(axis=0),
                                                   gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
+        # Velocity: zero while still, bounded in motion; gravity while still.
+        sigma_v = options.still_velocity_sigma * rest_factor if st else options.velocity_sigma * velocity_factor
+        graph.add(gtsam.PriorFactorVector(fo.trunk_vel(j), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sigma_v)))
         a = acc_mean[j]
-        if acc_count[j] > 0 and np.all(np.isfinite(a)):
-            dev = abs(np.linalg.norm(a - a_bias) - inp.gravity)
-            if dev < 0.5 * inp.gravity:
-                dyn = options.acc_still_sigma**2 if st else options.acc_motion_sigma**2 + dev**2
-                sigma = np.sqrt(acc_var / acc_count[j] + dyn) * acc_factor
-                graph.add(fo.gravity_factor(fo.orientation(j), fo.acc_bias(0), a, inp.gravity,
-                                            gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
+        if st and acc_count[j] > 0 and np.all(np.isfinite(a)):
+            sigma = np.sqrt(acc_var / acc_count[j] + options.acc_still_sigma**2) * acc_factor
+            graph.add(fo.gravity_factor(fo.orientation(j), fo.acc_bias(0), a, inp.gravity,
+                                        gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
         for l in range(L):
             if disturbed[j, l] or not mag_ok[k, l]:
                 continue
@@ -218,7 +232,7 @@ def _interpolate(inp, R_kf, bias_kf):
     for j in range(1, kf.shape[0]):
         i0, i1 = int(kf[j - 1]), int(kf[j])
         dR, _, _, dR_seq, _, _, _ = integrate_window(inp.gyr, inp.acc, inp.dt, np.asarray(bias_kf[j - 1], float),
-                                                     i0, i1, inp.density_sq, last_rate)
+                                                     i0, i1, inp.density_sq, last_rate, inp.timing)
         mismatch = _log((R_kf[j - 1] @ dR).T @ R_kf[j])
         for m in range(1, i1 - i0 + 1):
             E, _ = _exp(mismatch * (m / (i1 - i0)))

@@ -1,4 +1,9 @@
-"""The earth field as a magnetometer reads it through its calibration map and hard-iron offset.
+"""Measurement and process models of one body segment: an IMU with rigidly mounted magnetometers.
+
+- :func:`earth_field_reading`: the earth field as a magnetometer reads it
+  through its calibration map and hard-iron offset;
+- :func:`velocity_increment`: the strapdown velocity change over an interval
+  from the mean specific force.
 
 A magnetometer l rigidly mounted on the base (orientation ``R_bl``) reads
 
@@ -10,8 +15,8 @@ and ``o_l`` its hard-iron offset (a magnet or magnetised part fixed to the
 board: a constant field in the sensor frame). Perturbations of ``R_gb`` are on
 the right (``R_gb Exp(dtheta)``), as everywhere in fgtrack.
 
-The kernel is compiled with numba and evaluates one sample; the EKF calls it
-per update and the smoother's factor wraps it.
+The kernels are compiled with numba and evaluate one sample; the EKF calls
+them per update and the smoother's factors wrap them.
 """
 
 from __future__ import annotations
@@ -68,6 +73,46 @@ def earth_field_reading(R_gb, B_g, D, offset, R_bl):
         for j in range(3):
             H_D[i, 3 * i + j] = w[j]
     return h, H_theta, H_B, H_D
+
+
+@njit(cache=True)
+def velocity_increment(R_gb, f_mean, acc_bias, gravity, T):
+    """Velocity change in frame g over an interval of ``T`` seconds, with Jacobians.
+
+    ``dv = (R_gb (f - b_a) - (0, 0, g)) T``, with ``f`` the specific force
+    averaged over the interval and expressed in the frame at its end, and
+    ``R_gb`` the orientation there.
+
+    Parameters
+    ----------
+    R_gb : (3, 3) float array
+    f_mean : (3,) float array, m/s^2
+    acc_bias : (3,) float array, m/s^2
+    gravity : float, m/s^2
+    T : float, s
+
+    Returns
+    -------
+    dv : (3,) array, m/s
+    H_theta : (3, 3) array
+        d dv / d theta for ``R_gb Exp(theta)`` (m/s per rad).
+    H_bias : (3, 3) array
+        d dv / d b_a (s).
+    """
+    f = f_mean - acc_bias
+    dv = (R_gb @ f) * T
+    dv[2] -= gravity * T
+    S = np.zeros((3, 3))
+    S[0, 1] = -f[2]
+    S[0, 2] = f[1]
+    S[1, 0] = f[2]
+    S[1, 2] = -f[0]
+    S[2, 0] = -f[1]
+    S[2, 1] = f[0]
+    # R Exp(d) f = R f - R [f]x d.
+    H_theta = -(R_gb @ S) * T
+    H_bias = -R_gb * T
+    return dv, H_theta, H_bias
 
 
 def field_in_global(R_gb, y, D, offset, R_bl):
