@@ -115,6 +115,26 @@ def velocity_increment(R_gb, f_mean, acc_bias, gravity, T):
     return dv, H_theta, H_bias
 
 
+def timing_sigma(rate, h, tau):
+    """1-sigma per axis of a reading's error when its time is uncertain by ``tau`` while the sensor turns.
+
+    A reading ``h`` of a field fixed in frame g, taken ``tau`` seconds off,
+    differs by about ``(w x h) tau`` (``w`` the angular rate in the sensor's
+    frame); spread over the three axes.
+
+    Parameters
+    ----------
+    rate : (3,) array, rad/s
+    h : (3,) array (any unit)
+    tau : float, s
+
+    Returns
+    -------
+    float, unit of ``h``
+    """
+    return float(np.linalg.norm(np.cross(rate, h))) * tau / np.sqrt(3.0)
+
+
 def field_in_global(R_gb, y, D, offset, R_bl):
     """Invert the reading: the field in frame g that reading ``y`` implies, ``R_gb R_bl D^-1 (y - o)``.
 

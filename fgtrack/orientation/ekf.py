@@ -34,7 +34,7 @@ import time as _time
 import numpy as np
 from scipy.stats import chi2
 
-from fgtrack.models.segment import earth_field_reading, velocity_increment
+from fgtrack.models.segment import earth_field_reading, timing_sigma, velocity_increment
 from fgtrack.models.inertial import inclination_model
 from fgtrack.models.noise import correlated_sigma, magnetometer_sigma
 from fgtrack.orientation.inputs import OrientationInputs, initial_orientation, prepare, still
@@ -226,6 +226,7 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
             h, H_th, _, H_b = inclination_model(f.R, inp.gravity, bias=f.x[_BA], jacobians=True)
             f.update(acc_mean - h, [_TH, _BA], [H_th, H_b], np.full(3, var))
         # Magnetometers.
+        rate_now = last_rate.copy()
         for l in range(L):
             y = None
             for i in range(k, prev, -1):
@@ -239,6 +240,8 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
             h, H_th, H_B, H_D = earth_field_reading(f.R, f.B_g, D, f.x[so], inp.R_bl[l])
             z = y - h
             sigma = float(magnetometer_sigma(h - f.x[so], np.zeros(3), inp.noise, unit_per_uT))
+            rate_l = inp.R_bl[l].T @ (rate_now - f.x[_BG])
+            sigma = float(np.hypot(sigma, timing_sigma(rate_l, h - f.x[so], options.mag_timing_sigma)))
             cols = [_TH, _B, so, sd]
             blocks = [H_th, H_B[:, [0, 2]], np.eye(3), H_D]
             S = f.innovation_covariance(cols, blocks, np.full(3, sigma**2))

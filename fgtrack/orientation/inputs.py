@@ -122,6 +122,8 @@ def prepare(rec, options: OrientationOptions) -> OrientationInputs:
                             ("reference_interval", options.reference_interval, 0.0)):
         if not (np.isfinite(value) and value > lo):
             raise InputError(f"OrientationOptions.{name} = {value!r}: must be a positive number")
+    if not (np.isfinite(options.mag_timing_sigma) and options.mag_timing_sigma >= 0.0):
+        raise InputError(f"OrientationOptions.mag_timing_sigma = {options.mag_timing_sigma!r}: must be >= 0")
     if options.gyr_timing not in ("preceding", "instant"):
         raise InputError(f"OrientationOptions.gyr_timing = {options.gyr_timing!r}: expected 'preceding' or 'instant'")
     if not 0.0 < options.disturbance_probability < 1.0:

@@ -69,6 +69,12 @@ class OrientationOptions:
         while still the accelerometer is also taken as gravity.
     acc_correlation : float, s
         Correlation time of a still unit's residual acceleration.
+    mag_timing_sigma : float, s
+        Uncertainty of a magnetometer reading's time relative to the
+        gyroscope (about one output period of a 100-Hz MEMS magnetometer with
+        its filters): while the body turns fast it adds an error
+        (:func:`fgtrack.models.segment.timing_sigma`), so the gyroscope
+        carries the heading through fast turns.
     mag_correlation : float, s
         Correlation time of the magnetometer's model error (it changes as the
         body turns).
@@ -114,6 +120,7 @@ class OrientationOptions:
     acc_still_sigma: float = 0.05
     acc_correlation: float = 0.3
     mag_correlation: float = 1.0
+    mag_timing_sigma: float = 0.01
     hard_iron_sigma: float = 0.05
     hard_iron_change_sigma: float = 1.0
     mag_map_sigma: float = 0.02

@@ -28,6 +28,7 @@ import numpy as np
 
 from factors import orientation as fo
 from fgtrack.models.noise import correlated_sigma, magnetometer_sigma
+from fgtrack.models.segment import timing_sigma
 from fgtrack.orientation.ekf import run_orientation_ekf
 from fgtrack.orientation.inputs import prepare, still
 from fgtrack.orientation.options import OrientationOptions
@@ -170,6 +171,7 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     disturbed = initial.extra["mag_disturbed"]
     unit_per_uT = 1.0 / uT_per_unit
     mag_ok = np.all(np.isfinite(inp.mag), axis=2)
+    rate_at = _held(inp.gyr)
     for j in range(K):
         k = int(kf[j])
         st = bool(is_still[k])
@@ -194,7 +196,9 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
             y = inp.mag[k, l]
             Dl = values.atVector(fo.mag_calibration(l)).reshape(3, 3) + np.eye(3)
             h_earth = Dl @ (inp.R_bl[l].T @ (ekf_R[j].T @ B))
-            sigma = float(magnetometer_sigma(h_earth, np.zeros(3), noise, unit_per_uT)) * mag_factor
+            sigma = float(magnetometer_sigma(h_earth, np.zeros(3), noise, unit_per_uT))
+            rate_l = inp.R_bl[l].T @ (rate_at[k] - bias_at[k])
+            sigma = float(np.hypot(sigma, timing_sigma(rate_l, h_earth, options.mag_timing_sigma))) * mag_factor
             model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K),
                                                    gtsam.noiseModel.Isotropic.Sigma(3, sigma))
             graph.add(fo.earth_field_factor(fo.orientation(j), fo.earth_field(0), fo.mag_calibration(l),
@@ -238,6 +242,13 @@ def _interpolate(inp, R_kf, bias_kf):
             E, _ = _exp(mismatch * (m / (i1 - i0)))
             R[i0 + m] = R_kf[j - 1] @ dR_seq[m] @ E
     return rot_to_quat(R), R
+
+
+def _held(a):
+    """Rows of ``a`` with lost (NaN) rows replaced by the last valid one (zeros before the first)."""
+    ok = np.all(np.isfinite(a), axis=1)
+    idx = np.maximum.accumulate(np.where(ok, np.arange(a.shape[0]), -1))
+    return np.where((idx >= 0)[:, None], a[np.maximum(idx, 0)], 0.0)
 
 
 def _log(R):
