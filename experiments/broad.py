@@ -77,18 +77,19 @@ def run_trial(path: str) -> dict:
     out = {"trial": rec.attrs.get("trial", os.path.basename(path)), "n": rec.n,
            "duration": float(rec.time[-1] - rec.time[0]), "q": {}, "seconds": {}}
 
-    t0 = time.perf_counter()
-    ekf = run_orientation_ekf(rec)
-    out["seconds"]["ekf"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    smoother = run_orientation_smoother(rec, initial=ekf)
-    out["seconds"]["smoother"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    online = vqf.VQF(Ts).updateBatch(gyr, acc, mag)["quat9D"]
-    out["seconds"]["vqf"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    offline = vqf.offlineVQF(gyr, acc, mag, Ts)["quat9D"]
-    out["seconds"]["vqf_offline"] = time.perf_counter() - t0
+    out["cpu"] = {}
+
+    def timed(name, f):
+        t0, c0 = time.perf_counter(), time.process_time()
+        value = f()
+        out["seconds"][name] = time.perf_counter() - t0
+        out["cpu"][name] = time.process_time() - c0
+        return value
+
+    ekf = timed("ekf", lambda: run_orientation_ekf(rec))
+    smoother = timed("smoother", lambda: run_orientation_smoother(rec, initial=ekf))
+    online = timed("vqf", lambda: vqf.VQF(Ts).updateBatch(gyr, acc, mag)["quat9D"])
+    offline = timed("vqf_offline", lambda: vqf.offlineVQF(gyr, acc, mag, Ts)["quat9D"])
 
     out["q"] = {"ekf": ekf.q_gb, "smoother": smoother.q_gb,
                 "vqf": quat_mul(Q_G_ENU, online), "vqf_offline": quat_mul(Q_G_ENU, offline)}
@@ -141,14 +142,20 @@ def markdown(results: list, groups: dict, command: str, figure_name: str | None)
                   "Total and heading error over time of the four methods on one disturbed trial (movement phases)."]
     attached = [r for r in results if "attached_magnet" in groups.get(r["trial"], ())]
     lines += ["", "## Time per trial (this machine, one process, methods one after the other)", "",
-              "| method | mean [s] | max [s] | trial duration / mean time |", "|---|---|---|---|"]
+              "| method | wall mean [s] | wall max [s] | CPU mean [s] | CPU max [s] | trial duration / mean wall |",
+              "|---|---|---|---|---|---|"]
     mean_duration = np.mean([r["duration"] for r in results])
     for m in METHODS:
         s = np.array([r["seconds"][m] for r in results])
-        lines.append(f"| {LABELS[m]} | {s.mean():.2f} | {s.max():.2f} | {mean_duration / s.mean():.0f}x |")
-    lines += ["", "The smoother's time excludes the EKF run that initialises it. Mean trial duration "
-              f"{mean_duration:.0f} s; {platform.processor() or platform.machine()}, "
-              f"{os.cpu_count()} cores, shared with other jobs.", "", "## Bounds", ""]
+        c = np.array([r["cpu"][m] for r in results])
+        lines.append(f"| {LABELS[m]} | {s.mean():.2f} | {s.max():.2f} | {c.mean():.2f} | {c.max():.2f} | "
+                     f"{mean_duration / s.mean():.0f}x |")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    lines += ["", "The smoother's time excludes the EKF run that initialises it; numba's compilation "
+              "(cached on disk) falls on the first trial. CPU is this process's time (wall time grows with "
+              f"other jobs on the machine). Mean trial duration {mean_duration:.0f} s; "
+              f"{platform.machine()}, {os.cpu_count()} cores, load average {load:.1f} at the end of the run.",
+              "", "## Bounds", ""]
     lines.append(f"- EKF mean total {means['ekf'][0]:.2f} vs VQF real-time {means['vqf'][0]:.2f}: "
                  + ("met" if means["ekf"][0] <= means["vqf"][0] else "NOT met"))
     lines.append(f"- smoother mean total {means['smoother'][0]:.2f} vs offline VQF {means['vqf_offline'][0]:.2f}: "
@@ -164,12 +171,12 @@ def write_csv(path: str, results: list, groups: dict) -> None:
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["trial", "groups", "method", "total_rms_deg", "heading_rms_deg", "inclination_rms_deg",
-                    "seconds", "duration_s"])
+                    "wall_s", "cpu_s", "duration_s"])
         for r in results:
             g = ";".join(sorted(groups.get(r["trial"], ())))
             for m in METHODS:
                 w.writerow([r["trial"], g, m] + [f"{x:.4f}" for x in r["rms"][m]]
-                           + [f"{r['seconds'][m]:.3f}", f"{r['duration']:.1f}"])
+                           + [f"{r['seconds'][m]:.3f}", f"{r['cpu'][m]:.3f}", f"{r['duration']:.1f}"])
 
 
 def figure(path: str, r: dict) -> None:

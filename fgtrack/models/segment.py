@@ -132,7 +132,10 @@ def timing_sigma(rate, h, tau):
     -------
     float, unit of ``h``
     """
-    return float(np.linalg.norm(np.cross(rate, h))) * tau / np.sqrt(3.0)
+    c0 = rate[1] * h[2] - rate[2] * h[1]
+    c1 = rate[2] * h[0] - rate[0] * h[2]
+    c2 = rate[0] * h[1] - rate[1] * h[0]
+    return float(np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)) * tau / np.sqrt(3.0)
 
 
 def field_in_global(R_gb, y, D, offset, R_bl):

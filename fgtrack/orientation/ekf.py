@@ -66,6 +66,7 @@ class _Filter:
         self.inp, self.options, self.uT_per_unit = inp, options, uT_per_unit
         L = inp.n_mag
         self.dim = 14 + 12 * L
+        self.eye = np.eye(self.dim)
         R0, B0 = initial_orientation(inp)
         self.R = R0
         self.x = np.zeros(self.dim)
@@ -115,7 +116,7 @@ class _Filter:
         S = H @ PHt + np.diag(R_diag)
         K = np.linalg.solve(S, PHt.T).T
         dx = K @ z
-        IKH = np.eye(self.dim) - K @ H
+        IKH = self.eye - K @ H
         self.P = IKH @ self.P @ IKH.T + (K * R_diag) @ K.T
         self.P = 0.5 * (self.P + self.P.T)
         E, _ = _exp(dx[_TH])
@@ -197,6 +198,7 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
     fail_since = np.full(L, np.inf)
     refs = [None] * L
     gate_change = chi2.isf(options.disturbance_probability, 3)
+    still_rate_var = options.zero_rate_sigma**2 + gyr_var
     noise_floor = inp.noise.mag_noise_uT * unit_per_uT
     last_rate = np.zeros(3)
     finite_gyr = np.all(np.isfinite(inp.gyr), axis=1)
@@ -207,8 +209,11 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
     def measure(j: int, k: int, acc_mean, n_acc: int, prev: int):
         # Zero-rate update while still.
         lo = max(0, k + 1 - inp.rest_samples)
-        is_still = k + 1 - lo >= 3 and bool(still(inp, options, inp.acc[lo:k + 1], inp.gyr[lo:k + 1], f.x[_BG],
-                                                   float(np.trace(f.P[_BG, _BG])) / 3.0, True)[-1])
+        bias_var = float(np.trace(f.P[_BG, _BG])) / 3.0
+        # The detector only where the rate could be still (it costs more than the rest of an update).
+        quick = abs(last_rate - f.x[_BG]).max() < 5.0 * np.sqrt(still_rate_var + bias_var)
+        is_still = quick and k + 1 - lo >= 3 and bool(
+            still(inp, options, inp.acc[lo:k + 1], inp.gyr[lo:k + 1], f.x[_BG], bias_var, True)[-1])
         if is_still and k > prev:
             w = inp.gyr[prev + 1:k + 1]
             w = w[np.all(np.isfinite(w), axis=1)]
@@ -337,9 +342,10 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
 
 def _orthonormal_complement(d: np.ndarray) -> np.ndarray:
     """(3, 2) orthonormal basis of the plane orthogonal to ``d`` (any basis if d is zero)."""
-    nd = np.linalg.norm(d)
+    nd = float(np.sqrt(d @ d))
     u = d / nd if nd > 1e-12 else np.array([1.0, 0.0, 0.0])
-    a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(u, a)
-    e1 /= np.linalg.norm(e1)
-    return np.column_stack([e1, np.cross(u, e1)])
+    # e1 = u x a with a the axis least aligned with u; e2 = u x e1.
+    e1 = np.array([0.0, u[2], -u[1]]) if abs(u[0]) < 0.9 else np.array([-u[2], 0.0, u[0]])
+    e1 /= np.sqrt(e1 @ e1)
+    e2 = np.array([u[1] * e1[2] - u[2] * e1[1], u[2] * e1[0] - u[0] * e1[2], u[0] * e1[1] - u[1] * e1[0]])
+    return np.column_stack([e1, e2])

@@ -75,7 +75,7 @@ class OrientationInputs:
 
 
 
-def prepare(rec, options: OrientationOptions) -> OrientationInputs:
+def prepare(rec, options: OrientationOptions, interval: float | None = None) -> OrientationInputs:
     """Check a recording and options and derive what both estimators need.
 
     Parameters
@@ -84,6 +84,8 @@ def prepare(rec, options: OrientationOptions) -> OrientationInputs:
         Its base unit and magnetometers are used (a trunk-only recording, or
         the trunk of a full one).
     options : OrientationOptions
+    interval : float, s, optional
+        Time between keyframes (default ``options.update_interval``).
 
     Returns
     -------
@@ -109,6 +111,7 @@ def prepare(rec, options: OrientationOptions) -> OrientationInputs:
     if not np.all(np.diff(time) > 0):
         raise InputError("/time: not strictly increasing")
     for name, value, lo in (("update_interval", options.update_interval, 0.0),
+                            ("keyframe_interval", options.keyframe_interval, 0.0),
                             ("velocity_sigma", options.velocity_sigma, 0.0),
                             ("velocity_correlation", options.velocity_correlation, 0.0),
                             ("still_velocity_sigma", options.still_velocity_sigma, 0.0),
@@ -146,7 +149,7 @@ def prepare(rec, options: OrientationOptions) -> OrientationInputs:
     field_norm = 1.0 if rec.setup.mag_unit == "normalized" else float(rec.setup.earth_field_uT)
     noise = _noise_from_data(options, gyr, acc, mag, rate, float(rec.setup.earth_field_uT) / field_norm)
 
-    spacing = max(1, int(round(options.update_interval * rate)))
+    spacing = max(1, int(round((options.update_interval if interval is None else interval) * rate)))
     keyframes = np.arange(0, n, spacing)
     if keyframes[-1] != n - 1:
         keyframes = np.append(keyframes, n - 1)

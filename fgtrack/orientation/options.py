@@ -48,9 +48,11 @@ class OrientationOptions:
     magnetometers : tuple of int or None
         Magnetometer indices to use (default all).
     update_interval : float, s
-        Time between measurement updates (EKF) and keyframes (smoother); the
-        gyroscope is integrated at every sample in between and the
-        accelerometer averaged over the interval.
+        Time between the EKF's measurement updates; the gyroscope is
+        integrated at every sample in between and the accelerometer averaged
+        over the interval.
+    keyframe_interval : float, s
+        Time between the smoother's keyframes (the same in between).
     velocity_sigma : float, m/s
         Speed of a body segment (1-sigma per axis, in frame g). The
         accelerometer enters through the strapdown velocity: a segment does
@@ -114,6 +116,7 @@ class OrientationOptions:
     noise_from_data: bool = True
     magnetometers: tuple | None = None
     update_interval: float = 1.0 / 30.0
+    keyframe_interval: float = 0.1
     velocity_sigma: float = 0.5
     velocity_correlation: float = 1.0
     still_velocity_sigma: float = 0.01

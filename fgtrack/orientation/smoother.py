@@ -1,6 +1,6 @@
 """Offline GTSAM smoother of a body segment's global orientation (trunk-only recordings).
 
-Keyframes every ``update_interval``; between them the gyroscope is
+Keyframes every ``keyframe_interval``; between them the gyroscope is
 preintegrated sample by sample (:mod:`fgtrack.orientation.preintegration`)
 into gtsam's ``AHRSFactor`` (C++). Variables: ``R_gb`` per keyframe, the
 gyroscope bias per block of ``BIAS_BLOCK`` seconds (a random walk between
@@ -71,7 +71,7 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     """
     options = options or OrientationOptions()
     clock = _time.perf_counter()
-    inp = prepare(rec, options)
+    inp = prepare(rec, options, options.keyframe_interval)
     if initial is None:
         initial = run_orientation_ekf(rec, options)
     uT_per_unit = float(rec.setup.earth_field_uT) / inp.field_norm
@@ -87,22 +87,23 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     # Initial values from the EKF.
     ekf_R = quat_to_rot(initial.q_gb[kf])
     ekf_kf_time = initial.extra["keyframe_time"]
+    # The EKF's update at or before each keyframe (its states are at its own update instants).
+    at_ekf = np.clip(np.searchsorted(ekf_kf_time, t_kf + 1e-9, side="right") - 1, 0, len(ekf_kf_time) - 1)
     ekf_bias = initial.extra["gyr_bias"]
     blocks = np.minimum((t_kf - t_kf[0]) // BIAS_BLOCK, max(0, (t_kf[-1] - t_kf[0]) // BIAS_BLOCK - 1)).astype(int)
     blocks = np.maximum(blocks, 0)
     n_blocks = int(blocks.max()) + 1
-    resets = initial.extra["mag_offset_reset"]
-    segments = np.cumsum(resets, axis=0)                                   # (K, L)
-    off_hist = initial.extra["mag_offset_history"]
+    segments = np.cumsum(initial.extra["mag_offset_reset"], axis=0)[at_ekf]      # (K, L)
+    off_hist = initial.extra["mag_offset_history"][at_ekf]
 
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     for j in range(K):
         values.insert(fo.orientation(j), gtsam.Rot3(ekf_R[j]))
     for b in range(n_blocks):
-        values.insert(fo.gyr_bias(b), np.asarray(ekf_bias[np.searchsorted(blocks, b, side="right") - 1], float))
+        values.insert(fo.gyr_bias(b), np.asarray(ekf_bias[at_ekf[np.searchsorted(blocks, b, side="right") - 1]], float))
     values.insert(fo.acc_bias(0), np.asarray(initial.extra["acc_bias"][-1], float))
-    ekf_v = initial.extra["velocity"]
+    ekf_v = initial.extra["velocity"][at_ekf]
     for j in range(K):
         values.insert(fo.trunk_vel(j), np.asarray(ekf_v[j], float))
     B = np.asarray(initial.earth_field[-1] if np.ndim(initial.earth_field) == 2 else initial.earth_field, float)
@@ -110,8 +111,9 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     for l in range(L):
         values.insert(fo.mag_calibration(l), (initial.extra["mag_map"][l] - np.eye(3)).ravel())
         for s in range(int(segments[-1, l]) + 1):
-            last = np.flatnonzero(segments[:, l] == s)[-1]
-            values.insert(fo.mag_offset(l, s), np.asarray(off_hist[last, l], float))
+            members = np.flatnonzero(segments[:, l] == s)
+            values.insert(fo.mag_offset(l, s), np.asarray(off_hist[members[-1], l] if members.size else np.zeros(3),
+                                                          float))
 
     # Priors.
     graph.add(gtsam.PriorFactorVector(fo.earth_field(0), np.array([B[0], B[2]]),
@@ -159,7 +161,7 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
         graph.add(gtsam.AHRSFactor(fo.orientation(j - 1), fo.orientation(j), fo.gyr_bias(int(blocks[j - 1])), pim))
 
     # Measurements at keyframes: centred windows.
-    half = max(1, int(round(0.5 * options.update_interval * inp.rate)))
+    half = max(1, int(round(0.5 * options.keyframe_interval * inp.rate)))
     starts = np.maximum(kf - half, 0)
     ends = np.minimum(kf + half + 1, inp.n)
     mean_bias = np.nanmean(ekf_bias, axis=0)
@@ -168,7 +170,7 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     bias_at = ekf_bias[np.clip(np.searchsorted(ekf_kf_time, inp.time, side="right") - 1, 0, len(ekf_bias) - 1)]
     is_still = still(inp, options, inp.acc, inp.gyr, bias_at, float(noise.gyr_bias_walk**2 * BIAS_BLOCK), False)
     velocity_factor = float(correlated_sigma(1.0, K, interval, options.velocity_correlation))
-    disturbed = initial.extra["mag_disturbed"]
+    disturbed = initial.extra["mag_disturbed"][at_ekf]
     unit_per_uT = 1.0 / uT_per_unit
     mag_ok = np.all(np.isfinite(inp.mag), axis=2)
     rate_at = _held(inp.gyr)
