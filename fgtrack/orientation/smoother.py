@@ -13,7 +13,10 @@ averaged over a centred window as gravity while still, the strapdown velocity
 magnetometer reading of the earth field (robust Huber loss: disturbances the tests let through are
 down-weighted), both thin factors over the kernels the EKF calls
 (:mod:`factors.orientation`); readings the EKF found disturbed are left out,
-and the gyroscope carries the heading through them. The zero-rate of still
+and the gyroscope carries the heading through them; after a first solution
+the readings whose smoothed residual the earth field cannot explain (its part
+that no heading change moves: norm and dip) are left out with their
+neighbourhood (``undisturbed_time``) and the problem is solved again. The zero-rate of still
 periods enters as a prior on the bias block. Levenberg-Marquardt is driven
 from Python (:func:`fgtrack.smoother.lm.levenberg_marquardt`), started from
 the EKF's estimate.
@@ -25,6 +28,7 @@ import time as _time
 
 import gtsam
 import numpy as np
+from scipy.stats import chi2
 
 from factors import orientation as fo
 from fgtrack.models.noise import correlated_sigma, magnetometer_sigma
@@ -174,6 +178,7 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     unit_per_uT = 1.0 / uT_per_unit
     mag_ok = np.all(np.isfinite(inp.mag), axis=2)
     rate_at = _held(inp.gyr)
+    mag_factors = []
     for j in range(K):
         k = int(kf[j])
         st = bool(is_still[k])
@@ -200,13 +205,29 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
             h_earth = Dl @ (inp.R_bl[l].T @ (ekf_R[j].T @ B))
             sigma = float(magnetometer_sigma(h_earth, np.zeros(3), noise, unit_per_uT))
             rate_l = inp.R_bl[l].T @ (rate_at[k] - bias_at[k])
-            sigma = float(np.hypot(sigma, timing_sigma(rate_l, h_earth, options.mag_timing_sigma))) * mag_factor
+            sigma = float(np.hypot(sigma, timing_sigma(rate_l, h_earth, options.mag_timing_sigma)))
             model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K),
-                                                   gtsam.noiseModel.Isotropic.Sigma(3, sigma))
-            graph.add(fo.earth_field_factor(fo.orientation(j), fo.earth_field(0), fo.mag_calibration(l),
-                                            fo.mag_offset(l, int(segments[j, l])), y, inp.R_bl[l], model))
+                                                   gtsam.noiseModel.Isotropic.Sigma(3, sigma * mag_factor))
+            mag_factors.append((j, l, sigma, fo.earth_field_factor(
+                fo.orientation(j), fo.earth_field(0), fo.mag_calibration(l), fo.mag_offset(l, int(segments[j, l])),
+                y, inp.R_bl[l], model)))
 
-    result = levenberg_marquardt(graph, values, max_iterations=max_iterations, verbose=verbose)
+    full = gtsam.NonlinearFactorGraph(graph)
+    for _, _, _, factor in mag_factors:
+        full.add(factor)
+    result = levenberg_marquardt(full, values, max_iterations=max_iterations, verbose=verbose)
+    # Offline, the disturbances show in the smoothed residuals: leave out the readings whose norm and dip
+    # (the part no heading explains) the earth field cannot produce, with their neighbourhood, and solve again.
+    keep = _undisturbed(mag_factors, result.values, inp, kf, options)
+    passes = 1
+    if not all(keep):
+        full = gtsam.NonlinearFactorGraph(graph)
+        for ok, (_, _, _, factor) in zip(keep, mag_factors):
+            if ok:
+                full.add(factor)
+        result = levenberg_marquardt(full, result.values, max_iterations=max_iterations, verbose=verbose)
+        passes = 2
+    graph = full
     v = result.values
     R_kf = np.array([v.atRot3(fo.orientation(j)).matrix() for j in range(K)])
     gb = np.array([v.atVector(fo.gyr_bias(b)) for b in range(n_blocks)])
@@ -224,7 +245,7 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
                "mag_map": np.array([v.atVector(fo.mag_calibration(l)).reshape(3, 3) + np.eye(3) for l in range(L)])},
         attrs={"estimator": "orientation-smoother", "magnetometers": list(inp.mags), "iterations": result.iterations,
                "initial_cost": float(result.initial_cost), "final_cost": float(result.final_cost),
-               "converged": bool(result.converged), "keyframes": int(K), "smoother_seconds": float(elapsed)},
+               "converged": bool(result.converged), "keyframes": int(K), "passes": passes, "smoother_seconds": float(elapsed)},
     )
 
 
@@ -244,6 +265,33 @@ def _interpolate(inp, R_kf, bias_kf):
             E, _ = _exp(mismatch * (m / (i1 - i0)))
             R[i0 + m] = R_kf[j - 1] @ dR_seq[m] @ E
     return rot_to_quat(R), R
+
+
+def _undisturbed(mag_factors, values, inp, kf, options) -> list:
+    """Which magnetometer factors to keep: heading-free residual within the gate, away from failures."""
+    gate = chi2.isf(options.disturbance_probability, 2)
+    bad = np.zeros((kf.shape[0], inp.n_mag), dtype=bool)
+    for j, l, sigma, factor in mag_factors:
+        r = factor.unwhitenedError(values)
+        R = values.atRot3(fo.orientation(j)).matrix()
+        b = values.atVector(fo.earth_field(0))
+        D = values.atVector(fo.mag_calibration(l)).reshape(3, 3) + np.eye(3)
+        B_g = np.array([b[0], 0.0, b[1]])
+        # Direction in which a heading change moves the reading; the rest is norm and dip.
+        d = D @ inp.R_bl[l].T @ R.T @ np.cross([0.0, 0.0, 1.0], B_g)
+        nd = np.linalg.norm(d)
+        r_perp = r - (r @ d) * d / nd**2 if nd > 0 else r
+        bad[j, l] = float(r_perp @ r_perp) / sigma**2 > gate
+    t = inp.time[kf]
+    spread = np.zeros_like(bad)
+    for l in range(inp.n_mag):
+        times = t[bad[:, l]]
+        if times.size:
+            i = np.searchsorted(times, t)
+            near = np.minimum(np.abs(t - times[np.clip(i - 1, 0, times.size - 1)]),
+                              np.abs(t - times[np.clip(i, 0, times.size - 1)]))
+            spread[:, l] = near <= options.undisturbed_time
+    return [not spread[j, l] for j, l, _, _ in mag_factors]
 
 
 def _held(a):
