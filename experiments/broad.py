@@ -103,6 +103,19 @@ def run_trial(path: str) -> dict:
     return out
 
 
+def warm_up(path: str) -> float:
+    """Run both estimators once on the first 20 s of a trial so that numba's compilation is not timed."""
+    import dataclasses
+
+    t0 = time.perf_counter()
+    rec = read_broad(path)
+    n = min(rec.n, int(20.0 / float(np.median(np.diff(rec.time)))))
+    short = dataclasses.replace(rec, time=rec.time[:n], base_acc=rec.base_acc[:n], base_gyr=rec.base_gyr[:n],
+                                mag=rec.mag[:n], reference=None)
+    run_orientation_smoother(short, initial=run_orientation_ekf(short))
+    return time.perf_counter() - t0
+
+
 def trial_groups(trials_json: str) -> dict:
     with open(trials_json) as f:
         data = json.load(f)
@@ -152,7 +165,7 @@ def markdown(results: list, groups: dict, command: str, figure_name: str | None)
                      f"{mean_duration / s.mean():.0f}x |")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     lines += ["", "The smoother's time excludes the EKF run that initialises it; numba's compilation "
-              "(cached on disk) falls on the first trial. CPU is this process's time (wall time grows with "
+              "(cached on disk) is done by an untimed warm-up run before the first trial. CPU is this process's time (wall time grows with "
               f"other jobs on the machine). Mean trial duration {mean_duration:.0f} s; "
               f"{platform.machine()}, {os.cpu_count()} cores, load average {load:.1f} at the end of the run.",
               "", "## Bounds", ""]
@@ -217,6 +230,8 @@ def main(argv=None) -> int:
         print(f"{args.dir}: no BROAD .hdf5 trials", file=sys.stderr)
         return 2
     groups = trial_groups(os.path.join(args.dir, "trials.json"))
+    warmup = warm_up(paths[0])
+    print(f"numba compilation and first calls (untimed warm-up): {warmup:.1f} s", flush=True)
     results, figure_name = [], None
     for p in paths:
         r = run_trial(p)

@@ -215,3 +215,24 @@ def test_bad_input_is_refused_with_input_error(noise_free):
     lost = dataclasses.replace(noise_free, mag=np.full_like(noise_free.mag, np.nan))
     with pytest.raises(InputError, match="/mag"):
         run_orientation_ekf(lost)
+
+
+def test_cli_simulated_trunk_only_recording_through_filter_smooth_and_evaluate(tmp_path, capsys):
+    from fgtrack.cli import main
+    from fgtrack.recording import read_estimate, read_recording
+
+    rec_file, ekf_file, smo_file = (str(tmp_path / n) for n in ("rec.h5", "ekf.h5", "smo.h5"))
+    assert main(["simulate", "--condition", "2", "--seed", "3", "--trunk-only", "--duration", "40",
+                 "--magnetometers", "1", "-o", rec_file]) == 0
+    assert main(["filter", rec_file, "-o", ekf_file]) == 0
+    assert main(["smooth", rec_file, "-o", smo_file]) == 0
+    rec = read_recording(rec_file)
+    late = rec.time > 10.0
+    for path, bound in ((ekf_file, 2.0), (smo_file, 1.0)):
+        est = read_estimate(path)
+        assert est.trunk_only and np.all(np.isfinite(est.q_gb)) and np.all(np.isfinite(est.cov_q_gb))
+        assert rms_errors(est.q_gb[late], rec.reference.q_gb[late])[0] < bound
+    assert main(["evaluate", rec_file, ekf_file, smo_file]) == 0
+    capsys.readouterr()
+    assert main(["smooth", rec_file, "-o", smo_file, "--lag", "2"]) == 2
+    assert "hand-pose smoother only" in capsys.readouterr().err

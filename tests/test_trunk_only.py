@@ -271,6 +271,9 @@ def test_simulate_cli_trunk_only_at_any_rate(tmp_path, capsys):
     assert "out-of-reach fault" in capsys.readouterr().err
 
 
-def test_filter_refuses_a_trunk_only_recording(rec_file, tmp_path, capsys):
-    assert main(["filter", str(rec_file), "-o", str(tmp_path / "e.h5")]) == 2
-    assert "trunk-only recording (no /target)" in capsys.readouterr().err
+def test_filter_and_smooth_take_a_trunk_only_recording_to_the_orientation_estimators(rec_file, tmp_path):
+    for command in ("filter", "smooth"):
+        out = tmp_path / f"{command}.h5"
+        assert main([command, str(rec_file), "-o", str(out)]) == 0
+        est = read_estimate(out)
+        assert est.trunk_only and est.q_gb.shape == (N, 4) and est.cov_q_gb.shape == (N, 3, 3)

@@ -8,5 +8,8 @@ convention): ``R <- R Exp(dtheta)``.
 - :mod:`fgtrack.models.inertial` -- gravity inclination (eq. 16), relative accelerometer (eq. 17);
 - :mod:`fgtrack.models.constraints` -- zero velocity (eq. 18), measurement volume;
 - :mod:`fgtrack.models.kinematics` -- relative strapdown (eq. 19-22) with rotating-frame terms;
-- :mod:`fgtrack.models.stillness` -- the GLRT stillness detector.
+- :mod:`fgtrack.models.stillness` -- the GLRT stillness detector;
+- :mod:`fgtrack.models.segment` -- one body segment's IMU and magnetometers: the earth
+  field through a calibration map and hard-iron offset, the strapdown velocity
+  increment (numba kernels, used by :mod:`fgtrack.orientation`).
 """
