@@ -21,7 +21,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from factors.keys import earth_field, mag_calibration, trunk_vel
+from factors.keys import _symbol, earth_field, mag_calibration, trunk_vel
 from fgtrack.models.segment import earth_field_reading, velocity_increment
 from fgtrack.models.inertial import inclination_model
 
@@ -29,13 +29,6 @@ __all__ = ["earth_field", "mag_calibration", "trunk_vel", "orientation", "gyr_bi
            "earth_field_factor", "gravity_factor", "velocity_factor"]
 
 _EYE3 = np.eye(3)
-
-
-def _symbol(letter: str):
-    def key(index: int) -> int:
-        return gtsam.Symbol(letter, int(index)).key()
-    key.__doc__ = f"Key ``{letter}(index)``."
-    return key
 
 
 #: ``r(k)``: R_gb at keyframe k (Rot3).

@@ -26,6 +26,19 @@ from numba import njit
 
 
 @njit(cache=True)
+def skew3(v):
+    """``[v]x`` of a (3,) vector, (3, 3) (numba)."""
+    S = np.zeros((3, 3))
+    S[0, 1] = -v[2]
+    S[0, 2] = v[1]
+    S[1, 0] = v[2]
+    S[1, 2] = -v[0]
+    S[2, 0] = -v[1]
+    S[2, 1] = v[0]
+    return S
+
+
+@njit(cache=True)
 def earth_field_reading(R_gb, B_g, D, offset, R_bl):
     """Predicted reading of one magnetometer in the earth field, with Jacobians.
 
@@ -58,13 +71,7 @@ def earth_field_reading(R_gb, B_g, D, offset, R_bl):
     w = R_bl.T @ v                         # field in frame l
     h = D @ w + offset
     # R_gb Exp(d) gives (I - [d]x) R_gb^T B = v + [v]x d.
-    S = np.zeros((3, 3))
-    S[0, 1] = -v[2]
-    S[0, 2] = v[1]
-    S[1, 0] = v[2]
-    S[1, 2] = -v[0]
-    S[2, 0] = -v[1]
-    S[2, 1] = v[0]
+    S = skew3(v)
     DR = D @ R_bl.T
     H_theta = DR @ S
     H_B = DR @ R_gb.T
@@ -102,15 +109,8 @@ def velocity_increment(R_gb, f_mean, acc_bias, gravity, T):
     f = f_mean - acc_bias
     dv = (R_gb @ f) * T
     dv[2] -= gravity * T
-    S = np.zeros((3, 3))
-    S[0, 1] = -f[2]
-    S[0, 2] = f[1]
-    S[1, 0] = f[2]
-    S[1, 2] = -f[0]
-    S[2, 0] = -f[1]
-    S[2, 1] = f[0]
     # R Exp(d) f = R f - R [f]x d.
-    H_theta = -(R_gb @ S) * T
+    H_theta = -(R_gb @ skew3(f)) * T
     H_bias = -R_gb * T
     return dv, H_theta, H_bias
 

@@ -18,19 +18,15 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from fgtrack.models.segment import skew3
+
 
 @njit(cache=True)
 def _exp(phi):
     """SO(3) exponential of a rotation vector and the right Jacobian ``J_r(phi)``."""
     theta2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
     theta = np.sqrt(theta2)
-    K = np.zeros((3, 3))
-    K[0, 1] = -phi[2]
-    K[0, 2] = phi[1]
-    K[1, 0] = phi[2]
-    K[1, 2] = -phi[0]
-    K[2, 0] = -phi[1]
-    K[2, 1] = phi[0]
+    K = skew3(phi)
     if theta < 1e-6:
         a, b, c = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0, 1.0 / 6.0
     else:
