@@ -1,7 +1,7 @@
 """Self-calibration variables of the magnetic model: which exist, their priors, initial values.
 
 ``calibrate`` selects the variables (each with a prior of the setup's 1-sigma,
-``/setup/sigma`` or its documented default, :data:`fgtrack.recording.DEFAULT_SIGMA`,
+``/setup/sigma`` or its documented default, :data:`fgtrack.types.DEFAULT_SIGMA`,
 passed in as ``sigma``: a mapping of those keys, resolved by the smoother):
 
 - ``"none"``: the setup values are used as they are;
@@ -141,7 +141,7 @@ def prior_factors(setup, layout: CalibrationLayout, sigma, prior=None) -> gtsam.
     sigma : mapping
         The setup's 1-sigma of :data:`SIGMA_KEYS` (``mag_*`` scalar or per magnetometer) and,
         optionally, ``mag_map`` (L, 9): per-entry 1-sigma of the maps, which replaces the
-        ``mag_gain``/``mag_orientation`` prior of the maps (``fgtrack.recording.mag_map_prior_sigma``).
+        ``mag_gain``/``mag_orientation`` prior of the maps (``fgtrack.types.mag_map_prior_sigma``).
     prior : fgtrack.smoother.calibration.CalibrationPrior, optional
         A carried-over calibration: its groups replace the setup's prior.
     """

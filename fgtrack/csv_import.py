@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fgtrack.errors import InputError
-from fgtrack.recording import setup_sigma
+from fgtrack.types import setup_sigma
 from fgtrack.setup_file import read_setup_file
 from fgtrack.toml_config import Table, read_toml
 from fgtrack.types import Recording

@@ -25,7 +25,7 @@ import h5py
 import numpy as np
 
 from fgtrack.errors import InputError
-from fgtrack.types import Estimate, Recording, Reference, Setup
+from fgtrack.types import DEFAULT_SIGMA, Estimate, Recording, Reference, Setup
 
 RECORDING_FORMAT = "fgtrack-recording"
 ESTIMATE_FORMAT = "fgtrack-estimate"
@@ -34,18 +34,6 @@ FORMAT_VERSION = 1
 MAG_UNITS = ("normalized", "uT")
 #: Largest accepted deviation of a quaternion's norm from 1.
 QUAT_NORM_TOL = 1e-6
-
-#: Documented 1-sigma defaults of ``/setup/sigma/*`` where the file has none:
-#: ``magnet_moment`` relative (fraction of the moment's norm), positions in m,
-#: ``mag_orientation`` in rad, ``mag_gain`` dimensionless (residual scale and
-#: cross-axis error of each magnetometer's calibration).
-DEFAULT_SIGMA = {
-    "magnet_moment": 0.03,
-    "magnet_position": 0.002,
-    "mag_position": 0.002,
-    "mag_orientation": 0.01,
-    "mag_gain": 0.004,
-}
 
 # (name, shape, kind, required in /setup). Shapes use N, L, M for the sizes
 # set by /time, /setup/mag_position and /reference/time. "magnet": required
@@ -68,49 +56,6 @@ _RELATIVE_ESTIMATE = ("p_tb", "v_tb", "q_bt")
 _ESTIMATE_CORE = ("time", "p_tb", "v_tb", "q_bt", "q_gb", "earth_field", "cov/p_tb", "cov/q_gb")
 _TRUNK_ONLY = "a trunk-only recording (no /target)"
 _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
-
-
-def setup_sigma(setup: Setup, key: str):
-    """The 1-sigma uncertainty ``key`` of a setup, or its documented default.
-
-    Parameters
-    ----------
-    setup : Setup
-    key : str
-        One of the keys of :data:`DEFAULT_SIGMA`.
-
-    Returns
-    -------
-    float or (L,) array
-        In the unit of that key (see :data:`DEFAULT_SIGMA`); ``mag_*`` keys may
-        be per magnetometer.
-    """
-    if key not in DEFAULT_SIGMA:
-        raise KeyError(f"unknown sigma {key!r}, expected one of {', '.join(DEFAULT_SIGMA)}")
-    return setup.sigma.get(key, DEFAULT_SIGMA[key])
-
-
-def mag_map_prior_sigma(setup: Setup) -> np.ndarray:
-    """Per-entry 1-sigma of each magnetometer's residual calibration map D_l (A_l = I + D_l).
-
-    The prior both estimators put on the maps: ``/setup/sigma/mag_map`` where
-    the setup has it (a calibration's uncertainty), else from the scalars:
-    ``mag_gain`` on every entry plus, off the diagonal, ``mag_orientation`` (a
-    small rotation error of R_bl is an antisymmetric part of D_l), i.e. the
-    diagonal of :func:`factors.calibration.map_prior_covariance`.
-
-    Returns
-    -------
-    (L, 9) array
-        Dimensionless, row-major entries of each D_l.
-    """
-    L = setup.n_mag
-    if "mag_map" in setup.sigma:
-        return np.asarray(setup.sigma["mag_map"], dtype=float).reshape(L, 9)
-    gain = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_gain"), dtype=float), (L,))
-    orient = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_orientation"), dtype=float), (L,))
-    off = np.sqrt(gain**2 + orient**2)
-    return np.where(np.eye(3, dtype=bool)[None], gain[:, None, None], off[:, None, None]).reshape(L, 9)
 
 
 # --------------------------------------------------------------------------- public API
@@ -843,6 +788,6 @@ def _fill_estimate(f: h5py.File, est: Estimate) -> None:
 
 
 __all__ = [
-    "DEFAULT_SIGMA", "ESTIMATE_FORMAT", "FORMAT_VERSION", "MAG_UNITS", "QUAT_NORM_TOL",
-    "RECORDING_FORMAT", "mag_map_prior_sigma", "read_estimate", "read_recording", "setup_sigma", "write_estimate", "write_recording",
+    "ESTIMATE_FORMAT", "FORMAT_VERSION", "MAG_UNITS", "QUAT_NORM_TOL",
+    "RECORDING_FORMAT", "read_estimate", "read_recording", "write_estimate", "write_recording",
 ]

@@ -43,7 +43,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from fgtrack.errors import InputError
-from fgtrack.recording import DEFAULT_SIGMA, MAG_UNITS
+from fgtrack.recording import MAG_UNITS
+from fgtrack.types import DEFAULT_SIGMA
 from fgtrack.toml_config import Table, read_toml
 from fgtrack.types import GRAVITY, Setup
 

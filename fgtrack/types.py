@@ -44,7 +44,7 @@ class Setup:
         A magnetometer component whose magnitude reaches this (unit of /mag) is saturated.
     sigma : dict
         1-sigma uncertainties of the setup values (``/setup/sigma/*``); see
-        :data:`fgtrack.recording.DEFAULT_SIGMA` for the keys and defaults.
+        :data:`DEFAULT_SIGMA` for the keys and defaults.
     """
 
     mag_position: np.ndarray
@@ -113,6 +113,64 @@ class Setup:
             sigma={k: (np.asarray(v)[mags] if np.ndim(v) >= 1 and np.shape(v)[0] == self.n_mag and k.startswith("mag_") else v)
                    for k, v in self.sigma.items()},
         )
+
+
+# --------------------------------------------------------------------------- the setup's priors
+
+#: Documented 1-sigma defaults of ``/setup/sigma/*`` where the file has none:
+#: ``magnet_moment`` relative (fraction of the moment's norm), positions in m,
+#: ``mag_orientation`` in rad, ``mag_gain`` dimensionless (residual scale and
+#: cross-axis error of each magnetometer's calibration).
+DEFAULT_SIGMA = {
+    "magnet_moment": 0.03,
+    "magnet_position": 0.002,
+    "mag_position": 0.002,
+    "mag_orientation": 0.01,
+    "mag_gain": 0.004,
+}
+
+
+def setup_sigma(setup: Setup, key: str):
+    """The 1-sigma uncertainty ``key`` of a setup, or its documented default.
+
+    Parameters
+    ----------
+    setup : Setup
+    key : str
+        One of the keys of :data:`DEFAULT_SIGMA`.
+
+    Returns
+    -------
+    float or (L,) array
+        In the unit of that key (see :data:`DEFAULT_SIGMA`); ``mag_*`` keys may
+        be per magnetometer.
+    """
+    if key not in DEFAULT_SIGMA:
+        raise KeyError(f"unknown sigma {key!r}, expected one of {', '.join(DEFAULT_SIGMA)}")
+    return setup.sigma.get(key, DEFAULT_SIGMA[key])
+
+
+def mag_map_prior_sigma(setup: Setup) -> np.ndarray:
+    """Per-entry 1-sigma of each magnetometer's residual calibration map D_l (A_l = I + D_l).
+
+    The prior both estimators put on the maps: ``/setup/sigma/mag_map`` where
+    the setup has it (a calibration's uncertainty), else from the scalars:
+    ``mag_gain`` on every entry plus, off the diagonal, ``mag_orientation`` (a
+    small rotation error of R_bl is an antisymmetric part of D_l), i.e. the
+    diagonal of :func:`factors.calibration.map_prior_covariance`.
+
+    Returns
+    -------
+    (L, 9) array
+        Dimensionless, row-major entries of each D_l.
+    """
+    L = setup.n_mag
+    if "mag_map" in setup.sigma:
+        return np.asarray(setup.sigma["mag_map"], dtype=float).reshape(L, 9)
+    gain = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_gain"), dtype=float), (L,))
+    orient = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_orientation"), dtype=float), (L,))
+    off = np.sqrt(gain**2 + orient**2)
+    return np.where(np.eye(3, dtype=bool)[None], gain[:, None, None], off[:, None, None]).reshape(L, 9)
 
 
 @dataclass

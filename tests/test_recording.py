@@ -10,16 +10,14 @@ import pytest
 
 from fgtrack.errors import InputError
 from fgtrack.recording import (
-    DEFAULT_SIGMA,
     _write_atomically,
     read_estimate,
     read_recording,
-    setup_sigma,
     write_estimate,
     write_recording,
 )
 from fgtrack.rotations import quat_to_rot, rotvec_to_quat
-from fgtrack.types import Estimate, Recording, Reference, Setup
+from fgtrack.types import DEFAULT_SIGMA, Estimate, Recording, Reference, Setup, setup_sigma
 
 N, L = 200, 4
 DT = 0.01

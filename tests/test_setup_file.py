@@ -13,7 +13,8 @@ from fgtrack.ekf.layout import calibration_prior
 from fgtrack.smoother.calibration import setup_sigmas
 from fgtrack.errors import InputError
 from fgtrack.simulation.setup import MU0
-from fgtrack.recording import mag_map_prior_sigma, read_recording, write_recording
+from fgtrack.recording import read_recording, write_recording
+from fgtrack.types import mag_map_prior_sigma
 from fgtrack.setup_file import magnet_moment_from_dimensions, read_setup_file
 from fgtrack.simulation.setup import LabSetup
 from test_recording import synthetic_recording

@@ -10,7 +10,7 @@ import pytest
 from factors.calibration import map_prior_covariance
 from fgtrack.errors import InputError
 from fgtrack.models.noise import NoiseParameters
-from fgtrack.recording import setup_sigma
+from fgtrack.types import setup_sigma
 from fgtrack.rotations import quat_angle, quat_to_rot
 from fgtrack.simulation import SimulationOptions, simulate
 from fgtrack.smoother import SmootherOptions, run_smoother

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fgtrack.recording import mag_map_prior_sigma, setup_sigma
+from fgtrack.types import mag_map_prior_sigma, setup_sigma
 
 P_TB_0, V_TB_0, TH_BT_0, B_G_0 = 0, 3, 6, 9
 BG_T_0, BA_T_0, TH_GB_0, BG_B_0 = 12, 15, 18, 21
@@ -97,7 +97,7 @@ class StateLayout:
 def calibration_prior(setup) -> np.ndarray:
     """1-sigma of the calibration states from ``setup.sigma`` (documented defaults where absent).
 
-    ``A_l``'s entries have :func:`fgtrack.recording.mag_map_prior_sigma`
+    ``A_l``'s entries have :func:`fgtrack.types.mag_map_prior_sigma`
     (``/setup/sigma/mag_map`` where present, else ``mag_gain`` and, off the
     diagonal, ``mag_orientation``). The moment scale has ``magnet_moment``.
 

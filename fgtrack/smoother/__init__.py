@@ -33,7 +33,7 @@ Gauge and observability (what fixes each direction the data leave free)
 - Calibration the motion cannot separate (e.g. the magnet offset p^t_m when
   the hand does not rotate relative to the trunk, condition 2; a common gain of
   all magnetometers vs the moment scale) stays at its prior from /setup/sigma
-  (defaults :data:`fgtrack.recording.DEFAULT_SIGMA`). The moment's direction
+  (defaults :data:`fgtrack.types.DEFAULT_SIGMA`). The moment's direction
   trades off against the hand orientation, so only its scale is estimated.
 
 Faults (issue #6)

@@ -13,7 +13,7 @@ import numpy as np
 
 from factors.calibration import CALIBRATE_MODES, SIGMA_KEYS
 from fgtrack.errors import InputError
-from fgtrack.recording import mag_map_prior_sigma, setup_sigma
+from fgtrack.types import mag_map_prior_sigma, setup_sigma
 from fgtrack.types import Extra
 
 
