@@ -15,6 +15,7 @@ import time
 from fgtrack.cli import add_unit_check_option
 from fgtrack.ekf import EkfOptions, run_ekf
 from fgtrack.errors import InputError
+from fgtrack.progress import progress_bar
 from fgtrack.recording import read_recording, write_estimate
 
 
@@ -34,6 +35,7 @@ def register(subparsers) -> None:
                         help="relative acceleration with the rotating-frame terms (full, default) or as "
                              "the paper's eq. 19 (paper)")
     add_unit_check_option(parser)
+    parser.add_argument("--quiet", action="store_true", help="no progress bar (it is drawn on a terminal only)")
     parser.set_defaults(func=run)
 
 
@@ -66,7 +68,8 @@ def run(args) -> int:
 
         est = run_orientation_ekf(rec, OrientationOptions(magnetometers=mags))
     else:
-        est = run_ekf(rec, EkfOptions(magnetometers=mags, kinematics=args.kinematics))
+        with progress_bar(rec.n, "filter", unit="sample", enabled=not args.quiet) as bar:
+            est = run_ekf(rec, EkfOptions(magnetometers=mags, kinematics=args.kinematics), progress=bar.update)
     elapsed = time.perf_counter() - start
     write_estimate(args.output, est)
     duration = float(rec.time[-1] - rec.time[0]) if rec.n > 1 else 0.0
