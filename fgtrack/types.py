@@ -44,7 +44,7 @@ class Setup:
         A magnetometer component whose magnitude reaches this (unit of /mag) is saturated.
     sigma : dict
         1-sigma uncertainties of the setup values (``/setup/sigma/*``); see
-        :data:`fgtrack.recording.DEFAULT_SIGMA` for the keys and defaults.
+        :data:`DEFAULT_SIGMA` for the keys and defaults.
     """
 
     mag_position: np.ndarray
@@ -113,6 +113,64 @@ class Setup:
             sigma={k: (np.asarray(v)[mags] if np.ndim(v) >= 1 and np.shape(v)[0] == self.n_mag and k.startswith("mag_") else v)
                    for k, v in self.sigma.items()},
         )
+
+
+# --------------------------------------------------------------------------- the setup's priors
+
+#: Documented 1-sigma defaults of ``/setup/sigma/*`` where the file has none:
+#: ``magnet_moment`` relative (fraction of the moment's norm), positions in m,
+#: ``mag_orientation`` in rad, ``mag_gain`` dimensionless (residual scale and
+#: cross-axis error of each magnetometer's calibration).
+DEFAULT_SIGMA = {
+    "magnet_moment": 0.03,
+    "magnet_position": 0.002,
+    "mag_position": 0.002,
+    "mag_orientation": 0.01,
+    "mag_gain": 0.004,
+}
+
+
+def setup_sigma(setup: Setup, key: str):
+    """The 1-sigma uncertainty ``key`` of a setup, or its documented default.
+
+    Parameters
+    ----------
+    setup : Setup
+    key : str
+        One of the keys of :data:`DEFAULT_SIGMA`.
+
+    Returns
+    -------
+    float or (L,) array
+        In the unit of that key (see :data:`DEFAULT_SIGMA`); ``mag_*`` keys may
+        be per magnetometer.
+    """
+    if key not in DEFAULT_SIGMA:
+        raise KeyError(f"unknown sigma {key!r}, expected one of {', '.join(DEFAULT_SIGMA)}")
+    return setup.sigma.get(key, DEFAULT_SIGMA[key])
+
+
+def mag_map_prior_sigma(setup: Setup) -> np.ndarray:
+    """Per-entry 1-sigma of each magnetometer's residual calibration map D_l (A_l = I + D_l).
+
+    The prior both estimators put on the maps: ``/setup/sigma/mag_map`` where
+    the setup has it (a calibration's uncertainty), else from the scalars:
+    ``mag_gain`` on every entry plus, off the diagonal, ``mag_orientation`` (a
+    small rotation error of R_bl is an antisymmetric part of D_l), i.e. the
+    diagonal of :func:`factors.calibration.map_prior_covariance`.
+
+    Returns
+    -------
+    (L, 9) array
+        Dimensionless, row-major entries of each D_l.
+    """
+    L = setup.n_mag
+    if "mag_map" in setup.sigma:
+        return np.asarray(setup.sigma["mag_map"], dtype=float).reshape(L, 9)
+    gain = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_gain"), dtype=float), (L,))
+    orient = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_orientation"), dtype=float), (L,))
+    off = np.sqrt(gain**2 + orient**2)
+    return np.where(np.eye(3, dtype=bool)[None], gain[:, None, None], off[:, None, None]).reshape(L, 9)
 
 
 @dataclass
@@ -197,6 +255,39 @@ class Recording:
             mag=self.mag[:, mags], setup=self.setup.subset(mags),
             reference=self.reference, attrs=dict(self.attrs),
         )
+
+
+class Extra:
+    """Names of the ``Estimate.extra`` datasets, declared once; both estimators write them alike.
+
+    The smoother reads an EKF estimate's entries under the same names (its initial guess).
+    Calibration entries are ``CALIBRATION + group`` and, with their posterior 1-sigma,
+    ``CALIBRATION_SIGMA + group``, for the groups in :data:`CALIBRATION_GROUPS`.
+
+    ======================  ===========  =====================================================
+    name                    shape        meaning
+    ======================  ===========  =====================================================
+    ``bias/base_acc``       (N, 3)       base accelerometer bias [m/s^2] (smoother only)
+    ``bias/base_gyr``       (N, 3)       base gyroscope bias [rad/s]
+    ``bias/target_acc``     (N, 3)       target accelerometer bias [m/s^2]
+    ``bias/target_gyr``     (N, 3)       target gyroscope bias [rad/s]
+    ``mag_disturbed``       (N, L) bool  magnetometer l left out as locally disturbed
+    ``lost``                (N,) int8    no fix on the magnet (position held)
+    ``calibration/...``     see group    the magnetic calibration (EKF: at the last sample)
+    ======================  ===========  =====================================================
+    """
+
+    BIAS_BASE_ACC = "bias/base_acc"
+    BIAS_BASE_GYR = "bias/base_gyr"
+    BIAS_TARGET_ACC = "bias/target_acc"
+    BIAS_TARGET_GYR = "bias/target_gyr"
+    MAG_DISTURBED = "mag_disturbed"
+    LOST = "lost"
+    CALIBRATION = "calibration/"
+    CALIBRATION_SIGMA = "calibration_sigma/"
+    #: (group, shape): moment scale (), magnet offset p^t_m (3,) [m], magnetometer positions (L, 3) [m],
+    #: residual calibration maps (L, 3, 3).
+    CALIBRATION_GROUPS = ("moment_scale", "magnet_position", "mag_position", "mag_gain")
 
 
 @dataclass

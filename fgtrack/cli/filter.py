@@ -1,7 +1,9 @@
 """``fgtrack filter RECORDING -o ESTIMATE [--magnetometers 0,1,...] [--kinematics full|paper]``.
 
 Runs the causal EKF (:func:`fgtrack.ekf.run_ekf`) with its documented
-defaults and writes the estimate file (with ``/cov/p_tb``). ``--magnetometers 0``
+defaults and writes the estimate file (with ``/cov/p_tb``); a trunk-only
+recording goes to the orientation EKF
+(:func:`fgtrack.orientation.run_orientation_ekf`: ``/q_gb``, ``/cov/q_gb``). ``--magnetometers 0``
 is the paper's single-magnetometer case. Bad input raises InputError, which the
 CLI framework turns into one line on stderr and exit status 2.
 """
@@ -13,6 +15,7 @@ import time
 from fgtrack.cli import add_unit_check_option
 from fgtrack.ekf import EkfOptions, run_ekf
 from fgtrack.errors import InputError
+from fgtrack.progress import progress_bar
 from fgtrack.recording import read_recording, write_estimate
 
 
@@ -32,6 +35,7 @@ def register(subparsers) -> None:
                         help="relative acceleration with the rotating-frame terms (full, default) or as "
                              "the paper's eq. 19 (paper)")
     add_unit_check_option(parser)
+    parser.add_argument("--quiet", action="store_true", help="no progress bar (it is drawn on a terminal only)")
     parser.set_defaults(func=run)
 
 
@@ -55,14 +59,17 @@ def run(args) -> int:
     """Read ``args.recording``, filter it, write ``args.output``; 0 on success."""
     mags = parse_indices(args.magnetometers)
     rec = read_recording(args.recording, check_units=not args.no_unit_check)
-    if rec.trunk_only:
-        raise InputError(f"{args.recording}: a trunk-only recording (no /target); the EKF estimates the hand's "
-                         "pose and needs the hand unit and its magnet")
     if mags is not None and any(m >= rec.setup.n_mag for m in mags):
         raise InputError(f"--magnetometers {args.magnetometers}: the recording has magnetometers "
                          f"0..{rec.setup.n_mag - 1}")
     start = time.perf_counter()
-    est = run_ekf(rec, EkfOptions(magnetometers=mags, kinematics=args.kinematics))
+    if rec.trunk_only:
+        from fgtrack.orientation import OrientationOptions, run_orientation_ekf
+
+        est = run_orientation_ekf(rec, OrientationOptions(magnetometers=mags))
+    else:
+        with progress_bar(rec.n, "filter", unit="sample", enabled=not args.quiet) as bar:
+            est = run_ekf(rec, EkfOptions(magnetometers=mags, kinematics=args.kinematics), progress=bar.update)
     elapsed = time.perf_counter() - start
     write_estimate(args.output, est)
     duration = float(rec.time[-1] - rec.time[0]) if rec.n > 1 else 0.0

@@ -1,14 +1,19 @@
-"""``fgtrack import KIND FILE -o RECORDING``: convert another tool's or dataset's file into a recording.
+"""``fgtrack import KIND ...``: convert another tool's or dataset's files into a recording.
 
-:data:`IMPORTERS` maps each kind to the function that reads such a file into
-a :class:`fgtrack.types.Recording` (raising InputError for a file it cannot
-take) and a one-line help. The command writes the recording atomically and
-prints one summary line; a bad file exits with status 2 and one line.
+Two tables of importers. :data:`IMPORTERS` maps a kind whose input is one file
+(``fgtrack import KIND FILE -o RECORDING``) to the function reading it into a
+:class:`fgtrack.types.Recording` (raising InputError for a file it cannot take)
+and a one-line help. :data:`CONFIGURED_IMPORTERS` maps a kind that needs more
+(a configuration, a recording to add to) to the function adding its parser.
+Each writes the recording atomically and prints what it did; a bad input exits
+with status 2 and one line.
 """
 
 from __future__ import annotations
 
 import importlib
+
+from fgtrack.errors import InputError
 
 #: kind -> ("module:function" reading a FILE into a Recording, help).
 IMPORTERS = {
@@ -18,13 +23,67 @@ IMPORTERS = {
 }
 
 
+def _register_csv(kinds) -> None:
+    p = kinds.add_parser(
+        "csv", help="IMU and magnetometer-board exports (CSV/TSV) named by an import configuration",
+        description="Read the devices' text exports named by an import configuration (TOML; see docs/import.md), "
+        "bring them onto the base IMU's time base and write a recording.")
+    p.add_argument("config", metavar="CONFIG.toml", help="import configuration")
+    p.add_argument("-o", "--output", required=True, metavar="RECORDING", help="recording file to write (.h5)")
+    p.add_argument("--alignment-out", metavar="FILE.toml",
+                   help="write the estimated board clocks and q_bl (clock = \"estimate\") to this file")
+    p.set_defaults(func=_run_csv)
+
+
+def _run_csv(args) -> int:
+    from fgtrack.csv_import import import_csv, write_alignments
+    from fgtrack.recording import write_recording
+
+    result = import_csv(args.config)
+    write_recording(args.output, result.recording)
+    if args.alignment_out:
+        if not result.alignments:
+            raise InputError("--alignment-out: no clock was estimated (no device has clock = \"estimate\")")
+        write_alignments(args.alignment_out, result.alignments)
+    print("\n".join(result.report))
+    print(summary_line(args.output, result.recording))
+    return 0
+
+
+def _register_c3d(kinds) -> None:
+    p = kinds.add_parser(
+        "c3d", help="optical marker clusters (C3D) -> the /reference of a recording",
+        description="Rigid-body poses of the trunk and hand marker clusters, aligned in time and frame to the "
+        "recording's IMUs, written as its /reference (p_tb, q_bt, q_gb).")
+    p.add_argument("c3d", metavar="FILE.c3d")
+    p.add_argument("--markers", required=True, metavar="MAP.toml", help="marker clusters (see docs/import.md)")
+    p.add_argument("--recording", required=True, metavar="RECORDING", help="the recording the markers go with")
+    p.add_argument("-o", "--output", required=True, metavar="RECORDING", help="recording with /reference to write")
+    p.set_defaults(func=_run_c3d)
+
+
+def _run_c3d(args) -> int:
+    from fgtrack.c3d_import import import_c3d
+    from fgtrack.recording import read_recording, write_recording
+
+    result = import_c3d(args.c3d, args.markers, read_recording(args.recording))
+    write_recording(args.output, result.recording)
+    print("\n".join(result.report))
+    print(summary_line(args.output, result.recording))
+    return 0
+
+
+#: kind -> function adding the parser of an importer with more than one input.
+CONFIGURED_IMPORTERS = {"csv": _register_csv, "c3d": _register_c3d}
+
+
 def register(subparsers) -> None:
     """Add the ``import`` subcommand group, one subcommand per importer."""
+    names = list(IMPORTERS) + list(CONFIGURED_IMPORTERS)
     parser = subparsers.add_parser(
         "import",
-        help="convert a dataset's or another tool's file into a recording",
-        description="Convert a file of another format into an fgtrack recording. Kinds: "
-        + ", ".join(IMPORTERS) + ".",
+        help="convert a dataset's or another tool's files into a recording",
+        description="Convert files of another format into an fgtrack recording. Kinds: " + ", ".join(names) + ".",
     )
     kinds = parser.add_subparsers(dest="kind", metavar="KIND", required=True, parser_class=type(parser))
     for kind, (target, text) in IMPORTERS.items():
@@ -32,6 +91,8 @@ def register(subparsers) -> None:
         sub.add_argument("file", metavar="FILE", help="file to import")
         sub.add_argument("-o", "--output", required=True, metavar="RECORDING", help="recording file to write (.h5)")
         sub.set_defaults(func=run, importer=target)
+    for add in CONFIGURED_IMPORTERS.values():
+        add(kinds)
 
 
 def run(args) -> int:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fgtrack.recording import setup_sigma
+from fgtrack.types import mag_map_prior_sigma, setup_sigma
 
 P_TB_0, V_TB_0, TH_BT_0, B_G_0 = 0, 3, 6, 9
 BG_T_0, BA_T_0, TH_GB_0, BG_B_0 = 12, 15, 18, 21
@@ -97,18 +97,12 @@ class StateLayout:
 def calibration_prior(setup) -> np.ndarray:
     """1-sigma of the calibration states from ``setup.sigma`` (documented defaults where absent).
 
-    ``A_l``'s diagonal has the residual gain error ``mag_gain``; its
-    off-diagonal entries also the orientation error ``mag_orientation`` of
-    ``R_bl`` (a small rotation error right of ``R_bl^T`` is an antisymmetric
-    part of ``A_l``). The moment scale has ``magnet_moment``.
+    ``A_l``'s entries have :func:`fgtrack.types.mag_map_prior_sigma`
+    (``/setup/sigma/mag_map`` where present, else ``mag_gain`` and, off the
+    diagonal, ``mag_orientation``). The moment scale has ``magnet_moment``.
 
     Returns
     -------
     (9 L + 1,) array
     """
-    L = setup.n_mag
-    gain = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_gain"), dtype=float), (L,))
-    orient = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_orientation"), dtype=float), (L,))
-    off = np.sqrt(gain**2 + orient**2)
-    blocks = np.where(np.eye(3, dtype=bool)[None], gain[:, None, None], off[:, None, None])   # (L, 3, 3)
-    return np.concatenate([blocks.ravel(), [float(setup_sigma(setup, "magnet_moment"))]])
+    return np.concatenate([mag_map_prior_sigma(setup).ravel(), [float(setup_sigma(setup, "magnet_moment"))]])
