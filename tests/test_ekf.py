@@ -537,14 +537,14 @@ def test_calibration_is_held_at_its_prior_until_the_fix_is_confirmed(realistic):
     rec = realistic[2]
     hold = 3.0
     est = run_ekf(rec, EkfOptions(init=InitOptions(calibration_hold_s=hold)))
-    ms, var = est.extra["moment_scale"], est.extra["cov_diag"][:, -1]
+    ms, var = est.extra["moment_scale_series"], est.extra["cov_diag"][:, -1]
     before, after = rec.time < hold - 0.05, rec.time > hold + 1.0
     assert np.all(ms[before] == ms[0]) and np.all(var[before] == var[0])
     assert np.ptp(ms[after]) > 0.0 and var[after].max() < var[0]
     pos_var = est.extra["cov_diag"][:, P_TB].sum(axis=1)
     assert pos_var[np.flatnonzero(before)[-1]] < 0.5 * pos_var[0]         # the pose did learn meanwhile
     free = run_ekf(rec, EkfOptions(init=InitOptions(calibration_hold_s=0.0)))
-    assert np.ptp(free.extra["moment_scale"][before]) > 0.0
+    assert np.ptp(free.extra["moment_scale_series"][before]) > 0.0
 
 
 def test_a_loose_first_fix_is_corrected_by_the_pose_not_absorbed_by_the_calibration():

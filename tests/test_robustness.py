@@ -234,7 +234,10 @@ def test_ekf_error_during_a_disturbance_stays_near_the_clean_trials(seed):
     assert np.mean(est1.extra["mag_status"][after, index] == MAG_ACCEPTED) >= 0.9
     # Its calibration map did not absorb the object's field (a few uT: a change of several percent of
     # the earth field's): at the end it differs from the clean trial's no more than the others' maps do.
-    moved = np.abs(est1.extra["mag_calibration"] - est0.extra["mag_calibration"]).max(axis=(1, 2))
+    from fgtrack.types import Extra
+
+    gain = Extra.CALIBRATION + "mag_gain"                   # the maps at the last sample
+    moved = np.abs(est1.extra[gain] - est0.extra[gain]).max(axis=(1, 2))
     assert moved[index] <= 2.0 * np.delete(moved, index).max(), moved
 
 
