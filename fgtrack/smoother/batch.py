@@ -76,50 +76,76 @@ def sample_states(values: gtsam.Values, problem: Problem, k: int):
     return trunk, hand, v_b, v_t
 
 
-def read_states(values: gtsam.Values, problem: Problem, rec, n: int) -> dict:
-    """Per-sample relative state from the global one at ``values`` (samples between keyframes predicted)."""
+def read_states(values: gtsam.Values, problem: Problem, rec, n: int, start: int = 0) -> dict:
+    """Relative state of samples ``start:n`` from the global one at ``values`` (samples between keyframes predicted)."""
     gyr_b = fill_missing(rec.time, rec.base_gyr)
-    out = {name: np.empty((n, d)) for name, d in
+    m = n - start
+    out = {name: np.empty((m, d)) for name, d in
            (("p_tb", 3), ("v_tb", 3), ("q_bt", 4), ("q_gb", 4), ("bias_base", 6), ("bias_target", 6))}
-    R_bt = np.empty((n, 3, 3))
-    R_gb = np.empty((n, 3, 3))
-    for k in range(n):
+    R_bt = np.empty((m, 3, 3))
+    R_gb = np.empty((m, 3, 3))
+    for i, k in enumerate(range(start, n)):
         trunk, hand, v_b, v_t = sample_states(values, problem, k)
         j = int(problem.bias_block[k])
         bb, bt = values.atConstantBias(keys.trunk_bias(j)), values.atConstantBias(keys.hand_bias(j))
         rel = relative_pose(trunk, hand)
-        out["p_tb"][k] = rel.p_tb
-        R_bt[k], R_gb[k] = rel.R_bt, rel.R_gb
-        out["v_tb"][k] = relative_velocity(trunk, hand, v_b, v_t, gyr_b[k] - bb.gyroscope())
-        out["bias_base"][k] = bb.vector()
-        out["bias_target"][k] = bt.vector()
+        out["p_tb"][i] = rel.p_tb
+        R_bt[i], R_gb[i] = rel.R_bt, rel.R_gb
+        out["v_tb"][i] = relative_velocity(trunk, hand, v_b, v_t, gyr_b[k] - bb.gyroscope())
+        out["bias_base"][i] = bb.vector()
+        out["bias_target"][i] = bt.vector()
     out["q_bt"], out["q_gb"] = rot_to_quat(R_bt), rot_to_quat(R_gb)
-    fields = np.stack([values.atVector(keys.earth_field(j)) for j in range(int(problem.knot[-1]) + 1)])
-    out["earth_field"] = earth_field_3d(fields[problem.knot])
+    knot = problem.knot[start:n]
+    fields = {j: values.atVector(keys.earth_field(int(j))) for j in np.unique(knot)}
+    out["earth_field"] = earth_field_3d(np.stack([fields[j] for j in knot]))
     return out
 
 
-def smooth_stretch(rec, guess: InitialGuess, options: SmootherOptions) -> StretchResult:
-    """Batch Levenberg-Marquardt over all samples of ``rec`` (a recording or a window of one).
+@dataclass
+class Solved:
+    """A stretch's problem solved: the problem, the LM outcome, readings left out, timings.
+
+    Attributes
+    ----------
+    problem : Problem
+        The problem of the calibrated stage (the one ``lm`` solved).
+    lm : LMResult
+        Iterations and QR steps of both stages.
+    disturbed : (N, L) bool array
+    build_seconds, lm_seconds : float
+    """
+
+    problem: Problem
+    lm: object
+    disturbed: np.ndarray
+    build_seconds: float
+    lm_seconds: float
+
+
+def solve_stretch(rec, guess: InitialGuess, options: SmootherOptions, problem: Problem | None = None,
+                  start: gtsam.Values | None = None) -> Solved:
+    """Build the problem of ``rec`` (unless given) and solve it by Levenberg-Marquardt.
 
     Parameters
     ----------
-    rec : fgtrack.types.Recording
-        With the selected magnetometers only.
-    guess : InitialGuess
-        One row per sample of ``rec``.
-    options : SmootherOptions
-
-    Returns
-    -------
-    StretchResult
+    rec, guess, options
+        As :func:`smooth_stretch`.
+    problem : Problem, optional
+        Built already (e.g. a fixed-lag window with its carried prior); solved
+        in the stages it has.
+    start : gtsam.Values, optional
+        Initial values replacing the problem's for the keys it holds.
     """
     t0 = time.perf_counter()
-    problem = build_problem(rec, guess, options)
+    if problem is None:
+        problem = build_problem(rec, guess, options)
     t_build = time.perf_counter() - t0
     run = lambda p, values, its, tol: levenberg_marquardt(p.rest, values, its, options.lambda_initial, tol,
                                                           options.verbose, p.batches, p.ordering)
     values, iterations, qr_steps = problem.values, 0, 0
+    if start is not None:
+        values = gtsam.Values(values)
+        values.update(start)
     disturbed = np.zeros((rec.n, rec.setup.n_mag), dtype=bool)
     if problem.stage1 is not None:
         # Only into the right basin: the calibrated stage refines anyway.
@@ -140,7 +166,27 @@ def smooth_stretch(rec, guess: InitialGuess, options: SmootherOptions) -> Stretc
     lm = run(problem, values, options.max_iterations, options.relative_tolerance)
     lm.iterations += iterations
     lm.qr_steps += qr_steps
-    t_lm = time.perf_counter() - t0 - t_build
+    return Solved(problem, lm, disturbed, t_build, time.perf_counter() - t0 - t_build)
+
+
+def smooth_stretch(rec, guess: InitialGuess, options: SmootherOptions) -> StretchResult:
+    """Batch Levenberg-Marquardt over all samples of ``rec`` (a recording or a window of one).
+
+    Parameters
+    ----------
+    rec : fgtrack.types.Recording
+        With the selected magnetometers only.
+    guess : InitialGuess
+        One row per sample of ``rec``.
+    options : SmootherOptions
+
+    Returns
+    -------
+    StretchResult
+    """
+    solved = solve_stretch(rec, guess, options)
+    problem, lm, disturbed = solved.problem, solved.lm, solved.disturbed
+    t_build, t_lm = solved.build_seconds, solved.lm_seconds
     states = read_states(lm.values, problem, rec, rec.n)
     cov = None
     if options.covariance:

@@ -1,165 +1,190 @@
-"""Fixed-lag mode: gtsam.IncrementalFixedLagSmoother (ISAM2, QR) fed one keyframe (by default: sample) at a time.
+"""Fixed-lag mode: a sliding window solved like the batch problem, what falls out of it carried as a prior.
 
-The factors are exactly the batch problem's (:func:`fgtrack.smoother.problem.build_problem`):
-each factor enters at the step of the newest sample it involves (calibration
-variables count as sample 0, an earth-field knot as its first sample), so the
-fixed-lag and batch estimates solve the same problem, one causally (up to the
-lag) and one offline. A sample's estimate is taken when it is about to leave
-the window (about ``lag`` seconds after it), i.e. with ``lag`` seconds of
-future data; the last ``lag`` seconds come from the final window.
+Window i covers the samples from ``i * step - margin`` to ``i * step + lag``
+(clipped to the recording) and is the batch problem of those samples
+(:func:`fgtrack.smoother.batch.solve_stretch`: the same factors, bulk
+linearisation and Levenberg-Marquardt); it gives the final estimate of the
+samples ``i * step`` to ``(i + 1) * step``. The last window ends at the last
+sample and gives every sample not yet given, down to the last one.
 
-Unlike the batch problem, the first trunk and hand poses get weak priors at
-the initial guess (0.2 rad, 0.1 m): early steps would otherwise be rank
-deficient. New variables start from the previous keyframe's estimate moved by
-the initial guess's change since then. With ``keyframe_spacing`` > 1 there is
-one update per keyframe, and a sample between keyframes (whose factors involve
-only its keyframe's variables) enters with its keyframe. Calibration variables
-get their timestamp renewed every step so that they are never marginalised.
-QR factorisation: with Cholesky ISAM2 threw IndeterminateLinearSystem on these
-chains (gtsam-notes).
+Everything before a window's first sample enters it as one Gaussian factor on
+that sample's states, the bias block and earth-field knot in use there and the
+calibration variables: the previous window's factors on the samples it drops,
+linearised at its solution, with those samples eliminated (the marginal on
+what they share with the rest), held as a ``gtsam.LinearContainerFactor``
+(the quadratic in the local coordinates around that solution). So the
+calibration keeps what every earlier window learnt, as the batch smoother's
+does, and the gauge (first position, heading through the field's B_y = 0) is
+fixed once, in the first window, which is solved like a batch problem (staged,
+local disturbances detected); later windows start from the previous solution
+(new samples continued from it by the initial guess's motion) in one stage.
+
+Causality: the estimate of sample k is final when it is given, and depends only
+on data up to ``k + lag``: on the window that gives it (which ends at or before
+``k + lag``) and on the windows before it, which end earlier. Each sample is
+given with between ``lag - step`` and ``lag`` seconds of data after it (the
+last window's with what there is). The magnetometer noise measured from the
+data (:func:`fgtrack.models.noise.measured_mag_noise`) is measured on the first
+window's data for the same reason.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import gtsam
 import numpy as np
 
 from factors import keys
-from fgtrack.smoother.batch import StretchResult, read_states
-from fgtrack.smoother.initial import InitialGuess
-from fgtrack.smoother.options import SmootherOptions
-from fgtrack.smoother.problem import build_problem
 from factors.calibration import read_params
+from fgtrack.smoother.batch import StretchResult, read_states, solve_stretch
+from fgtrack.smoother.initial import InitialGuess
+from fgtrack.smoother.lm import linearize
+from fgtrack.smoother.options import SmootherOptions
+from fgtrack.smoother.problem import Problem, build_problem
 
-_PER_SAMPLE = "xvhu"
-_BLOCKED = "bce"  # bias blocks and earth-field knots: one variable for a run of samples
-#: Weak priors on the first poses (rad, m): at the first steps the magnetometers
-#: alone leave directions free (e.g. rotation about the magnet's moment), and
-#: ISAM2's single Gauss-Newton step per update diverges along a free direction.
-_START_SIGMA = np.array([0.2, 0.2, 0.2, 0.1, 0.1, 0.1])
-
-
-def _sample_of(key: int, starts: dict) -> int:
-    """First sample that involves ``key``; ``starts[c][j]`` is the first sample of block j of symbol c."""
-    s = gtsam.Symbol(key)
-    c = chr(s.chr())
-    if c in _PER_SAMPLE:
-        return int(s.index())
-    if c in _BLOCKED:
-        return int(starts[c][s.index()])
-    return 0  # calibration
+_STATES = "xvhu"  # per keyframe
+_FIELDS = ("p_tb", "v_tb", "q_bt", "q_gb", "earth_field", "bias_base", "bias_target")
 
 
-def _extrapolate(est: gtsam.Values, guess: gtsam.Values, key_prev: int, key: int):
-    """Initial value of ``key`` = estimate at ``key_prev`` moved by the guess's change."""
-    c = chr(gtsam.Symbol(key).chr())
-    if c in "xh":
-        step = guess.atPose3(key_prev).between(guess.atPose3(key))
-        return est.atPose3(key_prev).compose(step)
-    if c in "vu":
-        return est.atVector(key_prev) + (guess.atVector(key) - guess.atVector(key_prev))
-    if c in "bc":
-        return est.atConstantBias(key_prev)
-    if c == "e":
-        return est.atVector(key_prev)
-    raise KeyError(key)
+def schedule(n: int, dt: float, lag: float, step: float, margin: float, spacing: int = 1) -> list[tuple]:
+    """The windows of the fixed-lag mode: (k0, k1, out0, out1) sample ranges.
 
-
-def _insert(values: gtsam.Values, key: int, value) -> None:
-    if isinstance(value, gtsam.Pose3):
-        values.insert(key, value)
-    elif isinstance(value, gtsam.imuBias.ConstantBias):
-        values.insert(key, value)
-    else:
-        values.insert(key, np.asarray(value, dtype=float))
-
-
-def smooth_fixed_lag(rec, guess: InitialGuess, options: SmootherOptions) -> StretchResult:
-    """Fixed-lag smoothing of ``rec`` with ``options.lag`` seconds of lag.
+    Window ``k0:k1`` gives the estimates of ``out0:out1``. Starts and steps are
+    whole keyframes (``spacing`` samples) so that every window's keyframes are
+    samples of the same kind.
 
     Parameters
     ----------
-    rec : fgtrack.types.Recording
-        With the selected magnetometers only.
-    guess : InitialGuess
-    options : SmootherOptions
-        ``lag`` set.
-
-    Returns
-    -------
-    StretchResult
-        Each sample's estimate as it left the window.
+    n : int
+        Samples of the recording.
+    dt : float, s
+        Sample interval.
+    lag, step, margin : float, s
+        ``0 < step <= lag``, ``margin >= 0``.
+    spacing : int
+        Samples per keyframe.
     """
-    # One incremental pass: no uncalibrated first stage (the weak start priors below keep it in its basin).
-    problem = build_problem(rec, guess, dataclasses.replace(options, staged=False))
-    n, t = rec.n, rec.time
-    kfi = problem.keyframes.index
-    # One update per keyframe: a sample's factors and variables enter with its keyframe (or the next one).
-    step_of = np.searchsorted(kfi, np.arange(n), side="right") - 1
-    first = lambda blocks: np.array([int(np.argmax(blocks == j)) for j in range(int(blocks[-1]) + 1)])
-    starts = {"e": first(problem.knot), "b": first(problem.bias_block), "c": first(problem.bias_block)}
-    n_steps = kfi.size
-    step_factors = [[] for _ in range(n_steps)]
-    for i in range(problem.graph.size()):
-        f = problem.graph.at(i)
-        step_factors[step_of[max(_sample_of(k, starts) for k in f.keys())]].append(f)
-    step_keys = [[] for _ in range(n_steps)]
-    global_keys = []
-    for key in problem.values.keys():
-        step_keys[step_of[_sample_of(key, starts)]].append(key)
-        if chr(gtsam.Symbol(key).chr()) not in _PER_SAMPLE + _BLOCKED:
-            global_keys.append(key)
+    whole = lambda s: max(spacing, int(round(s / dt / spacing)) * spacing)
+    L, S = max(1, int(round(lag / dt))), whole(step)
+    M = 0 if margin <= 0 else whole(margin)
+    M = max(M, S - L + spacing)  # each window overlaps the one before (by its first sample at least)
+    out, i = [], 0
+    while True:
+        out0, end = i * S, i * S + L
+        if end >= n - 1 or out0 + S >= n:
+            out.append((max(0, out0 - M), n, out0, n))
+            return out
+        out.append((max(0, out0 - M), end, out0, out0 + S))
+        i += 1
 
-    params = gtsam.ISAM2Params()
-    params.setFactorization("QR")
-    smoother = gtsam.IncrementalFixedLagSmoother(float(options.lag), params)
-    for kp in (keys.trunk_pose(0), keys.hand_pose(0)):
-        step_factors[0].append(gtsam.PriorFactorPose3(kp, problem.values.atPose3(kp),
-                                                      gtsam.noiseModel.Diagonal.Sigmas(_START_SIGMA)))
-    recorded = gtsam.Values()
-    done = 0
-    estimate = problem.values  # guess for step 0
-    for q, k in enumerate(kfi):
-        graph = gtsam.NonlinearFactorGraph()
-        for f in step_factors[q]:
-            graph.add(f)
-        new = gtsam.Values()
-        stamps = {}
-        for key in step_keys[q]:
-            s = gtsam.Symbol(key)
-            c = chr(s.chr())
-            if k == 0 or c not in _PER_SAMPLE + _BLOCKED:
-                value = _value(problem.values, key)
+
+def _first(blocks: np.ndarray) -> np.ndarray:
+    """First sample of each block (blocks numbered 0, 1, ... in sample order)."""
+    return np.flatnonzero(np.r_[True, np.diff(blocks) != 0])
+
+
+def marginal(p: Problem, values: gtsam.Values, d: int) -> gtsam.LinearContainerFactor | None:
+    """The factors of a solved window that involve its samples before ``d``, with those samples eliminated.
+
+    Linearised at ``values`` (the window's solution). Returns one factor on what
+    the dropped variables share with the rest (the states of keyframe ``d``, the
+    bias block and knot of sample ``d``, the calibration), keyed as in that
+    window; None when nothing is dropped.
+    """
+    if d <= 0:
+        return None
+    dropped = set()
+    for c in _STATES:
+        dropped.update(gtsam.Symbol(c, int(k)).key() for k in p.keyframes.index[p.keyframes.index < d])
+    for blocks, letters in ((p.bias_block, "bc"), (p.knot, "e")):
+        for c in letters:
+            dropped.update(gtsam.Symbol(c, j).key() for j in range(int(blocks[d])))
+    gfg = linearize(p.rest, values, p.batches)
+    part = gtsam.GaussianFactorGraph()
+    for i in range(gfg.size()):
+        f = gfg.at(i)
+        if f is None:
+            continue
+        ks = f.keys()
+        # The factors on calibration variables alone are priors the next window does not rebuild.
+        if any(k in dropped for k in ks) or all(chr(gtsam.Symbol(k).chr()) not in _STATES + "bce" for k in ks):
+            part.push_back(f)
+    order = gtsam.Ordering()
+    for j in range(p.ordering.size()):
+        if p.ordering.at(j) in dropped:
+            order.push_back(p.ordering.at(j))
+    try:
+        _, rest = part.eliminatePartialMultifrontal(order)
+    except RuntimeError:  # indeterminate with Cholesky (long IMU chains at small damping): QR
+        _, rest = part.eliminatePartialMultifrontal(order, gtsam.EliminateQR)
+    if rest.size() == 0:
+        return None
+    factor = gtsam.HessianFactor(rest)
+    point = gtsam.Values()
+    for k in factor.keys():
+        _insert(point, k, _value(values, k))
+    return gtsam.LinearContainerFactor(factor, point)
+
+
+def _new_key(key: int, d: int, old: Problem, new: Problem) -> int:
+    """The key in the next window (starting ``d`` samples later) of a separator variable of the previous one."""
+    s = gtsam.Symbol(key)
+    c, j = chr(s.chr()), int(s.index())
+    if c in _STATES:
+        if j < d or not new.keyframes.is_keyframe[j - d]:
+            raise RuntimeError(f"fixed-lag: separator {keys.describe(key)} is not a keyframe of the next window")
+        return gtsam.Symbol(c, j - d).key()
+    if c in "bce":
+        blocks_old = old.knot if c == "e" else old.bias_block
+        blocks_new = new.knot if c == "e" else new.bias_block
+        k = max(int(_first(blocks_old)[j]), d)  # the block's first sample in the next window
+        return gtsam.Symbol(c, int(blocks_new[k - d])).key()
+    return key  # calibration
+
+
+def _start_values(prev: gtsam.Values, p_old: Problem, new: Problem, d: int) -> gtsam.Values:
+    """Initial values of the next window (starting ``d`` samples later).
+
+    The previous solution where it has the variables; after its end, bias
+    blocks and knots continue its last ones and each unit's states are
+    predicted by its IMU factors (the initial guess has no trunk motion).
+    """
+    n_old = p_old.knot.size
+    out = gtsam.Values()
+    for c in "bce":
+        blocks_new = new.knot if c == "e" else new.bias_block
+        blocks_old = p_old.knot if c == "e" else p_old.bias_block
+        for j, k in enumerate(_first(blocks_new)):
+            if k + d < n_old:
+                value = _value(prev, gtsam.Symbol(c, int(blocks_old[k + d])).key())
             else:
-                prev = gtsam.Symbol(c, int(kfi[q - 1]) if c in _PER_SAMPLE else s.index() - 1).key()
-                value = _extrapolate(estimate, problem.values, prev, key)
-            _insert(new, key, value)
-            stamps[key] = float(t[k])
-        j = int(problem.bias_block[k])
-        for key in global_keys + [keys.earth_field(int(problem.knot[k])), keys.trunk_bias(j), keys.hand_bias(j)]:
-            stamps[key] = float(t[k])  # still in use: keep in the window
-        try:
-            smoother.update(graph, new, stamps)
-            estimate = smoother.calculateEstimate()
-        except RuntimeError as exc:
-            raise RuntimeError(f"fixed-lag update at sample {k}: {exc}") from None
-        # Record the keyframes the next update will marginalise (older than its time minus the lag).
-        t_next = t[kfi[q + 1]] if q + 1 < n_steps else np.inf
-        while done < n_steps and t[kfi[done]] <= t_next - options.lag + 1e-9:
-            _record(recorded, estimate, done, problem)
-            done += 1
-    while done < n_steps:
-        _record(recorded, estimate, done, problem)
-        done += 1
-    for key in global_keys:
-        recorded.insert(key, _value(estimate, key))
-    states = read_states(recorded, problem, rec, n)
-    info = dict(iterations=n_steps, initial_cost=float("nan"), final_cost=float("nan"), converged=True, solver="isam2-qr",
-                n_factors=problem.n_factors, n_variables=problem.values.size(),
-                **{f"factors_{k}": v for k, v in problem.counts.items()})
-    return StretchResult(params=read_params(recorded, rec.setup, problem.layout), info=info, **states)
+                value = _value(out, gtsam.Symbol(c, j - 1).key())
+            _insert(out, gtsam.Symbol(c, j).key(), value)
+    imu = {}
+    for i in range(new.rest.size()):
+        f = new.rest.at(i)
+        if isinstance(f, (gtsam.ImuFactor, gtsam.CombinedImuFactor)):
+            imu[f.keys()[0]] = f
+    last = None
+    for k in new.keyframes.index:
+        k = int(k)
+        if k + d < n_old and p_old.keyframes.is_keyframe[k + d]:
+            for c in _STATES:
+                _insert(out, gtsam.Symbol(c, k).key(), _value(prev, gtsam.Symbol(c, k + d).key()))
+        else:
+            for pose, vel in ((keys.trunk_pose, keys.trunk_vel), (keys.hand_pose, keys.hand_vel)):
+                f = imu[pose(last)]
+                state = gtsam.NavState(out.atPose3(pose(last)), out.atVector(vel(last)))
+                nxt = f.preintegratedMeasurements().predict(state, out.atConstantBias(f.keys()[4]))
+                out.insert(pose(k), nxt.pose())
+                out.insert(vel(k), nxt.velocity())
+        last = k
+    for key in new.values.keys():
+        if chr(gtsam.Symbol(key).chr()) not in _STATES + "bce":
+            _insert(out, key, _value(prev, key))
+    return out
 
 
 def _value(values: gtsam.Values, key: int):
@@ -171,15 +196,83 @@ def _value(values: gtsam.Values, key: int):
     return values.atVector(key)
 
 
-def _record(out: gtsam.Values, estimate: gtsam.Values, q: int, problem) -> None:
-    """Copy keyframe q's states and (once) the earth-field knots and bias block of its samples into ``out``."""
-    kfi = problem.keyframes.index
-    k = int(kfi[q])
-    for f in (keys.trunk_pose, keys.trunk_vel, keys.hand_pose, keys.hand_vel):
-        _insert(out, f(k), _value(estimate, f(k)))
-    j = int(problem.bias_block[k])
-    end = int(kfi[q + 1]) if q + 1 < kfi.size else k + 1
-    for key in ([keys.earth_field(int(e)) for e in np.unique(problem.knot[k:end])]
-                + [keys.trunk_bias(j), keys.hand_bias(j)]):
-        if not out.exists(key):
-            _insert(out, key, _value(estimate, key))
+def _insert(values: gtsam.Values, key: int, value) -> None:
+    if isinstance(value, (gtsam.Pose3, gtsam.imuBias.ConstantBias)):
+        values.insert(key, value)
+    else:
+        values.insert(key, np.asarray(value, dtype=float))
+
+
+def _plan(rec, options: SmootherOptions) -> list[tuple]:
+    step = options.lag / 2 if options.lag_step is None else options.lag_step
+    return schedule(rec.n, rec.dt, options.lag, min(step, options.lag), options.lag_margin,
+                    max(1, int(options.keyframe_spacing)))
+
+
+def first_window(rec, options: SmootherOptions) -> tuple:
+    """(k0, k1, out0, out1) of the first fixed-lag window (:func:`schedule`)."""
+    return _plan(rec, options)[0]
+
+
+def smooth_fixed_lag(rec, guess: InitialGuess, options: SmootherOptions) -> StretchResult:
+    """Fixed-lag smoothing of ``rec`` with ``options.lag`` seconds of lag (module docstring).
+
+    Parameters
+    ----------
+    rec : fgtrack.types.Recording
+        With the selected magnetometers only.
+    guess : InitialGuess
+    options : SmootherOptions
+        ``lag`` set; ``lag_step``, ``lag_margin``.
+
+    Returns
+    -------
+    StretchResult
+        Each sample's estimate as given by its window; calibration (params) of the last window.
+    """
+    from fgtrack.smoother.run import slice_recording
+
+    n = rec.n
+    plan = _plan(rec, options)
+    out = {name: None for name in _FIELDS}
+    prev = prev_values = None
+    later = dataclasses.replace(options, staged=False)  # one stage, from the previous window's solution
+    info = dict(iterations=0, initial_cost=0.0, final_cost=0.0, converged=True, qr_steps=0, windows=len(plan),
+                build_seconds=0.0, lm_seconds=0.0)
+    disturbed = np.zeros((n, rec.setup.n_mag), dtype=bool)
+    for k0, k1, out0, out1 in plan:
+        part, g = slice_recording(rec, k0, k1), guess.slice(k0, k1)
+        if prev is None:
+            solved = solve_stretch(part, g, options)
+        else:
+            t0 = time.perf_counter()
+            d = k0 - prev_k0
+            problem = build_problem(part, g, later, start_priors=k0 == 0)
+            carried = marginal(prev.problem, prev_values, d)
+            if carried is not None:
+                problem.rest.add(carried.rekey([_new_key(k, d, prev.problem, problem) for k in carried.keys()]))
+            start = _start_values(prev_values, prev.problem, problem, d)
+            t_build = time.perf_counter() - t0
+            solved = solve_stretch(part, g, later, problem, start)
+            solved.build_seconds += t_build
+        lm = solved.lm
+        states = read_states(lm.values, solved.problem, part, out1 - k0, out0 - k0)
+        for name in _FIELDS:
+            if out[name] is None:
+                out[name] = np.empty((n,) + states[name].shape[1:])
+            out[name][out0:out1] = states[name]
+        disturbed[k0:k1] |= solved.disturbed
+        info["iterations"] += lm.iterations
+        info["qr_steps"] += lm.qr_steps
+        if prev is None:
+            info["initial_cost"] = lm.initial_cost
+        info["final_cost"] = lm.final_cost  # the last window's, carried prior (all before it) included
+        info["converged"] &= bool(lm.converged)
+        info["build_seconds"] += solved.build_seconds
+        info["lm_seconds"] += solved.lm_seconds
+        prev, prev_values, prev_k0 = solved, lm.values, k0
+    info.update(solver="cholesky", n_factors=prev.problem.n_factors, n_variables=prev.problem.values.size(),
+                mag_disturbed=int(disturbed.sum()),
+                **{f"factors_{k}": v for k, v in prev.problem.counts.items()})
+    return StretchResult(params=read_params(prev_values, rec.setup, prev.problem.layout), info=info,
+                         mag_disturbed=disturbed, **out)

@@ -20,7 +20,18 @@ class SmootherOptions:
         ``"none"``, ``"geometry"`` (moment scale, magnet offset, magnetometer
         positions) or ``"full"`` (also a residual 3x3 map per magnetometer). Default ``"full"``.
     lag : float or None, s
-        Fixed-lag mode (IncrementalFixedLagSmoother) with this lag; None = batch.
+        Fixed-lag mode with this lag; None = batch. A window sliding by
+        ``lag_step`` is solved like the batch problem, what leaves it carried
+        as a Gaussian prior (:mod:`fgtrack.smoother.fixed_lag`); each sample's
+        estimate is final once given and depends only on data up to ``lag``
+        after it.
+    lag_step : float or None, s
+        How far the fixed-lag window moves each time (``<= lag``); each sample
+        is given with ``lag - lag_step`` to ``lag`` seconds of data after it.
+        None: ``lag / 2``.
+    lag_margin : float, s
+        Samples already given that a window keeps before those it gives (they
+        are solved again, with the newer data, before they leave it).
     covariance : bool
         Compute the marginal covariance of p_tb (frame b) for every sample
         (and ``calibration_covariance``).
@@ -180,6 +191,8 @@ class SmootherOptions:
     magnetometers: list | None = None
     calibrate: str = "full"
     lag: float | None = None
+    lag_step: float | None = None
+    lag_margin: float = 0.0
     covariance: bool = False
     calibration_covariance: bool = False
     noise: NoiseParameters = field(default_factory=NoiseParameters)

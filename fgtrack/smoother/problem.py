@@ -563,7 +563,8 @@ def magnetometer_factors(rec, guess: InitialGuess, layout: CalibrationLayout, op
     return batch
 
 
-def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: np.ndarray | None = None) -> Problem:
+def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: np.ndarray | None = None,
+                  start_priors: bool = True) -> Problem:
     """Graph and initial values for the whole of ``rec`` (a recording or a window of one).
 
     Parameters
@@ -576,6 +577,11 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
         Each window of a long recording is its own problem, with its own gauge.
     exclude : (N, L) bool array, optional
         Magnetometer readings to leave out (e.g. locally disturbed).
+    start_priors : bool
+        The priors of what is known before the first sample: first trunk
+        position (the gauge), first velocities and biases, calibration at the
+        setup. False for a stretch whose start is known from a previous one
+        (a fixed-lag window with its carried marginal).
 
     Returns
     -------
@@ -657,23 +663,26 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     counts["imu"] = 2 * (kfi.size - 1)
     counts["keyframes"] = int(kfi.size)
     bias_sigma = np.r_[np.full(3, noise.acc_bias_initial), np.full(3, noise.gyr_bias_initial)]
-    for kb in (keys.trunk_bias(0), keys.hand_bias(0)):
-        graph.add(gtsam.PriorFactorConstantBias(kb, gtsam.imuBias.ConstantBias(),
-                                                gtsam.noiseModel.Diagonal.Sigmas(bias_sigma)))
-
-    # Weak priors on the first velocities: harmless in batch, they make the first fixed-lag steps well posed.
-    for kv in (keys.trunk_vel(0), keys.hand_vel(0)):
-        v0 = values.atVector(kv)
-        graph.add(gtsam.PriorFactorVector(kv, v0, gtsam.noiseModel.Isotropic.Sigma(3, options.initial_velocity_sigma)))
-
-    # --- Gauge: global position (first trunk position) and a seated trunk.
-    graph.add(gtsam.PoseTranslationPrior3D(keys.trunk_pose(0), guess.p_b[0],
-                                           gtsam.noiseModel.Isotropic.Sigma(3, options.first_position_sigma)))
+    if start_priors:
+        for kb in (keys.trunk_bias(0), keys.hand_bias(0)):
+            graph.add(gtsam.PriorFactorConstantBias(kb, gtsam.imuBias.ConstantBias(),
+                                                    gtsam.noiseModel.Diagonal.Sigmas(bias_sigma)))
+        # Weak priors on the first velocities: harmless in batch, they make a short first fixed-lag window well posed.
+        for kv in (keys.trunk_vel(0), keys.hand_vel(0)):
+            v0 = values.atVector(kv)
+            graph.add(gtsam.PriorFactorVector(kv, v0,
+                                              gtsam.noiseModel.Isotropic.Sigma(3, options.initial_velocity_sigma)))
+        # --- Gauge: global position (first trunk position).
+        graph.add(gtsam.PoseTranslationPrior3D(keys.trunk_pose(0), guess.p_b[0],
+                                               gtsam.noiseModel.Isotropic.Sigma(3, options.first_position_sigma)))
+    # A seated trunk.
     stride = max(1, int(round(options.trunk_prior_spacing / rec.dt)))
     seat = gtsam.noiseModel.Isotropic.Sigma(3, options.trunk_position_sigma)
-    for k in range(stride, n, stride):
+    # (At the first sample too when it is not the recording's: the first-position prior is not there.)
+    seated = range(stride if start_priors else 0, n, stride)
+    for k in seated:
         graph.add(gtsam.PoseTranslationPrior3D(keys.trunk_pose(int(kf.anchor[k])), guess.p_b[0], seat))
-    counts["trunk_prior"] = len(range(stride, n, stride)) + 1
+    counts["trunk_prior"] = len(seated) + int(start_priors)
 
     # --- Earth field: 2-D knots (B_x, B_z), B_y = 0 being the heading gauge, with a random walk.
     unit = 1.0 if setup.mag_unit == "uT" else 1.0 / setup.earth_field_uT
@@ -737,7 +746,8 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     batch = magnetometer_factors(rec, guess, layout, options, knot, exclude, kf)
     counts["magnetometer"] = len(batch)
     insert_initial(values, setup, layout, options.calibration_prior)
-    graph.push_back(prior_factors(setup, layout, setup_sigma, options.calibration_prior))
+    if start_priors:
+        graph.push_back(prior_factors(setup, layout, setup_sigma, options.calibration_prior))
     return Problem(rest=graph, values=values, knot=knot, layout=layout, batches=[batch, inclination, volumes],
                    counts=counts, ordering=time_ordering(n, knot, bias_block, values, is_kf), bias_block=bias_block,
                    stage1=stage1, keyframes=kf)

@@ -12,6 +12,7 @@ from fgtrack.errors import InputError
 from fgtrack.models.noise import measured_mag_noise
 from fgtrack.smoother.batch import StretchResult, smooth_stretch
 from fgtrack.smoother.calibration import check_mode
+from fgtrack.smoother.fixed_lag import first_window, smooth_fixed_lag
 from fgtrack.smoother.gaps import bridge_total_gaps
 from fgtrack.smoother.initial import InitialGuess, from_estimate
 from fgtrack.smoother.options import SmootherOptions
@@ -27,6 +28,10 @@ def _check_options(rec: Recording, options: SmootherOptions) -> None:
                              f"0..{rec.setup.n_mag - 1}")
     if options.lag is not None and not options.lag > 0:
         raise InputError(f"lag: {options.lag}, expected a positive number of seconds")
+    if options.lag is not None and options.lag_step is not None and not 0 < options.lag_step <= options.lag:
+        raise InputError(f"lag_step: {options.lag_step}, expected 0 < lag_step <= lag ({options.lag} s)")
+    if not (np.isfinite(options.lag_margin) and options.lag_margin >= 0):
+        raise InputError(f"lag_margin: {options.lag_margin!r}, expected a number of seconds >= 0")
     k = options.keyframe_spacing
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
         raise InputError(f"keyframe_spacing: {k!r}, expected an integer >= 1 (samples per keyframe)")
@@ -151,14 +156,15 @@ def run_smoother(recording: Recording, options: SmootherOptions | None = None, i
         rec = rec.select_magnetometers([int(l) for l in options.magnetometers])
         if options.calibration_prior is not None:
             options.calibration_prior = options.calibration_prior.select([int(l) for l in options.magnetometers])
-    # Offline, the whole recording measures the magnetometers' noise (noise.mag_noise_from_data).
+    # Offline, the whole recording measures the magnetometers' noise (noise.mag_noise_from_data); fixed-lag,
+    # the first window's data (what is known when its estimates are given).
     unit_per_uT = 1.0 if rec.setup.mag_unit == "uT" else 1.0 / rec.setup.earth_field_uT
-    options.noise = measured_mag_noise(options.noise, rec.mag, unit_per_uT)
+    mag = rec.mag if options.lag is None else rec.mag[:first_window(rec, options)[1]]
+    options.noise = measured_mag_noise(options.noise, mag, unit_per_uT)
     t0 = time.perf_counter()
     guess = _initial_guess(rec, initial)
     t_init = time.perf_counter() - t0
     if options.lag is not None:
-        from fgtrack.smoother.fixed_lag import smooth_fixed_lag
         parts = [((0, rec.n, 0, rec.n), smooth_fixed_lag(rec, guess, options))]
     else:
         parts = [(w, smooth_stretch(slice_recording(rec, w[0], w[1]), guess.slice(w[0], w[1]), options))
@@ -195,6 +201,7 @@ def run_smoother(recording: Recording, options: SmootherOptions | None = None, i
     }
     if options.lag is not None:
         attrs["lag"] = float(options.lag)
+        attrs["lag_windows"] = int(infos[0]["windows"])
     for key in ("factors_magnetometer", "factors_keyframes", "factors_still_base", "factors_still_target", "factors_relative_rest"):
         attrs[key] = int(sum(i.get(key, 0) for i in infos))
     return Estimate(time=np.array(rec.time), p_tb=c["p_tb"], v_tb=c["v_tb"], q_bt=c["q_bt"], q_gb=c["q_gb"],

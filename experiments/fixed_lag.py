@@ -1,0 +1,113 @@
+"""Fixed-lag smoother against the batch smoother: position RMS per 10-s stretch and the time ratio.
+
+Per trial (simulated, paper protocol, 4 magnetometers, full calibration by
+default): the EKF (the initial guess of both), the batch smoother and the
+fixed-lag smoother (``--lag``), each timed in the same process (CPU and wall
+time of the smoother alone). Prints, per trial, the position RMS [mm] of each
+10-s stretch for EKF, batch and fixed-lag, the worst ratio fixed-lag / batch
+over the stretches, and the time ratio fixed-lag / batch.
+
+Targets (issue 13 item 5): fixed-lag within 1.5x of the batch RMS over every
+10-s stretch, in every condition, at no more than half the batch smoother's time.
+
+Usage: ``python experiments/fixed_lag.py [--conditions 1 2 3] [--seeds 0 1 2]
+[--lag 2] [--duration 70] [--cache DIR]`` (``--cache``: keep each trial's
+batch result there and reuse it, for repeated runs of the fixed-lag side only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+STRETCH_S = 10.0
+
+
+def stretch_rms(time_s: np.ndarray, p: np.ndarray, ref: np.ndarray) -> list[float]:
+    """Position error RMS [mm] over each 10-s stretch (the last one may be shorter)."""
+    err = np.linalg.norm(p - ref, axis=1)
+    idx = np.floor((time_s - time_s[0]) / STRETCH_S + 1e-9).astype(int)
+    return [1e3 * float(np.sqrt(np.mean(err[idx == i] ** 2))) for i in range(int(idx[-1]) + 1)]
+
+
+def _timed(fn):
+    w0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - w0, time.process_time() - c0
+
+
+def one_trial(condition: int, seed: int, lag: float, duration: float, calibrate: str, cache: str | None) -> dict:
+    from fgtrack.ekf import run_ekf
+    from fgtrack.simulation import SimulationOptions, simulate
+    from fgtrack.smoother import SmootherOptions, run_smoother
+
+    rec = simulate(SimulationOptions(condition=condition, seed=seed, duration=duration, n_mag=4))
+    ekf = run_ekf(rec)
+    ref = rec.reference.p_tb
+    out = dict(condition=condition, seed=seed, lag=lag, ekf=stretch_rms(rec.time, ekf.p_tb, ref))
+    path = None if cache is None else Path(cache) / f"batch_{condition}_{seed}_{duration:g}_{calibrate}.json"
+    if path is not None and path.exists():
+        out.update(json.loads(path.read_text()))
+    else:
+        est, wall, cpu = _timed(lambda: run_smoother(rec, SmootherOptions(calibrate=calibrate), initial=ekf))
+        batch = dict(batch=stretch_rms(rec.time, est.p_tb, ref), batch_wall=wall, batch_cpu=cpu)
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(batch))
+        out.update(batch)
+    est, wall, cpu = _timed(lambda: run_smoother(rec, SmootherOptions(calibrate=calibrate, lag=lag), initial=ekf))
+    out.update(fixed_lag=stretch_rms(rec.time, est.p_tb, ref), lag_wall=wall, lag_cpu=cpu,
+               lag_iterations=est.attrs["iterations"], lag_windows=est.attrs["lag_windows"])
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--conditions", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--lag", type=float, default=2.0)
+    parser.add_argument("--duration", type=float, default=70.0)
+    parser.add_argument("--calibrate", default="full")
+    parser.add_argument("--cache", metavar="DIR")
+    parser.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        print(json.dumps(one_trial(*args.child, args.lag, args.duration, args.calibrate, args.cache)))
+        return 0
+    worst, cpu_b, cpu_l = [], 0.0, 0.0
+    print(f"lag {args.lag:g} s; position RMS [mm] per {STRETCH_S:g}-s stretch; ratio = fixed-lag / batch")
+    for c in args.conditions:
+        for s in args.seeds:
+            cmd = [sys.executable, __file__, "--child", str(c), str(s), "--lag", str(args.lag),
+                   "--duration", str(args.duration), "--calibrate", args.calibrate]
+            if args.cache:
+                cmd += ["--cache", args.cache]
+            res = subprocess.run(cmd, capture_output=True, text=True)
+            if res.returncode:
+                print(f"condition {c} seed {s} failed:\n{res.stderr[-3000:]}", flush=True)
+                continue
+            r = json.loads(res.stdout.strip().splitlines()[-1])
+            ratio = np.array(r["fixed_lag"]) / np.array(r["batch"])
+            worst.append(float(ratio.max()))
+            cpu_b, cpu_l = cpu_b + r["batch_cpu"], cpu_l + r["lag_cpu"]
+            fmt = lambda xs: " ".join(f"{x:6.2f}" for x in xs)  # noqa: E731
+            print(f"condition {c} seed {s}: {r['lag_windows']} windows, {r['lag_iterations']} iterations\n"
+                  f"  EKF       {fmt(r['ekf'])}\n  batch     {fmt(r['batch'])}\n  fixed-lag {fmt(r['fixed_lag'])}\n"
+                  f"  ratio     {fmt(ratio)}   worst {ratio.max():.2f}\n"
+                  f"  time fixed-lag / batch: CPU {r['lag_cpu']:.1f} / {r['batch_cpu']:.1f} s = "
+                  f"{r['lag_cpu'] / r['batch_cpu']:.2f}, wall {r['lag_wall']:.1f} / {r['batch_wall']:.1f} s = "
+                  f"{r['lag_wall'] / r['batch_wall']:.2f}", flush=True)
+    if worst:
+        print(f"\nall trials: worst stretch ratio {max(worst):.2f} (target <= 1.5); "
+              f"CPU time fixed-lag / batch {cpu_l / cpu_b:.2f} (target <= 0.5)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
