@@ -10,9 +10,13 @@ over the stretches, and the time ratio fixed-lag / batch.
 Targets (issue 13 item 5): fixed-lag within 1.5x of the batch RMS over every
 10-s stretch, in every condition, at no more than half the batch smoother's time.
 
+``--causal-batch`` adds, per stretch, the batch smoother of only the data the
+fixed-lag smoother has used for it (up to the stretch's end + lag): what the
+data available by then allow, the yardstick of a causal estimate.
+
 Usage: ``python experiments/fixed_lag.py [--conditions 1 2 3] [--seeds 0 1 2]
-[--lag 2] [--duration 70] [--cache DIR]`` (``--cache``: keep each trial's
-batch result there and reuse it, for repeated runs of the fixed-lag side only).
+[--lag 2] [--lag-step S] [--lag-margin S] [--duration 70] [--cache DIR] [--causal-batch]`` (``--cache``: keep each
+trial's batch result there and reuse it, for repeated runs of the fixed-lag side only).
 """
 
 from __future__ import annotations
@@ -42,7 +46,8 @@ def _timed(fn):
     return out, time.perf_counter() - w0, time.process_time() - c0
 
 
-def one_trial(condition: int, seed: int, lag: float, duration: float, calibrate: str, cache: str | None) -> dict:
+def one_trial(condition: int, seed: int, lag: float, duration: float, calibrate: str, cache: str | None,
+              causal: bool = False, lag_step: float | None = None, lag_margin: float | None = None) -> dict:
     from fgtrack.ekf import run_ekf
     from fgtrack.simulation import SimulationOptions, simulate
     from fgtrack.smoother import SmootherOptions, run_smoother
@@ -61,7 +66,25 @@ def one_trial(condition: int, seed: int, lag: float, duration: float, calibrate:
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(batch))
         out.update(batch)
-    est, wall, cpu = _timed(lambda: run_smoother(rec, SmootherOptions(calibrate=calibrate, lag=lag), initial=ekf))
+    if causal:
+        # The batch smoother given the data the fixed-lag one has used for each stretch: up to its end + lag.
+        from fgtrack.smoother.initial import from_estimate
+        from fgtrack.smoother.run import slice_recording
+
+        guess = from_estimate(ekf, rec.n)
+        edges = np.arange(0.0, rec.time[-1] - rec.time[0] + STRETCH_S, STRETCH_S)
+        out["causal_batch"] = []
+        for t_end in edges[1:]:
+            k1 = int(np.searchsorted(rec.time - rec.time[0], t_end + lag))
+            k_a, k_b = np.searchsorted(rec.time - rec.time[0], [t_end - STRETCH_S, t_end])
+            est = run_smoother(slice_recording(rec, 0, k1), SmootherOptions(calibrate=calibrate),
+                               initial=guess.slice(0, k1))
+            err = np.linalg.norm(est.p_tb[k_a:k_b] - ref[k_a:k_b], axis=1)
+            out["causal_batch"].append(1e3 * float(np.sqrt(np.mean(err**2))))
+    lag_opts = SmootherOptions(calibrate=calibrate, lag=lag, lag_step=lag_step)
+    if lag_margin is not None:
+        lag_opts.lag_margin = lag_margin
+    est, wall, cpu = _timed(lambda: run_smoother(rec, lag_opts, initial=ekf))
     out.update(fixed_lag=stretch_rms(rec.time, est.p_tb, ref), lag_wall=wall, lag_cpu=cpu,
                lag_iterations=est.attrs["iterations"], lag_windows=est.attrs["lag_windows"])
     return out
@@ -74,11 +97,16 @@ def main(argv=None) -> int:
     parser.add_argument("--lag", type=float, default=2.0)
     parser.add_argument("--duration", type=float, default=70.0)
     parser.add_argument("--calibrate", default="full")
+    parser.add_argument("--lag-step", type=float, help="SmootherOptions.lag_step (default: its default)")
+    parser.add_argument("--lag-margin", type=float, help="SmootherOptions.lag_margin (default: its default)")
     parser.add_argument("--cache", metavar="DIR")
+    parser.add_argument("--causal-batch", action="store_true",
+                        help="also the batch smoother of the data up to each stretch's end + lag, on that stretch")
     parser.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
-        print(json.dumps(one_trial(*args.child, args.lag, args.duration, args.calibrate, args.cache)))
+        print(json.dumps(one_trial(*args.child, args.lag, args.duration, args.calibrate, args.cache,
+                                   args.causal_batch, args.lag_step, args.lag_margin)))
         return 0
     worst, cpu_b, cpu_l = [], 0.0, 0.0
     print(f"lag {args.lag:g} s; position RMS [mm] per {STRETCH_S:g}-s stretch; ratio = fixed-lag / batch")
@@ -88,6 +116,11 @@ def main(argv=None) -> int:
                    "--duration", str(args.duration), "--calibrate", args.calibrate]
             if args.cache:
                 cmd += ["--cache", args.cache]
+            if args.causal_batch:
+                cmd += ["--causal-batch"]
+            for flag, v in (("--lag-step", args.lag_step), ("--lag-margin", args.lag_margin)):
+                if v is not None:
+                    cmd += [flag, str(v)]
             res = subprocess.run(cmd, capture_output=True, text=True)
             if res.returncode:
                 print(f"condition {c} seed {s} failed:\n{res.stderr[-3000:]}", flush=True)
@@ -100,6 +133,9 @@ def main(argv=None) -> int:
             print(f"condition {c} seed {s}: {r['lag_windows']} windows, {r['lag_iterations']} iterations\n"
                   f"  EKF       {fmt(r['ekf'])}\n  batch     {fmt(r['batch'])}\n  fixed-lag {fmt(r['fixed_lag'])}\n"
                   f"  ratio     {fmt(ratio)}   worst {ratio.max():.2f}\n"
+                  + (f"  batch of the data up to each stretch's end + lag\n            {fmt(r['causal_batch'])}\n"
+                     f"  ratio     {fmt(np.array(r['fixed_lag']) / np.array(r['causal_batch']))}\n"
+                     if "causal_batch" in r else "") +
                   f"  time fixed-lag / batch: CPU {r['lag_cpu']:.1f} / {r['batch_cpu']:.1f} s = "
                   f"{r['lag_cpu'] / r['batch_cpu']:.2f}, wall {r['lag_wall']:.1f} / {r['batch_wall']:.1f} s = "
                   f"{r['lag_wall'] / r['batch_wall']:.2f}", flush=True)

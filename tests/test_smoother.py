@@ -167,6 +167,8 @@ def test_magnetometer_subset_and_fixed_lag(ideal_rec, ideal_ekf):
     (dict(calibrate="all"), "calibrate"),
     (dict(magnetometers=[0, 7]), "magnetometers"),
     (dict(lag=-1.0), "lag"),
+    (dict(lag=1.0, lag_step=2.0), "lag_step"),
+    (dict(lag=1.0, lag_margin=-0.5), "lag_margin"),
     (dict(overlap=100.0), "overlap"),
     (dict(zupt_correlation_time=-0.1), "zupt_correlation_time"),
     (dict(relative_correlation_time=float("nan")), "relative_correlation_time"),

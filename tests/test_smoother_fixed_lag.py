@@ -14,18 +14,17 @@ from fgtrack.smoother.fixed_lag import _new_key, _start_values, marginal, schedu
 from fgtrack.smoother.problem import build_problem
 from fgtrack.smoother.run import _initial_guess, slice_recording
 from fgtrack.types import Recording
-from test_smoother import IDEAL, errors
+from test_smoother import IDEAL, errors, ideal_ekf, ideal_rec  # noqa: F401 (fixtures)
 
 
 @pytest.fixture(scope="module")
-def rec():
-    return simulate(SimulationOptions(condition=3, seed=0, duration=8.0, ideal=True))
+def rec(ideal_rec):
+    return ideal_rec
 
 
 @pytest.fixture(scope="module")
-def ekf(rec):
-    from fgtrack.ekf import run_ekf
-    return run_ekf(rec)
+def ekf(ideal_ekf):
+    return ideal_ekf
 
 
 @pytest.mark.parametrize("lag, step, margin, spacing", [(2.0, 1.0, 0.0, 2), (2.0, 2.0, 0.0, 1), (1.0, 0.5, 1.0, 3),
