@@ -54,7 +54,9 @@ Faults (issue #6)
 
 Long recordings are smoothed in overlapping windows (``window``, ``overlap``;
 each window its own problem, switched at the middle of the overlap) so memory
-stays bounded; ``lag`` selects the fixed-lag mode (:mod:`.fixed_lag`).
+stays bounded; ``lag`` selects the fixed-lag mode (:mod:`.fixed_lag`: a sliding
+window on the same machinery, each sample's estimate final once given and
+depending only on the data up to ``lag`` seconds after it).
 """
 
 from __future__ import annotations

@@ -10,14 +10,19 @@ sample and gives every sample not yet given, down to the last one.
 Everything before a window's first sample enters it as one Gaussian factor on
 that sample's states, the bias block and earth-field knot in use there and the
 calibration variables: the previous window's factors on the samples it drops,
-linearised at its solution, with those samples eliminated (the marginal on
-what they share with the rest), held as a ``gtsam.LinearContainerFactor``
-(the quadratic in the local coordinates around that solution). So the
+linearised at its solution (LM's last linearisation, one converged step from
+it), with those samples eliminated (the marginal on what they share with the
+rest), held as a ``gtsam.LinearContainerFactor`` (the quadratic in the local
+coordinates around that point). Factors on calibration variables alone (the
+setup's priors) go into it too: no later window rebuilds them. So the
 calibration keeps what every earlier window learnt, as the batch smoother's
 does, and the gauge (first position, heading through the field's B_y = 0) is
 fixed once, in the first window, which is solved like a batch problem (staged,
 local disturbances detected); later windows start from the previous solution
-(new samples continued from it by the initial guess's motion) in one stage.
+(new samples predicted from it by their IMU factors) in one stage. Each window
+rebuilds its own factors from its samples, so factors whose weight depends on
+a run of samples (stillness, relative rest) or on statistics of the data
+(bridging errors) see the window's part of the run or data only.
 
 Causality: the estimate of sample k is final when it is given, and depends only
 on data up to ``k + lag``: on the window that gives it (which ends at or before
@@ -85,10 +90,13 @@ def _first(blocks: np.ndarray) -> np.ndarray:
     return np.flatnonzero(np.r_[True, np.diff(blocks) != 0])
 
 
-def marginal(p: Problem, values: gtsam.Values, d: int) -> gtsam.LinearContainerFactor | None:
+def marginal(p: Problem, values: gtsam.Values, d: int,
+             linearized: gtsam.GaussianFactorGraph | None = None) -> gtsam.LinearContainerFactor | None:
     """The factors of a solved window that involve its samples before ``d``, with those samples eliminated.
 
-    Linearised at ``values`` (the window's solution). Returns one factor on what
+    Linearised at ``values`` (the window's solution; ``linearized``: the
+    problem's linearisation there if at hand, e.g. LM's last one, with the
+    values it was taken at). Returns one factor on what
     the dropped variables share with the rest (the states of keyframe ``d``, the
     bias block and knot of sample ``d``, the calibration), keyed as in that
     window; None when nothing is dropped.
@@ -101,7 +109,7 @@ def marginal(p: Problem, values: gtsam.Values, d: int) -> gtsam.LinearContainerF
     for blocks, letters in ((p.bias_block, "bc"), (p.knot, "e")):
         for c in letters:
             dropped.update(gtsam.Symbol(c, j).key() for j in range(int(blocks[d])))
-    gfg = linearize(p.rest, values, p.batches)
+    gfg = linearize(p.rest, values, p.batches) if linearized is None else linearized
     part = gtsam.GaussianFactorGraph()
     for i in range(gfg.size()):
         f = gfg.at(i)
@@ -248,7 +256,9 @@ def smooth_fixed_lag(rec, guess: InitialGuess, options: SmootherOptions) -> Stre
             t0 = time.perf_counter()
             d = k0 - prev_k0
             problem = build_problem(part, g, later, start_priors=k0 == 0)
-            carried = marginal(prev.problem, prev_values, d)
+            # At LM's last linearisation, one converged step from the solution: no extra linearisation.
+            at, linearized = prev.lm.linearization
+            carried = marginal(prev.problem, at, d, linearized)
             if carried is not None:
                 problem.rest.add(carried.rekey([_new_key(k, d, prev.problem, problem) for k in carried.keys()]))
             start = _start_values(prev_values, prev.problem, problem, d)

@@ -41,6 +41,9 @@ class LMResult:
         ``"cholesky"`` or ``"qr"`` (what the last step used).
     qr_steps : int
         Steps that Cholesky refused and QR solved.
+    linearization : tuple or None
+        The last linearisation: (values it was taken at, its GaussianFactorGraph),
+        one converged step from ``values``.
     """
 
     values: gtsam.Values
@@ -51,6 +54,7 @@ class LMResult:
     history: list = field(default_factory=list)
     solver: str = "cholesky"
     qr_steps: int = 0
+    linearization: tuple | None = None
 
 
 class _Layout:
@@ -161,6 +165,7 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     for it in range(max_iterations):
         t0 = time.perf_counter()
         own, gfg = linearize(graph, values, batches, split=True)
+        result.linearization = (values, gfg)
         diag = hessian_diagonal(own, layout, batches)
         floor = 1e-9 * float(np.max(diag))
         model_cost0 = gfg.error(zero)
