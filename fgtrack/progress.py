@@ -23,13 +23,13 @@ class ProgressBar(tqdm):
         tqdm.write(text.rstrip("\n"), file=self.stream)
 
 
-def progress_bar(total: int, desc: str, unit: str = "it", enabled: bool = True, stream=None) -> ProgressBar:
+def progress_bar(total: int | None, desc: str, unit: str = "it", enabled: bool = True, stream=None) -> ProgressBar:
     """A progress bar on ``stream`` (stderr) that draws only when enabled and ``stream`` is a terminal.
 
     Parameters
     ----------
-    total : int
-        Number of steps.
+    total : int or None
+        Number of steps; None where it is not known in advance (a counter).
     desc, unit : str
         What the bar counts (``"reproduce"``, ``"trials"``).
     enabled : bool
@@ -46,6 +46,6 @@ def progress_bar(total: int, desc: str, unit: str = "it", enabled: bool = True, 
     """
     stream = sys.stderr if stream is None else stream
     tty = bool(getattr(stream, "isatty", lambda: False)())
-    return ProgressBar(total=total, desc=desc, unit=unit, file=stream, disable=not (enabled and tty and total > 0),
+    return ProgressBar(total=total, desc=desc, unit=unit, file=stream, disable=not (enabled and tty and (total is None or total > 0)),
                 dynamic_ncols=True, leave=False)
 

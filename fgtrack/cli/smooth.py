@@ -38,6 +38,7 @@ def register(subparsers) -> None:
                         help="carry over the calibration of an earlier smoothed trial of the same setup (an estimate "
                         "written with --covariance): its posterior replaces the /setup/sigma priors")
     parser.add_argument("--verbose", action="store_true", help="print one line per iteration")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar (it is drawn on a terminal only)")
     from fgtrack.cli import add_unit_check_option
 
     add_unit_check_option(parser)
@@ -58,6 +59,7 @@ def parse_magnetometers(text: str | None):
 
 def run(args) -> int:
     """Read, smooth, write; print a one-line summary. 0 on success."""
+    from fgtrack.progress import progress_bar
     from fgtrack.recording import read_recording, write_estimate
     from fgtrack.smoother import SmootherOptions, run_smoother
 
@@ -74,7 +76,13 @@ def run(args) -> int:
     rec = read_recording(args.recording, check_units=not args.no_unit_check)
     if rec.trunk_only:
         return _run_trunk_only(args, rec)
-    est = run_smoother(rec, options)
+    with progress_bar(None, "smooth", unit="LM iteration", enabled=not args.quiet) as bar:
+        def on_iteration(entry):
+            bar.set_postfix_str(f"cost {entry['cost']:.6g}", refresh=False)
+            bar.update(1)
+
+        options.on_iteration = on_iteration
+        est = run_smoother(rec, options)
     write_estimate(args.output, est)
     a = est.attrs
     kf = f", keyframe every {a['keyframe_spacing']} samples" if a.get("keyframe_spacing", 1) != 1 else ""

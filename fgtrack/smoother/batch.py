@@ -141,7 +141,8 @@ def solve_stretch(rec, guess: InitialGuess, options: SmootherOptions, problem: P
         problem = build_problem(rec, guess, options)
     t_build = time.perf_counter() - t0
     run = lambda p, values, its, tol: levenberg_marquardt(p.rest, values, its, options.lambda_initial, tol,
-                                                          options.verbose, p.batches, p.ordering)
+                                                          options.verbose, p.batches, p.ordering,
+                                                          options.on_iteration)
     values, iterations, qr_steps = problem.values, 0, 0
     if start is not None:
         values = gtsam.Values(values)

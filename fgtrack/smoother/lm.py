@@ -128,7 +128,8 @@ def error(graph, values, batches=()) -> float:
 
 def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int = 30,
                         lambda_initial: float = 1e-5, relative_tolerance: float = 1e-6,
-                        verbose: bool = False, batches=(), ordering: gtsam.Ordering | None = None) -> LMResult:
+                        verbose: bool = False, batches=(), ordering: gtsam.Ordering | None = None,
+                        on_iteration=None) -> LMResult:
     """Minimise ``graph.error`` from ``values``.
 
     Parameters
@@ -149,6 +150,8 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
         ``error(values) -> float``, added to the graph's.
     ordering : gtsam.Ordering, optional
         Elimination order; default COLAMD.
+    on_iteration : callable, optional
+        Called with each iteration's record (the entries of ``LMResult.history``).
 
     Returns
     -------
@@ -195,6 +198,8 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
         entry = dict(iteration=it + 1, cost=new_cost if accepted else cost, lam=lam, step=step,
                      seconds=time.perf_counter() - t0, solver=solver)
         result.history.append(entry)
+        if on_iteration is not None:
+            on_iteration(entry)
         if verbose:
             print("LM {iteration:3d}  cost {cost:.6g}  lambda {lam:.2e}  |dx| {step:.3g}  "
                   "{seconds:.2f} s  {solver}".format(**entry), flush=True)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 from fgtrack.models.noise import NoiseParameters
 from fgtrack.models.stillness import GlrtOptions
@@ -186,6 +186,9 @@ class SmootherOptions:
         from 0.75 s on (2 s: 67-90 mm against 19-26 mm RMS inside the gap). None: off.
     verbose : bool
         Print one line per LM iteration.
+    on_iteration : callable or None
+        Called with each LM iteration's record (a dict: ``iteration``, ``cost``,
+        ``lam``, ``step``, ``seconds``, ``solver``), e.g. to draw a progress bar.
     """
 
     magnetometers: list | None = None
@@ -238,12 +241,14 @@ class SmootherOptions:
     calibration_prior: object | None = None
     gap_bridge: float | None = 0.75
     verbose: bool = False
+    on_iteration: object | None = None
 
     def summary(self) -> dict:
         """Flat dict of the options (for Estimate.attrs)."""
         out = {}
-        for k, v in asdict(self).items():
-            if k == "calibration_prior":
+        # the prior and the callback are not options to record (nor to deep-copy)
+        for k, v in asdict(replace(self, calibration_prior=None, on_iteration=None)).items():
+            if k in ("calibration_prior", "on_iteration"):
                 continue
             if isinstance(v, dict):
                 out.update({f"{k}.{kk}": vv for kk, vv in v.items() if vv is not None})
