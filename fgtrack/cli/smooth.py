@@ -76,7 +76,7 @@ def run(args) -> int:
     rec = read_recording(args.recording, check_units=not args.no_unit_check)
     if rec.trunk_only:
         return _run_trunk_only(args, rec)
-    with progress_bar(None, "smooth", unit="LM iteration", enabled=not args.quiet) as bar:
+    with progress_bar(None, "smooth, LM iterations", unit="it", enabled=not args.quiet) as bar:
         def on_iteration(entry):
             bar.set_postfix_str(f"cost {entry['cost']:.6g}", refresh=False)
             bar.update(1)
