@@ -11,7 +11,7 @@ passed in as ``sigma``: a mapping of those keys, resolved by the smoother):
   at the base IMU is ruler-measured too);
 - ``"full"``: also each magnetometer's residual linear map ``A_l = I + D_l``
   (9-D each, row-major). Without it the geometry absorbs magnetometer scale and
-  misalignment errors (gtsam-notes: moment scales 0.87-1.16, positions 4-13 mm off).
+  misalignment errors into wrong moment scales and magnetometer positions.
 
 Prior of ``D_l``: its entries are a gain/cross-axis error (1-sigma ``mag_gain``
 each) plus a small rotation ``-[eps]x`` of the magnetometer's frame (1-sigma

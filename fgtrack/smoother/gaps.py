@@ -3,12 +3,12 @@
 Inside a gap where both IMUs and every magnetometer are lost, the graph holds only
 preintegrated interpolated inputs with inflated covariance: the trunk and hand are
 each integrated through interpolated specific forces and rates, and the small
-orientation errors of the two chains leak gravity into the relative position
-(condition 3, 2 s gap: 18-90 mm RMS inside the gap). Without data, the most
+orientation errors of the two chains leak gravity into the relative position,
+an error that grows with the square of the gap's length. Without data, the most
 probable relative path under a white-acceleration prior, given the solved states at
-both edges, is the cubic Hermite through the edge positions and velocities;
-measured against the truth it is 2-5x closer (at the level of the same curve
-through the true edge states, :func:`fgtrack.evaluation.gap_oracle_error_mm`).
+both edges, is the cubic Hermite through the edge positions and velocities; its
+yardstick is the same curve through the true edge states
+(:func:`fgtrack.evaluation.gap_oracle_error_mm`; ``experiments/robustness.py --faults gap``).
 Orientations are left as solved (the gyroscope bridge keeps their shape).
 """
 

@@ -52,9 +52,9 @@ class SmootherOptions:
         relative-rest and volume factors sit at keyframes only (their strides,
         in samples, are converted to keyframes). The estimate still has one
         row per sample (in-between samples predicted the same way; their
-        covariance is the preceding keyframe's). Default 2: on realistic 70 s
-        trials (conditions 1-3, 3 seeds) as accurate as 1 (RMS ratio 0.97,
-        0.87-1.04) at 0.65x the CPU time and 0.88x the peak memory.
+        covariance is the preceding keyframe's). Default 2: as accurate as 1
+        on realistic trials at about two thirds of the CPU time
+        (``experiments/benchmark_smoother.py --keyframe-spacing 1 2`` compares them).
     substeps : int
         Preintegration sub-steps per sample interval between linearly
         interpolated samples (>= 4: a zero-order hold biases a noise-free
@@ -81,9 +81,9 @@ class SmootherOptions:
         None keeps the noise value.
     staged : bool
         Solve without calibration variables first, then with them from that
-        solution. From a poor EKF start (35 mm, 7.5 deg, hand still relative to
-        the trunk) the calibration variables let LM slide into a wrong basin
-        (0.2-0.5 m off); the uncalibrated problem has no such freedom.
+        solution. From a poor EKF start (centimetres and degrees off, the hand
+        still relative to the trunk) the calibration variables can let LM slide
+        into a wrong basin; the uncalibrated problem has no such freedom.
     stage1_iterations : int
         At most this many LM iterations without calibration.
     stage1_tolerance : float
@@ -162,9 +162,9 @@ class SmootherOptions:
     disturbance_floor : float
         ... and this many sigmas.
     max_iterations : int
-        Levenberg-Marquardt iterations (each: one linearisation). Realistic
-        70 s trials converge in 16-27; a weakly observable one (condition 2 with
-        a weak magnet) took 44, and 30 left it at 36 mm instead of 14.
+        Levenberg-Marquardt iterations (each: one linearisation). Weakly
+        observable trials (the hand still relative to the trunk, a weak magnet)
+        converge slowly, and stopping them early leaves them far from the optimum.
     lambda_initial : float
         Initial damping, relative to the Hessian diagonal (Marquardt scaling).
     relative_tolerance : float
@@ -182,8 +182,8 @@ class SmootherOptions:
         Total gaps (no unit has data) at least this long are bridged, after the
         solve, by the cubic Hermite between the solved edge states
         (:mod:`fgtrack.smoother.gaps`); shorter ones keep the bridged inputs,
-        which were as good or better up to 0.5 s in condition 3 and mostly worse
-        from 0.75 s on (2 s: 67-90 mm against 19-26 mm RMS inside the gap). None: off.
+        whose error grows faster with the gap's length than the Hermite's
+        (``experiments/robustness.py --faults gap`` compares them). None: off.
     verbose : bool
         Print one line per LM iteration.
     on_iteration : callable or None
