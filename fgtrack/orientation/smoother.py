@@ -357,7 +357,7 @@ def _returned_offsets(graph, values, segments, off_var, t_kf, walk, options) -> 
         for s in range(1, len(first)):
             k_s = fo.mag_offset(l, int(off_var[first[s], l]))
             best, best_stat = None, gate
-            for r in range(s - 1):           # r = s - 1 is what the change left
+            for r in range(s):
                 k_r = fo.mag_offset(l, int(off_var[last[r], l]))
                 gap = float(t_kf[first[s]] - t_kf[last[r]])
                 d = values.atVector(k_s) - values.atVector(k_r)
