@@ -26,7 +26,7 @@ from fgtrack.models.segment import earth_field_reading, velocity_increment
 from fgtrack.models.inertial import inclination_model
 
 __all__ = ["earth_field", "mag_calibration", "trunk_vel", "orientation", "gyr_bias", "acc_bias", "mag_offset",
-           "field_deviation", "earth_field_factor", "gravity_factor", "velocity_factor", "gauss_markov_factor"]
+           "earth_field_factor", "gravity_factor", "velocity_factor"]
 
 _EYE3 = np.eye(3)
 
@@ -37,8 +37,6 @@ orientation = _symbol("r")
 gyr_bias = _symbol("g")
 #: ``k(0)``: accelerometer bias (3,), m/s^2.
 acc_bias = _symbol("k")
-#: ``n(j)``: the local field's deviation from the earth field in field block j (3,), frame g, unit of /mag.
-field_deviation = _symbol("n")
 
 
 def mag_offset(l: int, segment: int) -> int:
@@ -47,7 +45,7 @@ def mag_offset(l: int, segment: int) -> int:
 
 
 def earth_field_factor(k_rot: int, k_field: int, k_map: int, k_offset: int, y: np.ndarray, R_bl: np.ndarray,
-                       noise_model, k_deviation: int | None = None) -> gtsam.CustomFactor:
+                       noise_model) -> gtsam.CustomFactor:
     """One magnetometer reading ``y`` of the earth field; error ``h - y`` (3,).
 
     Parameters
@@ -59,8 +57,6 @@ def earth_field_factor(k_rot: int, k_field: int, k_map: int, k_offset: int, y: n
         Orientation of the magnetometer on the base.
     noise_model : gtsam.noiseModel.Base
         3-D (robust where readings may be disturbed).
-    k_deviation : int, optional
-        Key of the local field's deviation (3,) in frame g, added to ``(B_x, 0, B_z)``.
     """
     y = np.ascontiguousarray(y, dtype=float)
     R_bl = np.ascontiguousarray(R_bl, dtype=float)
@@ -70,48 +66,15 @@ def earth_field_factor(k_rot: int, k_field: int, k_map: int, k_offset: int, y: n
         b = values.atVector(k_field)
         D = values.atVector(k_map).reshape(3, 3) + _EYE3
         o = values.atVector(k_offset)
-        B = np.array([b[0], 0.0, b[1]])
-        if k_deviation is not None:
-            B = B + values.atVector(k_deviation)
-        h, H_th, H_B, H_D = earth_field_reading(R, B, D, o, R_bl)
+        h, H_th, H_B, H_D = earth_field_reading(R, np.array([b[0], 0.0, b[1]]), D, o, R_bl)
         if H is not None:
             H[0] = H_th
             H[1] = np.ascontiguousarray(H_B[:, [0, 2]])
             H[2] = H_D
             H[3] = _EYE3
-            if k_deviation is not None:
-                H[4] = H_B
         return h - y
 
-    keys = [k_rot, k_field, k_map, k_offset] + ([] if k_deviation is None else [k_deviation])
-    return gtsam.CustomFactor(noise_model, keys, error)
-
-
-def gauss_markov_factor(k_prev: int, k_next: int, decay: float, noise_model) -> gtsam.CustomFactor:
-    """A first-order Gauss-Markov step between two vector variables; error ``x_next - decay x_prev``.
-
-    For a stationary process of 1-sigma ``s`` and correlation time ``tau`` over a
-    step ``dt``: ``decay = exp(-dt / tau)`` and the noise 1-sigma
-    ``s sqrt(1 - decay^2)``.
-
-    Parameters
-    ----------
-    k_prev, k_next : int
-        Keys of the two vectors (same dimension).
-    decay : float
-    noise_model : gtsam.noiseModel.Base
-    """
-    a = float(decay)
-
-    def error(this, values, H):
-        x0, x1 = values.atVector(k_prev), values.atVector(k_next)
-        if H is not None:
-            n = x0.shape[0]
-            H[0] = -a * np.eye(n)
-            H[1] = np.eye(n)
-        return x1 - a * x0
-
-    return gtsam.CustomFactor(noise_model, [k_prev, k_next], error)
+    return gtsam.CustomFactor(noise_model, [k_rot, k_field, k_map, k_offset], error)
 
 
 def gravity_factor(k_rot: int, k_bias: int, acc: np.ndarray, gravity: float, noise_model) -> gtsam.CustomFactor:

@@ -19,11 +19,14 @@ def _exp(phi):
 
 
 def trunk_recording(duration=60.0, rate=100.0, seed=0, noise=True, offset=(0.0, 0.0, 0.0), gyr_bias=(0.0, 0.0, 0.0),
-                    timing="preceding"):
+                    timing="preceding", magnet=None, deviation=None):
     """Smooth random rotation with rests at the start; exact or noisy gyro/acc/mag; a hard-iron offset.
 
     ``timing``: the gyroscope sample is the mean rate over the period ending at it (``"preceding"``)
     or the rate at its instant (``"instant"``, integrated by the trapezoid).
+    ``magnet``: ``(t_on, t_off, offset_uT)``, a magnet attached to the board over that time (an extra
+    offset in the sensor frame). ``deviation``: ``(t_mid, width_s, vector_uT)``, the local field departing
+    from the earth field in frame g as a Gaussian bump in time (a region of non-uniform field passed).
     """
     rng = np.random.default_rng(seed)
     n = int(duration * rate)
@@ -43,7 +46,14 @@ def trunk_recording(duration=60.0, rate=100.0, seed=0, noise=True, offset=(0.0, 
         R[k + 1] = R[k] @ _exp(step * dt)
     g = 9.81
     acc = np.einsum("nji,j->ni", R, [0.0, 0.0, g])
-    mag = np.einsum("nji,j->ni", R, B_UT) + np.asarray(offset)
+    field = np.tile(B_UT, (n, 1))
+    if deviation is not None:
+        t_mid, width, vector = deviation
+        field += np.exp(-0.5 * ((t - t_mid) / width) ** 2)[:, None] * np.asarray(vector, float)
+    mag = np.einsum("nji,nj->ni", R, field) + np.asarray(offset)
+    if magnet is not None:
+        t_on, t_off, extra = magnet
+        mag[(t >= t_on) & (t < t_off)] += np.asarray(extra, float)
     gyr = w + np.asarray(gyr_bias)
     if noise:
         gyr = gyr + rng.normal(0, np.deg2rad(0.01) * np.sqrt(rate), gyr.shape)

@@ -201,6 +201,27 @@ def test_smoother_noisy_with_hard_iron_offset_within_one_degree():
     np.testing.assert_allclose(est.extra["mag_offset"][0], [20.0, -10.0, 5.0], atol=0.5)
 
 
+@pytest.mark.parametrize("departure", [
+    {"magnet": (20.0, 45.0, (15.0, -8.0, 4.0))},           # a magnet attached for 25 s, then removed
+    {"deviation": (30.0, 3.0, (6.0, 3.0, -8.0))},          # a field source passed for some seconds
+])
+def test_smoother_not_worse_than_ekf_through_a_temporary_field_departure(departure):
+    # The smoother sees the whole recording: a departure of some seconds must not bias its heading
+    # elsewhere, nor make it worse than the causal filter.
+    rec = trunk_recording(duration=60.0, noise=True, seed=4, gyr_bias=(0.003, -0.002, 0.001), **departure)
+    ekf = run_orientation_ekf(rec)
+    est = run_orientation_smoother(rec, initial=ekf)
+    assert rms_errors(est.q_gb, rec.reference.q_gb)[0] <= rms_errors(ekf.q_gb, rec.reference.q_gb)[0]
+    outside = (rec.time < 15.0) | (rec.time > 50.0)
+    assert rms_errors(est.q_gb[outside], rec.reference.q_gb[outside])[1] < 0.5
+    if "magnet" in departure:
+        # Attached, then removed: the board returns to its own field, one offset state with the first.
+        offsets = est.extra["mag_offset_segments"][0]
+        assert len(offsets) >= 3
+        np.testing.assert_allclose(offsets[-1], offsets[0], atol=0.05)
+        assert np.any(np.all(np.abs(offsets - np.array([15.0, -8.0, 4.0])) < 0.5, axis=1))
+
+
 def test_bad_input_is_refused_with_input_error(noise_free):
     short = dataclasses.replace(noise_free, time=noise_free.time[:5], base_acc=noise_free.base_acc[:5],
                                 base_gyr=noise_free.base_gyr[:5], mag=noise_free.mag[:5])

@@ -122,7 +122,6 @@ def prepare(rec, options: OrientationOptions, interval: float | None = None) -> 
                             ("earth_field_sigma", options.earth_field_sigma, 0.0),
                             ("zero_rate_sigma", options.zero_rate_sigma, 0.0),
                             ("rest_window", options.rest_window, 0.0),
-                            ("field_correlation", options.field_correlation, 0.0),
                             ("reference_interval", options.reference_interval, 0.0)):
         if not (np.isfinite(value) and value > lo):
             raise InputError(f"OrientationOptions.{name} = {value!r}: must be a positive number")

@@ -80,12 +80,6 @@ class OrientationOptions:
     mag_correlation : float, s
         Correlation time of the magnetometer's model error (it changes as the
         body turns).
-    field_correlation : float, s
-        Correlation time of the local field's departure from the earth field
-        (1-sigma ``mag_earth_relative`` of its norm per axis), a Gauss-Markov
-        process in the smoother: the indoor field's non-uniformity as the body
-        moves through it (decimetres at a segment's speed of a few dm/s) and
-        slow disturbances.
     hard_iron_sigma : float
         Prior 1-sigma of each magnetometer's hard-iron offset per axis,
         relative to the earth field's norm: what a calibration leaves (the
@@ -129,7 +123,6 @@ class OrientationOptions:
     acc_still_sigma: float = 0.05
     acc_correlation: float = 0.3
     mag_correlation: float = 1.0
-    field_correlation: float = 10.0
     mag_timing_sigma: float = 0.01
     hard_iron_sigma: float = 0.05
     hard_iron_change_sigma: float = 1.0

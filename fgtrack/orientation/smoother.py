@@ -24,7 +24,6 @@ the EKF's estimate.
 
 from __future__ import annotations
 
-import dataclasses
 import time as _time
 
 import gtsam
@@ -44,8 +43,6 @@ from fgtrack.types import Estimate
 
 #: Seconds per gyroscope-bias block.
 BIAS_BLOCK = 10.0
-#: Seconds per block of the earth-field and hard-iron random walks (well below the field's drift over a block).
-FIELD_BLOCK = 1.0
 #: Huber threshold of the magnetometer factors, in sigmas.
 HUBER_K = 1.345
 
@@ -68,8 +65,9 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     Estimate
         ``q_gb`` (N, 4), ``cov_q_gb`` (N, 3, 3) [rad^2, marginals of the
         keyframes, held between them], ``earth_field`` (3,); ``extra``:
-        ``gyr_bias`` per block, ``acc_bias``, ``mag_offset`` (L, S, 3) per
-        segment, ``mag_map`` (L, 3, 3).
+        ``gyr_bias`` per block, ``acc_bias``, ``mag_offset`` (L, 3) of the last
+        segment, ``mag_offset_segments`` (per magnetometer an (S, 3) array of
+        each offset segment's), ``mag_map`` (L, 3, 3).
 
     Raises
     ------
@@ -102,14 +100,6 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     n_blocks = int(blocks.max()) + 1
     segments = np.cumsum(initial.extra["mag_offset_reset"], axis=0)[at_ekf]      # (K, L)
     off_hist = initial.extra["mag_offset_history"][at_ekf]
-    # The earth field and the offsets drift (the EKF's random walk, ``earth_field_walk_uT``): one variable per
-    # field block, a new offset variable also where a segment starts.
-    fblocks = ((t_kf - t_kf[0]) // FIELD_BLOCK).astype(int)
-    n_fblocks = int(fblocks[-1]) + 1
-    new_off = np.zeros((K, L), dtype=bool)
-    new_off[1:] = (np.diff(fblocks) > 0)[:, None] | (np.diff(segments, axis=0) > 0)
-    off_var = np.cumsum(new_off, axis=0)                                          # (K, L) offset variable per keyframe
-    walk = noise.earth_field_walk_uT / uT_per_unit
 
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
@@ -121,18 +111,14 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     ekf_v = initial.extra["velocity"][at_ekf]
     for j in range(K):
         values.insert(fo.trunk_vel(j), np.asarray(ekf_v[j], float))
-    ekf_field = np.asarray(initial.earth_field, float)
-    ekf_field = ekf_field[kf] if ekf_field.ndim == 2 else np.broadcast_to(ekf_field, (K, 3))
-    first_kf = np.searchsorted(fblocks, np.arange(n_fblocks))
-    for b in range(n_fblocks):
-        Bb = ekf_field[first_kf[b]]
-        values.insert(fo.earth_field(b), np.array([Bb[0], Bb[2]]))
-    B = ekf_field[0]
+    B = np.asarray(initial.earth_field[-1] if np.ndim(initial.earth_field) == 2 else initial.earth_field, float)
+    values.insert(fo.earth_field(0), np.array([B[0], B[2]]))
     for l in range(L):
         values.insert(fo.mag_calibration(l), (initial.extra["mag_map"][l] - np.eye(3)).ravel())
-        for s in range(int(off_var[-1, l]) + 1):
-            members = np.flatnonzero(off_var[:, l] == s)
-            values.insert(fo.mag_offset(l, s), np.asarray(off_hist[members[-1], l], float))
+        for s in range(int(segments[-1, l]) + 1):
+            members = np.flatnonzero(segments[:, l] == s)
+            values.insert(fo.mag_offset(l, s), np.asarray(off_hist[members[-1], l] if members.size else np.zeros(3),
+                                                          float))
 
     # Priors.
     graph.add(gtsam.PriorFactorVector(fo.earth_field(0), np.array([B[0], B[2]]),
@@ -144,35 +130,13 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     for b in range(1, n_blocks):
         graph.add(gtsam.BetweenFactorVector(fo.gyr_bias(b - 1), fo.gyr_bias(b), np.zeros(3),
                                             gtsam.noiseModel.Isotropic.Sigma(3, noise.gyr_bias_walk * np.sqrt(BIAS_BLOCK))))
-    t_fb = t_kf[first_kf]
-    # The local field departs from the earth field (the indoor field's non-uniformity, slow disturbances):
-    # a Gauss-Markov deviation per field block, in all three axes (a departure of its direction too), so
-    # that such a departure bends the heading only as far as the gyroscope allows.
-    dev_sigma = noise.mag_earth_relative * inp.field_norm
-    for b in range(n_fblocks):
-        values.insert(fo.field_deviation(b), np.zeros(3))
-    graph.add(gtsam.PriorFactorVector(fo.field_deviation(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, dev_sigma)))
-    for b in range(1, n_fblocks):
-        decay = float(np.exp(-(t_fb[b] - t_fb[b - 1]) / options.field_correlation))
-        graph.add(fo.gauss_markov_factor(fo.field_deviation(b - 1), fo.field_deviation(b), decay,
-                                         gtsam.noiseModel.Isotropic.Sigma(3, dev_sigma * np.sqrt(1.0 - decay**2))))
-    reading_noise = dataclasses.replace(noise, mag_earth_relative=0.0)
-    for b in range(1, n_fblocks):
-        graph.add(gtsam.BetweenFactorVector(fo.earth_field(b - 1), fo.earth_field(b), np.zeros(2),
-                                            gtsam.noiseModel.Isotropic.Sigma(2, walk * np.sqrt(t_fb[b] - t_fb[b - 1]))))
     for l in range(L):
         graph.add(gtsam.PriorFactorVector(fo.mag_calibration(l), np.zeros(9),
                                           gtsam.noiseModel.Isotropic.Sigma(9, options.mag_map_sigma)))
-        graph.add(gtsam.PriorFactorVector(fo.mag_offset(l, 0), np.zeros(3),
-                                          gtsam.noiseModel.Isotropic.Sigma(3, options.hard_iron_sigma * inp.field_norm)))
-        starts_l = np.flatnonzero(new_off[:, l])
-        for s, j in enumerate(starts_l, start=1):
-            if segments[j, l] != segments[j - 1, l]:
-                sigma = options.hard_iron_change_sigma * inp.field_norm        # the board's own field changed
-            else:
-                sigma = walk * np.sqrt(t_kf[j] - t_kf[np.flatnonzero(off_var[:, l] == s - 1)[0]])
-            graph.add(gtsam.BetweenFactorVector(fo.mag_offset(l, s - 1), fo.mag_offset(l, s), np.zeros(3),
-                                                gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
+        for s in range(int(segments[-1, l]) + 1):
+            rel = options.hard_iron_sigma if s == 0 else options.hard_iron_change_sigma
+            graph.add(gtsam.PriorFactorVector(fo.mag_offset(l, s), np.zeros(3),
+                                              gtsam.noiseModel.Isotropic.Sigma(3, rel * inp.field_norm)))
 
     # Gyroscope chain and strapdown velocity.
     acc_var = noise.acc_noise_density**2 * inp.rate
@@ -239,16 +203,15 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
                 continue
             y = inp.mag[k, l]
             Dl = values.atVector(fo.mag_calibration(l)).reshape(3, 3) + np.eye(3)
-            h_earth = Dl @ (inp.R_bl[l].T @ (ekf_R[j].T @ ekf_field[j]))
-            sigma = float(magnetometer_sigma(h_earth, np.zeros(3), reading_noise, unit_per_uT))
+            h_earth = Dl @ (inp.R_bl[l].T @ (ekf_R[j].T @ B))
+            sigma = float(magnetometer_sigma(h_earth, np.zeros(3), noise, unit_per_uT))
             rate_l = inp.R_bl[l].T @ (rate_at[k] - bias_at[k])
             sigma = float(np.hypot(sigma, timing_sigma(rate_l, h_earth, options.mag_timing_sigma)))
             model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K),
                                                    gtsam.noiseModel.Isotropic.Sigma(3, sigma * mag_factor))
             mag_factors.append((j, l, sigma, fo.earth_field_factor(
-                fo.orientation(j), fo.earth_field(int(fblocks[j])), fo.mag_calibration(l),
-                fo.mag_offset(l, int(off_var[j, l])),
-                y, inp.R_bl[l], model, fo.field_deviation(int(fblocks[j])))))
+                fo.orientation(j), fo.earth_field(0), fo.mag_calibration(l), fo.mag_offset(l, int(segments[j, l])),
+                y, inp.R_bl[l], model)))
 
     full = gtsam.NonlinearFactorGraph(graph)
     for _, _, _, factor in mag_factors:
@@ -256,8 +219,8 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     result = levenberg_marquardt(full, values, max_iterations=max_iterations, verbose=verbose)
     # Offline, the disturbances show in the smoothed residuals: leave out the readings whose norm and dip
     # (the part no heading explains) the earth field cannot produce, with their neighbourhood, and solve again.
-    keep = _undisturbed(mag_factors, result.values, inp, kf, fblocks, options)
-    returns = _returned_offsets(full, result.values, segments, off_var, t_kf, walk, options)
+    keep = _undisturbed(mag_factors, result.values, inp, kf, options)
+    returns = _returned_offsets(full, result.values, segments, noise.mag_noise_uT * unit_per_uT, options)
     for factor in returns:
         graph.add(factor)
     passes = 1
@@ -275,14 +238,14 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     q, R_samples = _interpolate(inp, R_kf, gb[np.clip(blocks, 0, n_blocks - 1)])
     cov_kf = _keyframe_covariances(graph, v, K)
     idx = np.clip(np.searchsorted(kf, np.arange(inp.n), side="left"), 0, K - 1)
-    b = v.atVector(fo.earth_field(n_fblocks - 1))
-    offsets = [np.array([v.atVector(fo.mag_offset(l, s)) for s in range(int(off_var[-1, l]) + 1)]) for l in range(L)]
+    b = v.atVector(fo.earth_field(0))
+    offsets = [np.array([v.atVector(fo.mag_offset(l, s)) for s in range(int(segments[-1, l]) + 1)]) for l in range(L)]
     elapsed = _time.perf_counter() - clock
     return Estimate(
         time=inp.time.copy(), p_tb=None, v_tb=None, q_bt=None, q_gb=q, method="smoother",
         earth_field=np.array([b[0], 0.0, b[1]]), cov_q_gb=cov_kf[idx],
         extra={"gyr_bias": gb, "acc_bias": v.atVector(fo.acc_bias(0)),
-               "mag_offset": np.array([o[-1] for o in offsets]),
+               "mag_offset": np.array([o[-1] for o in offsets]), "mag_offset_segments": offsets,
                "mag_map": np.array([v.atVector(fo.mag_calibration(l)).reshape(3, 3) + np.eye(3) for l in range(L)])},
         attrs={"estimator": "orientation-smoother", "magnetometers": list(inp.mags), "iterations": result.iterations,
                "initial_cost": float(result.initial_cost), "final_cost": float(result.final_cost),
@@ -308,14 +271,14 @@ def _interpolate(inp, R_kf, bias_kf):
     return rot_to_quat(R), R
 
 
-def _undisturbed(mag_factors, values, inp, kf, fblocks, options) -> list:
+def _undisturbed(mag_factors, values, inp, kf, options) -> list:
     """Which magnetometer factors to keep: heading-free residual within the gate, away from failures."""
     gate = chi2.isf(options.disturbance_probability, 2)
     bad = np.zeros((kf.shape[0], inp.n_mag), dtype=bool)
     for j, l, sigma, factor in mag_factors:
         r = factor.unwhitenedError(values)
         R = values.atRot3(fo.orientation(j)).matrix()
-        b = values.atVector(fo.earth_field(int(fblocks[j])))
+        b = values.atVector(fo.earth_field(0))
         D = values.atVector(fo.mag_calibration(l)).reshape(3, 3) + np.eye(3)
         B_g = np.array([b[0], 0.0, b[1]])
         # Direction in which a heading change moves the reading; the rest is norm and dip.
@@ -335,41 +298,53 @@ def _undisturbed(mag_factors, values, inp, kf, fblocks, options) -> list:
     return [not spread[j, l] for j, l, _, _ in mag_factors]
 
 
-def _returned_offsets(graph, values, segments, off_var, t_kf, walk, options) -> list:
-    """Links of offset segments back to an earlier one whose offset they show again (a magnet removed).
+def _returned_offsets(graph, values, segments, floor, options) -> list:
+    """Links of offset segments back to an earlier one whose offset they show again.
 
-    A change of the board's own field starts a segment with a free offset; when the
-    field returns to an earlier segment's (the magnet taken off again: the board
-    as calibrated), the two are one state, and a free offset there would let the
-    heading follow the gyroscope alone. Segment s is linked to the earlier
-    segment whose last offset its first one matches best within the gate (the
-    difference against its smoothed covariance and the random walk over the gap).
+    A change of the board's own field starts a segment with a free offset; when
+    the field returns to an earlier segment's (the magnet taken off again, or a
+    passing source taken for a change), the two are one state, and a free
+    offset there would leave the heading to the gyroscope alone. Segment s is
+    linked to the earlier segment whose offset it matches best within the gate
+    (the difference against its smoothed covariance).
+
+    Parameters
+    ----------
+    graph : gtsam.NonlinearFactorGraph
+        The solved graph.
+    values : gtsam.Values
+        Its solution.
+    segments : (K, L) int array
+        Offset segment of each keyframe and magnetometer.
+    floor : float, unit of /mag
+        Noise floor of a reading: the 1-sigma of a link.
+    options : OrientationOptions
+
+    Returns
+    -------
+    list of gtsam.BetweenFactorVector
     """
-    K, L = segments.shape
-    if not np.any(segments[-1] > 0):
+    L = segments.shape[1]
+    present = [np.unique(segments[:, l]) for l in range(L)]
+    if all(p.size < 2 for p in present):
         return []
     marginals = gtsam.Marginals(graph.linearize(values), values)
     gate = chi2.isf(options.disturbance_probability, 3)
     links = []
     for l in range(L):
-        first = [int(np.flatnonzero(segments[:, l] == s)[0]) for s in range(int(segments[-1, l]) + 1)]
-        last = [int(np.flatnonzero(segments[:, l] == s)[-1]) for s in range(int(segments[-1, l]) + 1)]
-        for s in range(1, len(first)):
-            k_s = fo.mag_offset(l, int(off_var[first[s], l]))
+        for i, s in enumerate(present[l][1:], start=1):
+            k_s = fo.mag_offset(l, int(s))
             best, best_stat = None, gate
-            for r in range(s):
-                k_r = fo.mag_offset(l, int(off_var[last[r], l]))
-                gap = float(t_kf[first[s]] - t_kf[last[r]])
+            for r in present[l][:i]:
+                k_r = fo.mag_offset(l, int(r))
                 d = values.atVector(k_s) - values.atVector(k_r)
-                keys = gtsam.KeyVector([k_r, k_s])
-                C = marginals.jointMarginalCovariance(keys).fullMatrix()
-                S = C[:3, :3] + C[3:, 3:] - C[:3, 3:] - C[3:, :3] + np.eye(3) * walk**2 * gap
+                C = marginals.jointMarginalCovariance(gtsam.KeyVector([k_r, k_s])).fullMatrix()
+                S = C[:3, :3] + C[3:, 3:] - C[:3, 3:] - C[3:, :3]
                 stat = float(d @ np.linalg.solve(S, d))
                 if stat < best_stat:
-                    best, best_stat = (k_r, gap), stat
+                    best, best_stat = k_r, stat
             if best is not None:
-                links.append(gtsam.BetweenFactorVector(best[0], k_s, np.zeros(3),
-                                                       gtsam.noiseModel.Isotropic.Sigma(3, walk * np.sqrt(best[1]))))
+                links.append(gtsam.BetweenFactorVector(best, k_s, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, floor)))
     return links
 
 
