@@ -7,7 +7,9 @@ gyroscope bias per block of ``BIAS_BLOCK`` seconds (a random walk between
 blocks), the velocity in g per keyframe, one accelerometer bias, the earth field ``(B_x, B_z)``, and per
 magnetometer its residual calibration map and a hard-iron offset per segment
 (segments split where the causal EKF found the board's own field changed:
-a magnet attached or removed). Measurements per keyframe: the accelerometer
+a magnet attached or removed; after a first solution a segment whose offset
+matches an earlier segment's again, the magnet removed or a passing source
+taken for a change, is linked back to it as one state). Measurements per keyframe: the accelerometer
 averaged over a centred window as gravity while still, the strapdown velocity
 (zero while still, bounded in motion: :class:`OrientationOptions`), and each
 magnetometer reading of the earth field (robust Huber loss: disturbances the tests let through are
