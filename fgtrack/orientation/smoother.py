@@ -7,7 +7,9 @@ gyroscope bias per block of ``BIAS_BLOCK`` seconds (a random walk between
 blocks), the velocity in g per keyframe, one accelerometer bias, the earth field ``(B_x, B_z)``, and per
 magnetometer its residual calibration map and a hard-iron offset per segment
 (segments split where the causal EKF found the board's own field changed:
-a magnet attached or removed). Measurements per keyframe: the accelerometer
+a magnet attached or removed; after a first solution a segment whose offset
+matches an earlier segment's again, the magnet removed or a passing source
+taken for a change, is linked back to it as one state). Measurements per keyframe: the accelerometer
 averaged over a centred window as gravity while still, the strapdown velocity
 (zero while still, bounded in motion: :class:`OrientationOptions`), and each
 magnetometer reading of the earth field (robust Huber loss: disturbances the tests let through are
@@ -65,8 +67,9 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     Estimate
         ``q_gb`` (N, 4), ``cov_q_gb`` (N, 3, 3) [rad^2, marginals of the
         keyframes, held between them], ``earth_field`` (3,); ``extra``:
-        ``gyr_bias`` per block, ``acc_bias``, ``mag_offset`` (L, S, 3) per
-        segment, ``mag_map`` (L, 3, 3).
+        ``gyr_bias`` per block, ``acc_bias``, ``mag_offset`` (L, 3) of the last
+        segment, ``mag_offset_segments`` (per magnetometer an (S, 3) array of
+        each offset segment's), ``mag_map`` (L, 3, 3).
 
     Raises
     ------
@@ -219,8 +222,11 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
     # Offline, the disturbances show in the smoothed residuals: leave out the readings whose norm and dip
     # (the part no heading explains) the earth field cannot produce, with their neighbourhood, and solve again.
     keep = _undisturbed(mag_factors, result.values, inp, kf, options)
+    returns = _returned_offsets(full, result.values, segments, noise.mag_noise_uT * unit_per_uT, options)
+    for factor in returns:
+        graph.add(factor)
     passes = 1
-    if not all(keep):
+    if not all(keep) or returns:
         full = gtsam.NonlinearFactorGraph(graph)
         for ok, (_, _, _, factor) in zip(keep, mag_factors):
             if ok:
@@ -241,7 +247,7 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
         time=inp.time.copy(), p_tb=None, v_tb=None, q_bt=None, q_gb=q, method="smoother",
         earth_field=np.array([b[0], 0.0, b[1]]), cov_q_gb=cov_kf[idx],
         extra={"gyr_bias": gb, "acc_bias": v.atVector(fo.acc_bias(0)),
-               "mag_offset": np.array([o[-1] for o in offsets]),
+               "mag_offset": np.array([o[-1] for o in offsets]), "mag_offset_segments": offsets,
                "mag_map": np.array([v.atVector(fo.mag_calibration(l)).reshape(3, 3) + np.eye(3) for l in range(L)])},
         attrs={"estimator": "orientation-smoother", "magnetometers": list(inp.mags), "iterations": result.iterations,
                "initial_cost": float(result.initial_cost), "final_cost": float(result.final_cost),
@@ -292,6 +298,56 @@ def _undisturbed(mag_factors, values, inp, kf, options) -> list:
                               np.abs(t - times[np.clip(i, 0, times.size - 1)]))
             spread[:, l] = near <= options.undisturbed_time
     return [not spread[j, l] for j, l, _, _ in mag_factors]
+
+
+def _returned_offsets(graph, values, segments, floor, options) -> list:
+    """Links of offset segments back to an earlier one whose offset they show again.
+
+    A change of the board's own field starts a segment with a free offset; when
+    the field returns to an earlier segment's (the magnet taken off again, or a
+    passing source taken for a change), the two are one state, and a free
+    offset there would leave the heading to the gyroscope alone. Segment s is
+    linked to the earlier segment whose offset it matches best within the gate
+    (the difference against its smoothed covariance).
+
+    Parameters
+    ----------
+    graph : gtsam.NonlinearFactorGraph
+        The solved graph.
+    values : gtsam.Values
+        Its solution.
+    segments : (K, L) int array
+        Offset segment of each keyframe and magnetometer.
+    floor : float, unit of /mag
+        Noise floor of a reading: the 1-sigma of a link.
+    options : OrientationOptions
+
+    Returns
+    -------
+    list of gtsam.BetweenFactorVector
+    """
+    L = segments.shape[1]
+    present = [np.unique(segments[:, l]) for l in range(L)]
+    if all(p.size < 2 for p in present):
+        return []
+    marginals = gtsam.Marginals(graph.linearize(values), values)
+    gate = chi2.isf(options.disturbance_probability, 3)
+    links = []
+    for l in range(L):
+        for i, s in enumerate(present[l][1:], start=1):
+            k_s = fo.mag_offset(l, int(s))
+            best, best_stat = None, gate
+            for r in present[l][:i]:
+                k_r = fo.mag_offset(l, int(r))
+                d = values.atVector(k_s) - values.atVector(k_r)
+                C = marginals.jointMarginalCovariance(gtsam.KeyVector([k_r, k_s])).fullMatrix()
+                S = C[:3, :3] + C[3:, 3:] - C[:3, 3:] - C[3:, :3]
+                stat = float(d @ np.linalg.solve(S, d))
+                if stat < best_stat:
+                    best, best_stat = k_r, stat
+            if best is not None:
+                links.append(gtsam.BetweenFactorVector(best, k_s, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, floor)))
+    return links
 
 
 def _held(a):
