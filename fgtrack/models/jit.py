@@ -13,20 +13,83 @@ loops over floats and compiled with numba:
   process loads it in milliseconds instead of compiling it again.
 
 Nothing is compiled at import: a kernel compiles, or loads from the cache, at
-its first call. numba checks a cached function against its own source file
-only, not against the kernels it calls: after editing a kernel, delete the
-``*.nbi`` and ``*.nbc`` files in the ``__pycache__`` folders of ``fgtrack``. ``error_model="numpy"`` gives IEEE results (inf, NaN) for a
+its first call. numba on its own checks a cached function against its own
+source file only, not against the kernels it calls, so an edited kernel would
+leave its callers' cached code stale. :class:`PackageCacheLocator` therefore
+stamps every cached function of fgtrack with a digest of all of fgtrack's
+compiled sources: any change to any of them recompiles them all (once, about a
+minute). Importing this module registers that locator with numba; it applies to
+fgtrack's files only. ``error_model="numpy"`` gives IEEE results (inf, NaN) for a
 division by zero instead of an exception, as numpy does.
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import math
+import os
 
 import numba
 import numpy as np
+from numba.core import caching
 
-__all__ = ["njit", "njit_reassoc", "mat3_mul", "mat3_tmul", "mat3_vec", "mat3_tvec", "skew_into", "rodrigues",
+#: The fgtrack package folder: the files whose cached code :class:`PackageCacheLocator` stamps.
+_PACKAGE_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@functools.lru_cache(maxsize=1)
+def compiled_sources_digest() -> str:
+    """SHA-256 of every fgtrack source file that holds compiled code (those that use numba)."""
+    h = hashlib.sha256()
+    for root, dirs, files in os.walk(_PACKAGE_DIR):
+        dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+        for name in sorted(f for f in files if f.endswith(".py")):
+            with open(os.path.join(root, name), "rb") as fh:
+                text = fh.read()
+            if b"njit" in text or b"numba" in text:
+                h.update(os.path.relpath(os.path.join(root, name), _PACKAGE_DIR).encode() + b"\0" + text)
+    return h.hexdigest()
+
+
+# numba's cache classes (some were renamed without the underscore in newer releases)
+_LocatorMixin = getattr(caching, "_SourceFileBackedLocatorMixin", None) or caching.SourceFileBackedLocatorMixin
+_LocatorBase = getattr(caching, "_CacheLocator", None) or caching.CacheLocator
+
+
+class PackageCacheLocator(_LocatorMixin, _LocatorBase):
+    """numba's in-tree cache (``__pycache__`` beside the source) for fgtrack's functions, stamped with
+    :func:`compiled_sources_digest` instead of the function's own file alone."""
+
+    def __init__(self, py_func, py_file):
+        self._py_file = py_file
+        self._lineno = py_func.__code__.co_firstlineno
+        self._cache_path = os.path.join(os.path.dirname(os.path.abspath(py_file)), "__pycache__")
+
+    def get_cache_path(self):
+        return self._cache_path
+
+    def get_source_stamp(self):
+        return compiled_sources_digest()
+
+    @classmethod
+    def from_function(cls, py_func, py_file):
+        if not os.path.abspath(py_file).startswith(_PACKAGE_DIR + os.sep):
+            return None
+        return super().from_function(py_func, py_file)
+
+
+def _register_locator() -> None:
+    # numba consults these classes in order when it sets up a function's cache; fgtrack's comes first.
+    impl = getattr(caching, "CacheImpl", None) or getattr(caching, "_CacheImpl", None)
+    classes = getattr(impl, "_locator_classes", None)
+    if classes is not None and PackageCacheLocator not in classes:
+        classes.insert(0, PackageCacheLocator)
+
+
+_register_locator()
+
+__all__ = ["PackageCacheLocator", "compiled_sources_digest", "njit", "njit_reassoc", "mat3_mul", "mat3_tmul", "mat3_vec", "mat3_tvec", "skew_into", "rodrigues",
            "exp_so3_into", "rotate_right"]
 
 
