@@ -22,10 +22,10 @@ them per update and the smoother's factors wrap them.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from fgtrack.models.jit import njit
 
 
-@njit(cache=True)
+@njit
 def skew3(v):
     """``[v]x`` of a (3,) vector, (3, 3) (numba)."""
     S = np.zeros((3, 3))
@@ -38,7 +38,7 @@ def skew3(v):
     return S
 
 
-@njit(cache=True)
+@njit
 def earth_field_reading(R_gb, B_g, D, offset, R_bl):
     """Predicted reading of one magnetometer in the earth field, with Jacobians.
 
@@ -82,7 +82,7 @@ def earth_field_reading(R_gb, B_g, D, offset, R_bl):
     return h, H_theta, H_B, H_D
 
 
-@njit(cache=True)
+@njit
 def velocity_increment(R_gb, f_mean, acc_bias, gravity, T):
     """Velocity change in frame g over an interval of ``T`` seconds, with Jacobians.
 

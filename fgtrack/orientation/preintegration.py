@@ -16,12 +16,12 @@ A lost gyroscope sample (NaN row) is bridged with the last valid rate.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from fgtrack.models.jit import njit
 
 from fgtrack.models.segment import skew3
 
 
-@njit(cache=True)
+@njit
 def _exp(phi):
     """SO(3) exponential of a rotation vector and the right Jacobian ``J_r(phi)``."""
     theta2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
@@ -43,7 +43,7 @@ def _exp(phi):
 INSTANT, PRECEDING = 0, 1
 
 
-@njit(cache=True)
+@njit
 def _step_rate(gyr, k, last_rate, timing):
     """Mean rate over ``[t_k, t_k+1]``; a lost sample is replaced by the last valid rate (updated in place).
 
@@ -62,7 +62,7 @@ def _step_rate(gyr, k, last_rate, timing):
     return a
 
 
-@njit(cache=True)
+@njit
 def integrate_window(gyr, acc, dt, bias, start, end, density_sq, last_rate, timing):
     """Preintegrate samples ``start .. end-1`` and average the accelerometer in the frame at ``end``.
 
@@ -129,7 +129,7 @@ def integrate_window(gyr, acc, dt, bias, start, end, density_sq, last_rate, timi
     return dR, J, C, dR_seq, J_seq, cov_seq, acc_mean
 
 
-@njit(cache=True)
+@njit
 def integrate_all(gyr, dt, bias, timing):
     """Dead-reckoned orientation of every sample relative to the first, (N, 3, 3).
 
@@ -148,7 +148,7 @@ def integrate_all(gyr, dt, bias, timing):
     return out
 
 
-@njit(cache=True)
+@njit
 def rotated_means(y, R_all, anchors, starts, ends):
     """Mean of ``R_a^T R_i y_i`` over the finite samples ``i in [starts[j], ends[j])``, a = anchors[j].
 
