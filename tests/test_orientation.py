@@ -257,3 +257,20 @@ def test_cli_simulated_trunk_only_recording_through_filter_smooth_and_evaluate(t
     capsys.readouterr()
     assert main(["smooth", rec_file, "-o", smo_file, "--lag", "2"]) == 2
     assert "hand-pose smoother only" in capsys.readouterr().err
+
+
+def test_smoother_uses_magnetometer_readings_off_the_keyframes():
+    # A magnetometer that delivers every third sample only, in a phase the keyframes never hit: the
+    # smoother takes the reading nearest each keyframe (its age as timing uncertainty), not none at all.
+    from fgtrack.evaluation import evaluate
+    from fgtrack.orientation import OrientationOptions, run_orientation_ekf, run_orientation_smoother
+    from fgtrack.simulation import SimulationOptions, simulate_trunk_only
+
+    rec = simulate_trunk_only(SimulationOptions(condition=2, seed=0, duration=20.0, n_mag=1))
+    mag = np.full_like(rec.mag, np.nan)
+    mag[1::3] = rec.mag[1::3]
+    sparse = dataclasses.replace(rec, mag=mag)
+    ekf = run_orientation_ekf(sparse, OrientationOptions())
+    smoothed = run_orientation_smoother(sparse, OrientationOptions(), initial=ekf)
+    err = lambda est: evaluate(sparse, est, skip=2.0).to_dict()["glob_rms_deg"]  # noqa: E731
+    assert err(smoothed) < 0.7 * err(ekf)

@@ -233,10 +233,12 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
         # Magnetometers.
         rate_now = last_rate.copy()
         for l in range(L):
-            y = None
+            y, age = None, 0.0
             for i in range(k, prev, -1):
                 if mag_ok[i, l]:
-                    y = inp.mag[i, l]
+                    # an earlier reading (k's was lost) is compared with the orientation at k: its
+                    # age adds to the timing uncertainty below
+                    y, age = inp.mag[i, l], float(inp.time[k] - inp.time[i])
                     break
             if y is None:
                 continue
@@ -246,7 +248,7 @@ def run_orientation_ekf(rec, options: OrientationOptions | None = None) -> Estim
             z = y - h
             sigma = float(magnetometer_sigma(h - f.x[so], np.zeros(3), inp.noise, unit_per_uT))
             rate_l = inp.R_bl[l].T @ (rate_now - f.x[_BG])
-            sigma = float(np.hypot(sigma, timing_sigma(rate_l, h - f.x[so], options.mag_timing_sigma)))
+            sigma = float(np.hypot(sigma, timing_sigma(rate_l, h - f.x[so], options.mag_timing_sigma + age)))
             cols = [_TH, _B, so, sd]
             blocks = [H_th, H_B[:, [0, 2]], np.eye(3), H_D]
             S = f.innovation_covariance(cols, blocks, np.full(3, sigma**2))

@@ -218,7 +218,8 @@ def _noise_from_data(options, gyr, acc, mag, rate, uT_per_unit) -> NoiseParamete
     # A magnetometer resampled from a slower output rate (linear interpolation) shows no second
     # differences between its own samples: measure also at the strides of outputs down to 100 Hz.
     strides = range(1, max(1, int(round(0.01 * rate))) + 1)
-    m = np.nanmax(np.array([white_noise_sigma(mag[::d]) for d in strides]), axis=0)
+    m = np.array([white_noise_sigma(mag[::d]) for d in strides])
+    m = np.max(np.where(np.isfinite(m), m, -np.inf), axis=0)     # a stride with no valid pair counts for nothing
     m = m[np.isfinite(m)]
     if m.size:
         changes["mag_noise_uT"] = max(noise.mag_noise_uT, float(m.max()) * uT_per_unit)

@@ -41,6 +41,7 @@ from fgtrack.orientation.options import OrientationOptions
 from fgtrack.orientation.preintegration import _exp, integrate_all, integrate_window, rotated_means
 from fgtrack.rotations import quat_to_rot, rot_to_quat
 from fgtrack.smoother.lm import levenberg_marquardt
+from fgtrack.errors import InputError
 from fgtrack.types import Estimate
 
 #: Seconds per gyroscope-bias block.
@@ -201,20 +202,26 @@ def run_orientation_smoother(rec, options: OrientationOptions | None = None, ini
             graph.add(fo.gravity_factor(fo.orientation(j), fo.acc_bias(0), a, inp.gravity,
                                         gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
         for l in range(L):
-            if disturbed[j, l] or not mag_ok[k, l]:
+            i = _nearest_valid(mag_ok[:, l], k, starts[j], ends[j])
+            if disturbed[j, l] or i < 0:
                 continue
-            y = inp.mag[k, l]
+            # the reading nearest the keyframe (k's may be lost): its distance in time adds to the
+            # timing uncertainty below
+            y, age = inp.mag[i, l], abs(float(inp.time[i] - inp.time[k]))
             Dl = values.atVector(fo.mag_calibration(l)).reshape(3, 3) + np.eye(3)
             h_earth = Dl @ (inp.R_bl[l].T @ (ekf_R[j].T @ B))
             sigma = float(magnetometer_sigma(h_earth, np.zeros(3), noise, unit_per_uT))
             rate_l = inp.R_bl[l].T @ (rate_at[k] - bias_at[k])
-            sigma = float(np.hypot(sigma, timing_sigma(rate_l, h_earth, options.mag_timing_sigma)))
+            sigma = float(np.hypot(sigma, timing_sigma(rate_l, h_earth, options.mag_timing_sigma + age)))
             model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K),
                                                    gtsam.noiseModel.Isotropic.Sigma(3, sigma * mag_factor))
             mag_factors.append((j, l, sigma, fo.earth_field_factor(
                 fo.orientation(j), fo.earth_field(0), fo.mag_calibration(l), fo.mag_offset(l, int(segments[j, l])),
                 y, inp.R_bl[l], model)))
 
+    if not mag_factors:
+        raise InputError("no magnetometer reading near any keyframe (every magnetometer lost or disturbed): "
+                         "the heading is unobservable")
     full = gtsam.NonlinearFactorGraph(graph)
     for _, _, _, factor in mag_factors:
         full.add(factor)
@@ -348,6 +355,12 @@ def _returned_offsets(graph, values, segments, floor, options) -> list:
             if best is not None:
                 links.append(gtsam.BetweenFactorVector(best, k_s, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, floor)))
     return links
+
+
+def _nearest_valid(ok: np.ndarray, k: int, start: int, end: int) -> int:
+    """The sample of ``start:end`` nearest ``k`` where ``ok`` holds (k itself first), or -1."""
+    idx = np.flatnonzero(ok[start:end]) + start
+    return int(idx[np.argmin(np.abs(idx - k))]) if idx.size else -1
 
 
 def _held(a):
