@@ -353,6 +353,9 @@ def import_c3d(c3d_path, map_path, recording: Recording) -> C3dImport:
     InputError
         For a malformed file or map, missing markers, or too little overlap or motion to align.
     """
+    if recording.trunk_only:
+        raise InputError("--recording: a trunk-only recording (no /target); the C3D import aligns the trunk and "
+                         "hand marker clusters to both IMUs")
     mm = read_marker_map(map_path)
     names = mm.trunk.markers + mm.hand.markers
     t_opt, pts = read_c3d_markers(c3d_path, names)

@@ -322,6 +322,8 @@ def plot_calibration(path, recording, cal: Calibration) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from fgtrack.plotting import save_figure
+
     setup = recording.setup
     raw = recording.mag * (1.0 if setup.mag_unit == "uT" else setup.earth_field_uT)
     L = cal.n_mag
@@ -346,5 +348,5 @@ def plot_calibration(path, recording, cal: Calibration) -> None:
         ax.set_ylabel("elevation [deg]")
         ax.set_title(f"coverage {100 * cal.magnetometers[l].coverage:.0f} %")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)

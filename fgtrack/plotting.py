@@ -33,17 +33,31 @@ def new_figure(width: float, height: float):
     return fig
 
 
-def save_figure(fig, path) -> None:
-    """Write ``fig`` to ``path``; the format follows the extension (.png, .pdf, .svg)."""
+def check_figure_path(path) -> str:
+    """``path`` as a string; InputError unless its extension is a figure format (.png, .pdf, .svg)."""
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
     if ext not in (".png", ".pdf", ".svg"):
         from fgtrack.errors import InputError
 
         raise InputError(f"{path}: unknown figure format {ext or '(none)'!r}, expected .png, .pdf or .svg")
+    return path
+
+
+def save_figure(fig, path, dpi: int = 150) -> None:
+    """Write ``fig`` to ``path`` atomically; the format follows the extension (.png, .pdf, .svg)."""
+    path = check_figure_path(path)
+    ext = os.path.splitext(path)[1].lower()
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
-    fig.savefig(path, dpi=150)
+    # written whole or not at all: a temporary file beside it, then renamed
+    tmp = os.path.join(directory, f".{os.path.basename(path)}.{os.getpid()}.tmp{ext}")
+    try:
+        fig.savefig(tmp, dpi=dpi)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def intervals(time: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:

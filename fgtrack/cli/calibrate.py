@@ -25,8 +25,11 @@ def register(subparsers) -> None:
 def run(args) -> int:
     """Calibrate, write the calibration file, print the report."""
     from fgtrack.mag_calibration import CalibrationOptions, calibrate_recording, plot_calibration, write_calibration
+    from fgtrack.plotting import check_figure_path
     from fgtrack.recording import read_recording
 
+    if args.figure:
+        check_figure_path(args.figure)               # before the work, not after it
     rec = read_recording(args.recording)
     cal = calibrate_recording(rec, CalibrationOptions(estimate_orientation=not args.no_orientation))
     cal.source = args.recording

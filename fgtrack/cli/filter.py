@@ -66,6 +66,9 @@ def run(args) -> int:
     if rec.trunk_only:
         from fgtrack.orientation import OrientationOptions, run_orientation_ekf
 
+        if args.kinematics != "full":
+            raise InputError(f"{args.recording}: a trunk-only recording; --kinematics applies to the hand-pose EKF only")
+
         est = run_orientation_ekf(rec, OrientationOptions(magnetometers=mags))
     else:
         with progress_bar(rec.n, "filter", unit="sample", enabled=not args.quiet) as bar:

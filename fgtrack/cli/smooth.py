@@ -63,7 +63,7 @@ def run(args) -> int:
     from fgtrack.recording import read_recording, write_estimate
     from fgtrack.smoother import SmootherOptions, run_smoother
 
-    from fgtrack.smoother.calibration import CalibrationPrior
+    from fgtrack.smoother.calibration import CalibrationPrior, check_mode
     from fgtrack.recording import read_estimate
 
     spacing = {} if args.keyframe_spacing is None else {"keyframe_spacing": args.keyframe_spacing}
@@ -73,6 +73,7 @@ def run(args) -> int:
     options = SmootherOptions(magnetometers=parse_magnetometers(args.magnetometers), lag=args.lag,
                               covariance=args.covariance, calibrate=args.calibrate, verbose=args.verbose,
                               calibration_prior=prior, **spacing)
+    check_mode(args.calibrate)
     rec = read_recording(args.recording, check_units=not args.no_unit_check)
     if rec.trunk_only:
         return _run_trunk_only(args, rec)
@@ -98,9 +99,11 @@ def _run_trunk_only(args, rec) -> int:
     from fgtrack.orientation import OrientationOptions, run_orientation_smoother
     from fgtrack.recording import write_estimate
 
-    if args.lag is not None or args.calibration_from is not None or args.keyframe_spacing is not None:
-        raise InputError(f"{args.recording}: a trunk-only recording; --lag, --calibration-from and "
-                         "--keyframe-spacing apply to the hand-pose smoother only")
+    if (args.lag is not None or args.calibration_from is not None or args.keyframe_spacing is not None
+            or args.covariance or args.calibrate != "full"):
+        raise InputError(f"{args.recording}: a trunk-only recording; --lag, --calibration-from, --keyframe-spacing, "
+                         "--covariance and --calibrate apply to the hand-pose smoother only (the orientation "
+                         "smoother always calibrates the magnetometers and writes /cov/q_gb)")
     mags = parse_magnetometers(args.magnetometers)
     est = run_orientation_smoother(rec, OrientationOptions(magnetometers=None if mags is None else tuple(mags)),
                                    verbose=args.verbose)
