@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fgtrack.errors import InputError
+from fgtrack.files import write_text_atomically
 from fgtrack.types import setup_sigma
 from fgtrack.setup_file import read_setup_file
 from fgtrack.toml_config import Table, read_toml
@@ -535,5 +536,4 @@ def write_alignments(path, alignments: dict) -> None:
                   "q_bl = [" + ", ".join("[" + ", ".join(repr(float(v)) for v in q) + "]" for q in a.q_bl) + "]",
                   "q_bl_sigma_rad = [" + ", ".join("[" + ", ".join(repr(float(v)) for v in s) + "]"
                                                    for s in a.q_bl_sigma) + "]", ""]
-    with open(path, "w") as fh:
-        fh.write("\n".join(lines))
+    write_text_atomically(path, "\n".join(lines))

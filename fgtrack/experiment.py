@@ -51,6 +51,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from fgtrack.errors import InputError
+from fgtrack.files import write_text_atomically
 from fgtrack.progress import progress_bar
 
 CONDITIONS = (1, 2, 3)
@@ -326,7 +327,7 @@ def reproduce(
         error_path = os.path.join(trials_dir, spec.name + ".error.txt")
         if error is not None:
             failed[spec.name] = error
-            _write_text_atomically(error_path, error)
+            write_text_atomically(error_path, error)
             last = error.strip().splitlines()[-1] if error.strip() else "unknown error"
             say(f"{spec.name}: failed: {last} (details in {error_path})")
         elif os.path.exists(error_path):
@@ -462,18 +463,6 @@ def load_trial(path) -> dict:
     return doc
 
 
-def _write_text_atomically(path: str, text: str) -> None:
-    tmp = f"{path}.{secrets.token_hex(4)}.tmp"
-    try:
-        with open(tmp, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
 def store_outcome(outcome: TrialOutcome, trials_dir: str, runs_dir: str, log=print) -> None:
     """Write a trial's series, kept data and finally its JSON (the completion marker)."""
     spec = outcome.spec
@@ -485,7 +474,7 @@ def store_outcome(outcome: TrialOutcome, trials_dir: str, runs_dir: str, log=pri
     os.replace(tmp, npz)
     if outcome.data is not None:
         _store_data(outcome, runs_dir, log)
-    _write_text_atomically(_json_path(trials_dir, spec), json.dumps(outcome.to_json(), indent=1, allow_nan=False))
+    write_text_atomically(_json_path(trials_dir, spec), json.dumps(outcome.to_json(), indent=1, allow_nan=False))
 
 
 def _store_data(outcome: TrialOutcome, runs_dir: str, log) -> None:
@@ -602,13 +591,13 @@ def write_tables(out_dir: str, rows: list, specs: Sequence[TrialSpec], failed: d
     """``table.md``, ``table.csv`` and ``results.json`` in ``out_dir``; returns their paths."""
     files = {"table_md": os.path.join(out_dir, "table.md"), "table_csv": os.path.join(out_dir, "table.csv"),
              "results_json": os.path.join(out_dir, "results.json")}
-    _write_text_atomically(files["table_md"], format_markdown(rows, specs))
-    _write_text_atomically(files["table_csv"], format_csv(rows))
+    write_text_atomically(files["table_md"], format_markdown(rows, specs))
+    write_text_atomically(files["table_csv"], format_csv(rows))
     from fgtrack import __version__
 
     doc = {"format": "fgtrack-reproduce", "format_version": 1, "fgtrack_version": __version__,
            "specs": [s.to_dict() for s in specs], "failed": sorted(failed), "rows": rows}
-    _write_text_atomically(files["results_json"], json.dumps(doc, indent=1, allow_nan=False))
+    write_text_atomically(files["results_json"], json.dumps(doc, indent=1, allow_nan=False))
     return files
 
 

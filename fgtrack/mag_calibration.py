@@ -32,6 +32,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from fgtrack.errors import InputError
+from fgtrack.files import write_text_atomically
 from fgtrack.toml_config import read_toml
 
 #: Fibonacci-sphere directions used to measure the coverage of orientations.
@@ -274,10 +275,7 @@ def write_calibration(path, cal: Calibration) -> None:
             lines += [f"orientation = {_fmt(f.orientation)}", f"orientation_sigma = {_fmt(f.orientation_sigma)}"]
         lines += [f"rms_before_uT = {f.rms_before!r}", f"rms_after_uT = {f.rms_after!r}",
                   f"coverage = {f.coverage!r}", f"n_samples = {f.n_samples}", ""]
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as fh:
-        fh.write("\n".join(lines))
-    os.replace(tmp, path)
+    write_text_atomically(path, "\n".join(lines))
 
 
 def read_calibration(path) -> Calibration:

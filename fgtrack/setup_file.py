@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fgtrack.errors import InputError
+from fgtrack.files import write_text_atomically
 from fgtrack.recording import MAG_UNITS
 from fgtrack.types import DEFAULT_SIGMA
 from fgtrack.toml_config import Table, read_toml
@@ -257,5 +258,4 @@ def write_setup_file(path, setup: Setup, calibration: str | None = None, orienta
     scalar = {key: v for key, v in setup.sigma.items() if key in DEFAULT_SIGMA}
     if scalar:
         lines += ["", "[sigma]"] + [f"{key} = {vec(v) if np.ndim(v) else repr(float(v))}" for key, v in scalar.items()]
-    with open(path, "w") as fh:
-        fh.write("\n".join(lines) + "\n")
+    write_text_atomically(path, "\n".join(lines) + "\n")
