@@ -15,7 +15,7 @@ variables; the Jacobians chain through the prediction.
 The physics is :func:`fgtrack.models.magnetic.magnetometer_model`; this module
 only converts the two global poses into the relative state
 (:func:`factors.relative.relative_pose`) and chain-rules the Jacobians.
-One 3L-dimensional factor is about 2x cheaper than L three-dimensional ones.
+One 3L-dimensional factor costs less than L three-dimensional ones (one call, not L).
 """
 
 from __future__ import annotations
@@ -203,7 +203,7 @@ def magnetometer_factor(k: int, j: int, y: np.ndarray, mags, params: MagneticPar
 class MagnetometerBatch:
     """All magnetometer factors of one problem, evaluated together in one vectorised model call.
 
-    A Python factor spends about 60-250 us per call in numpy overhead. For
+    A Python factor spends most of each call in numpy's per-call overhead. For
     the optimiser, :meth:`linearize` and :meth:`error` evaluate all factors at
     once, in one call of :func:`magnetometer_model` and its Jacobians: the
     whitened, Huber-reweighted rows of the factors that share a keyframe and an

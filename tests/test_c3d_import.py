@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
+import ezc3d
 import numpy as np
 import pytest
 
-ezc3d = pytest.importorskip("ezc3d")
-
-from fgtrack.c3d_import import check_c3d_header, import_c3d  # noqa: E402
-from fgtrack.cli import main  # noqa: E402
-from fgtrack.errors import InputError  # noqa: E402
-from fgtrack.recording import read_recording, write_recording  # noqa: E402
-from fgtrack.rotations import quat_angle, quat_conj, quat_mul, quat_to_rot, rotvec_to_quat  # noqa: E402
-from fgtrack.simulation import SimulationOptions, simulate  # noqa: E402
-from fgtrack.types import Recording  # noqa: E402
+from fgtrack.c3d_import import check_c3d_header, import_c3d
+from fgtrack.cli import main
+from fgtrack.errors import InputError
+from fgtrack.recording import read_recording, write_recording
+from fgtrack.rotations import quat_angle, quat_conj, quat_mul, quat_to_rot, rotvec_to_quat
+from fgtrack.simulation import SimulationOptions, simulate
+from fgtrack.types import Recording
 
 FINE, REC_EVERY, OPT_EVERY = 300.0, 5, 3      # recording 60 Hz, optical 100 Hz
 OPT_OFFSET = 0.45                             # optical clock + offset = recording clock [s]

@@ -136,24 +136,3 @@ def timing_sigma(rate, h, tau):
     c1 = rate[2] * h[0] - rate[0] * h[2]
     c2 = rate[0] * h[1] - rate[1] * h[0]
     return float(np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)) * tau / np.sqrt(3.0)
-
-
-def field_in_global(R_gb, y, D, offset, R_bl):
-    """Invert the reading: the field in frame g that reading ``y`` implies, ``R_gb R_bl D^-1 (y - o)``.
-
-    Used to judge a reading's norm and dip (heading-free) against the
-    estimated earth field.
-
-    Parameters
-    ----------
-    R_gb : (3, 3) array
-    y : (3,) array, unit of /mag
-    D : (3, 3) array
-    offset : (3,) array
-    R_bl : (3, 3) array
-
-    Returns
-    -------
-    (3,) array, unit of /mag
-    """
-    return R_gb @ (R_bl @ np.linalg.solve(D, y - offset))
