@@ -270,7 +270,8 @@ def test_glrt_false_alarm_rate_holds_with_lost_samples():
 def _mag_kernel(p, R_bt, R_gb, B, P):
     L = P.n_mag
     out = [np.empty((L, 3)), np.empty((L, 3))] + [np.empty((L, 3, 3)) for _ in range(4)] + [np.empty((L, 3)),
-                                                                                          np.empty((L, 3))]
+                                                                                          np.empty((L, 3))] \
+        + [np.empty((L, 3, 3))]
     magnetic.magnetometer_kernel(p, R_bt, R_gb, B, P.mag_position, P.mag_rotation, P.calibration,
                                  P.magnet_rotation @ P.magnet_moment, P.magnet_position, P.field_scale,
                                  P.moment_scale, *out)
@@ -283,7 +284,7 @@ def test_magnetometer_kernel_jacobians(seed):
     P = random_params(rng)
     p = rng.uniform(-0.3, 0.3, 3) + np.array([0, 0, 0.25])
     R_bt, R_gb, B = random_rotation(rng), random_rotation(rng), rng.normal(size=3)
-    y, earth, d_p, d_bt, d_gb, d_B, d_s, zl = _mag_kernel(p, R_bt, R_gb, B, P)
+    y, earth, d_p, d_bt, d_gb, d_B, d_s, zl, d_mb = _mag_kernel(p, R_bt, R_gb, B, P)
     f = lambda p=p, R_bt=R_bt, R_gb=R_gb, B=B, P=P: _mag_kernel(p, R_bt, R_gb, B, P)[0]
     np.testing.assert_allclose(d_p, numeric_jacobian(lambda x: f(p=x), p), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(d_bt, numeric_jacobian(lambda x: f(R_bt=x), R_bt, rot_right, 3), rtol=1e-5, atol=1e-7)

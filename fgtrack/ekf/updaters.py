@@ -53,9 +53,10 @@ def fill_magnetometers(model, data, s, k, m):
         scale = 0.0
     y, earth, d_s, zl = np.empty((L, 3)), np.empty((L, 3)), np.empty((L, 3)), np.empty((L, 3))
     d_p, d_bt, d_gb, d_B = np.empty((L, 3, 3)), np.empty((L, 3, 3)), np.empty((L, 3, 3)), np.empty((L, 3, 3))
+    d_mb = np.empty((L, 3, 3))
     magnetometer_kernel(x[P_TB_0:P_TB_0 + 3], s.R[0], s.R[1], x[B_G_0:B_G_0 + 3], model.mag_position, model.mag_rotation, A,
                         model.m_t, model.magnet_position, model.field_scale, scale,
-                        y, earth, d_p, d_bt, d_gb, d_B, d_s, zl)
+                        y, earth, d_p, d_bt, d_gb, d_B, d_s, zl, d_mb)
     H = s.H
     for l in range(L):
         e2 = earth[l, 0] ** 2 + earth[l, 1] ** 2 + earth[l, 2] ** 2

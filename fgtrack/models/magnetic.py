@@ -25,9 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fgtrack.models.jit import mat3_mul, mat3_tvec, mat3_vec, njit
-from fgtrack.rotations import quat_to_rot, skew
-
-_EYE3 = np.eye(3)
+from fgtrack.rotations import quat_to_rot
 
 
 @dataclass
@@ -96,23 +94,10 @@ class MagneticParams:
         )
 
 
-def dipole_matrix(r: np.ndarray) -> np.ndarray:
-    """Dipole matrix ``J(r) = (3 r r^T - |r|^2 I) / |r|^5`` (paper eq. 8).
-
-    Parameters
-    ----------
-    r : (..., 3) array, m
-        Position of the field point relative to the dipole (or vice versa: J is even).
-
-    Returns
-    -------
-    (..., 3, 3) array, 1/m^3
-    """
-    return _dipole_terms(np.asarray(r, dtype=float))
-
-
 def dipole_field(r: np.ndarray, m: np.ndarray, scale: float = 1.0) -> np.ndarray:
-    """Dipole field ``scale * J(r) m`` at offset ``r`` from a dipole of moment ``m``.
+    """Dipole field ``scale * J(r) m`` at offset ``r`` from a dipole of moment ``m``,
+    ``J(r) = (3 r r^T - |r|^2 I) / |r|^5`` (paper eq. 8), for any number of points and moments
+    (the simulator's point-dipole field; the estimators read it through :func:`magnetometer_kernel`).
 
     Parameters
     ----------
@@ -130,42 +115,6 @@ def dipole_field(r: np.ndarray, m: np.ndarray, scale: float = 1.0) -> np.ndarray
     rho2 = np.sum(r * r, axis=-1, keepdims=True)
     rm = np.sum(r * m, axis=-1, keepdims=True)
     return scale * (3.0 * r * rm - rho2 * m) / rho2**2.5
-
-
-def dipole_field_gradient(r: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """Jacobian of ``J(r) m`` with respect to ``r``.
-
-    ``d/dr [J(r) m] = 3/|r|^5 ((r.m) I + r m^T + m r^T) - 15 (r.m)/|r|^7 r r^T`` (symmetric).
-
-    Parameters
-    ----------
-    r : (..., 3) array, m
-    m : (..., 3) array, A m^2
-
-    Returns
-    -------
-    (..., 3, 3) array, A m^2 / m^4
-    """
-    return _dipole_terms(np.asarray(r, dtype=float), np.asarray(m, dtype=float))[1]
-
-
-def _dipole_terms(r: np.ndarray, m: np.ndarray | None = None, scale: float = 1.0):
-    """``scale J(r)`` and, given ``m``, ``scale d/dr [J(r) m]``, sharing their common factors.
-
-    The one implementation behind :func:`dipole_matrix`,
-    :func:`dipole_field_gradient` and :func:`magnetometer_model` (which needs
-    both per sample, so computing the shared terms once matters).
-    """
-    rho2 = (r * r).sum(axis=-1)[..., None, None]
-    inv5 = scale * rho2**-2.5
-    rr = r[..., :, None] * r[..., None, :]
-    J = (3.0 * rr - rho2 * _EYE3) * inv5
-    if m is None:
-        return J
-    rm = (r * m).sum(axis=-1)[..., None, None]
-    rmT = r[..., :, None] * m[..., None, :]
-    G = inv5 * (3.0 * (rm * _EYE3 + rmT + np.swapaxes(rmT, -1, -2)) - (15.0 / rho2) * rm * rr)
-    return J, G
 
 
 @dataclass
@@ -209,6 +158,9 @@ class MagneticJacobians:
 def magnetometer_model(p_tb, R_bt, R_gb, B_g, params: MagneticParams, jacobians: bool = False):
     """Predicted readings of all L magnetometers (paper eq. 7-15, with R_bl and A_l).
 
+    The vectorised form of :func:`magnetometer_kernel` (the one implementation of
+    the model): the kernel run over the leading axes, which broadcast.
+
     Parameters
     ----------
     p_tb : (..., 3) array, m
@@ -230,56 +182,36 @@ def magnetometer_model(p_tb, R_bt, R_gb, B_g, params: MagneticParams, jacobians:
     jac : MagneticJacobians
         Only when ``jacobians`` is true.
     """
-    p_tb = np.asarray(p_tb, dtype=float)
-    R_bt = np.asarray(R_bt, dtype=float)
-    R_gb = np.asarray(R_gb, dtype=float)
-    B_g = np.asarray(B_g, dtype=float)
-    k = params.field_scale
-    s = params.moment_scale
-    m_t = params.magnet_rotation @ params.magnet_moment              # (3,)
-    p_mb = p_tb + R_bt @ params.magnet_position                       # (..., 3) magnet in b
-    r = p_mb[..., None, :] - params.mag_position                      # (..., L, 3)
-    m_b = s * (R_bt @ m_t)                                            # (..., 3)
-    m_bL = m_b[..., None, :]                                          # broadcasts against r
-    B_b = (B_g[..., None, :] @ R_gb)[..., 0, :]                       # R_gb^T B_g
-    # The field as J(r) m (eq. 8), with J reused by the Jacobians below; matmul
-    # rather than einsum because the filter calls this per sample.
-    if jacobians:
-        Jr, G = _dipole_terms(r, m_bL, k)                             # (..., L, 3, 3) each
-    else:
-        Jr = _dipole_terms(r, None, k)
-    z = B_b[..., None, :] + (Jr @ m_bL[..., None])[..., 0]            # (..., L, 3) in b
-    M = params.calibration @ np.swapaxes(params.mag_rotation, -1, -2)  # A_l R_bl^T, (L, 3, 3)
-    y = (M @ z[..., None])[..., 0]
+    p_tb, R_bt, R_gb, B_g = (np.asarray(v, dtype=float) for v in (p_tb, R_bt, R_gb, B_g))
+    lead = np.broadcast_shapes(p_tb.shape[:-1], R_bt.shape[:-2], R_gb.shape[:-2], B_g.shape[:-1])
+    flat = lambda v, tail: np.ascontiguousarray(np.broadcast_to(v, lead + tail).reshape((-1,) + tail))  # noqa: E731
+    p, Rbt, Rgb, B = flat(p_tb, (3,)), flat(R_bt, (3, 3)), flat(R_gb, (3, 3)), flat(B_g, (3,))
+    n, L = p.shape[0], params.n_mag
+    out = [np.empty((n, L, 3)) for _ in range(2)] + [np.empty((n, L, 3, 3)) for _ in range(4)] \
+        + [np.empty((n, L, 3)) for _ in range(2)] + [np.empty((n, L, 3, 3))]
+    m_t = np.ascontiguousarray(params.magnet_rotation @ params.magnet_moment)
+    _magnetometer_batch(p, Rbt, Rgb, B, np.ascontiguousarray(params.mag_position, dtype=float),
+                        np.ascontiguousarray(params.mag_rotation, dtype=float),
+                        np.ascontiguousarray(params.calibration, dtype=float), m_t,
+                        np.ascontiguousarray(params.magnet_position, dtype=float), float(params.field_scale),
+                        float(params.moment_scale), *out)
+    y, _, d_p, d_bt, d_gb, d_B, d_s, zl, d_mb = (o.reshape(lead + o.shape[1:]) for o in out)
     if not jacobians:
         return y
-
-    R_btL = R_bt[..., None, :, :]
-    MG = M @ G
-    MJ = M @ Jr
-    d_p = MG
-    d_pm = MG @ R_btL
-    # R_bt Exp(d) p_tm = R_bt p_tm - R_bt [p_tm]x d = R_bt p_tm - [R_bt p_tm]x R_bt d,
-    # and likewise for the moment (R_bt s m_t = m_b).
-    d_bt = -((MG @ skew(p_mb - p_tb)[..., None, :, :] + MJ @ skew(m_b)[..., None, :, :]) @ R_btL)
-    d_gb = M @ skew(B_b)[..., None, :, :]
-    d_B = M @ np.swapaxes(R_gb, -1, -2)[..., None, :, :]
-    d_s = (MJ @ (R_bt @ m_t)[..., None, :, None])
-    d_m = s * (MJ @ R_btL @ params.magnet_rotation)
-    d_pl = -MG
-    zl = (z[..., None, :] @ params.mag_rotation)[..., 0, :]           # R_bl^T z
+    R_btL = np.broadcast_to(R_bt, lead + (3, 3))[..., None, :, :]
     d_A = np.zeros(y.shape + (9,))
     for i in range(3):
         d_A[..., i, 3 * i:3 * i + 3] = zl
     return y, MagneticJacobians(
-        p_tb=d_p, theta_bt=d_bt, theta_gb=d_gb, earth_field=d_B, moment_scale=d_s,
-        magnet_moment=d_m, magnet_position=d_pm, mag_position=d_pl, calibration=d_A,
+        p_tb=d_p, theta_bt=d_bt, theta_gb=d_gb, earth_field=d_B, moment_scale=d_s[..., None],
+        magnet_moment=params.moment_scale * (d_mb @ R_btL @ params.magnet_rotation),
+        magnet_position=d_p @ R_btL, mag_position=-d_p, calibration=d_A,
     )
 
 
 @njit
 def magnetometer_kernel(p_tb, R_bt, R_gb, B_g, mag_position, mag_rotation, calibration, m_t, magnet_position,
-                        field_scale, moment_scale, y, earth, d_p, d_bt, d_gb, d_B, d_s, zl):
+                        field_scale, moment_scale, y, earth, d_p, d_bt, d_gb, d_B, d_s, zl, d_mb):
     """:func:`magnetometer_model` for one sample, compiled, with the Jacobians a filter needs.
 
     Parameters
@@ -312,6 +244,8 @@ def magnetometer_kernel(p_tb, R_bt, R_gb, B_g, mag_position, mag_rotation, calib
         w.r.t. the moment scale: the magnet's part per unit scale (``y = earth + s d_s``).
     zl : (L, 3) array
         ``R_bl^T z_l`` (z_l the field in frame b): d y_li / d A_l[i, j] = zl_j.
+    d_mb : (L, 3, 3) array
+        w.r.t. the magnet's moment in frame b, ``s R_bt m_t``: ``A_l R_bl^T k J(r_l)``.
     """
     L = mag_position.shape[0]
     k, s = field_scale, moment_scale
@@ -349,6 +283,7 @@ def magnetometer_kernel(p_tb, R_bt, R_gb, B_g, mag_position, mag_rotation, calib
         mat3_vec(M, Jm, d_s[l])
         mat3_tvec(mag_rotation[l], z, zl[l])
         mat3_mul(M, G, d_p[l])
+        mat3_mul(M, J, d_mb[l])
         # d y / d θ_bt = -M (G [R_bt p_tm]x + J [m_b]x) R_bt  (skew(R a) R = R skew(a))
         for i in range(3):
             T[i, 0] = G[i, 1] * pm[2] - G[i, 2] * pm[1] + s * (J[i, 1] * m_bt[2] - J[i, 2] * m_bt[1])
@@ -366,6 +301,16 @@ def magnetometer_kernel(p_tb, R_bt, R_gb, B_g, mag_position, mag_rotation, calib
         for i in range(3):
             for j in range(3):
                 d_B[l, i, j] = M[i, 0] * R_gb[j, 0] + M[i, 1] * R_gb[j, 1] + M[i, 2] * R_gb[j, 2]
+
+
+@njit
+def _magnetometer_batch(p_tb, R_bt, R_gb, B_g, mag_position, mag_rotation, calibration, m_t, magnet_position,
+                        field_scale, moment_scale, y, earth, d_p, d_bt, d_gb, d_B, d_s, zl, d_mb):
+    """:func:`magnetometer_kernel` over the first axis of its state and output arrays."""
+    for k in range(p_tb.shape[0]):
+        magnetometer_kernel(p_tb[k], R_bt[k], R_gb[k], B_g[k], mag_position, mag_rotation, calibration, m_t,
+                            magnet_position, field_scale, moment_scale, y[k], earth[k], d_p[k], d_bt[k], d_gb[k],
+                            d_B[k], d_s[k], zl[k], d_mb[k])
 
 
 def magnet_offsets(p_tb, R_bt, params: MagneticParams) -> np.ndarray:

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fgtrack.models.magnetic import dipole_field
+
 # --------------------------------------------------------------------------- IMU
 
 
@@ -301,9 +303,7 @@ def dipole_field_uT(offset: np.ndarray, moment: np.ndarray) -> np.ndarray:
 
     mu0/4pi = 1e-7 T m/A = 0.1 uT m/A.
     """
-    r2 = np.sum(offset * offset, axis=-1, keepdims=True)
-    rm = np.sum(offset * moment, axis=-1, keepdims=True)
-    return 0.1 * (3.0 * offset * rm - r2 * moment) / r2**2.5
+    return dipole_field(offset, moment, scale=0.1)
 
 
 def cylinder_field_uT(offset_m: np.ndarray, diameter: float, height: float, polarization: float) -> np.ndarray:
