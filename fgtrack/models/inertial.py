@@ -16,7 +16,6 @@ from __future__ import annotations
 import numpy as np
 
 from fgtrack.models.jit import njit, skew_into
-from fgtrack.rotations import skew
 
 #: Identity Jacobian w.r.t. a bias, shared and read-only (np.eye per call costs more than the model).
 _EYE3 = np.eye(3)
@@ -30,6 +29,8 @@ def gravity_up(gravity: float) -> np.ndarray:
 
 def inclination_model(R_gb, gravity: float, R_bt=None, bias=None, jacobians: bool = False):
     """Accelerometer reading of a still unit: gravity inclination (eq. 16).
+
+    The vectorised form of :func:`inclination_kernel` (the one implementation).
 
     For the base unit pass ``R_gb`` only; for the target pass ``R_gb`` and
     ``R_bt`` (its global orientation is ``R_gb R_bt``).
@@ -56,23 +57,29 @@ def inclination_model(R_gb, gravity: float, R_bt=None, bias=None, jacobians: boo
     H_bias : (3, 3) array
         Identity: w.r.t. the bias.
     """
-    u = gravity_up(gravity)
-    R = np.asarray(R_gb, dtype=float)
-    if R_bt is not None:
-        R = R @ np.asarray(R_bt, dtype=float)
-    g_x = (u @ R)                                   # R^T u, (..., 3)
-    h = g_x if bias is None else g_x + bias
+    target = R_bt is not None
+    R_gb = np.asarray(R_gb, dtype=float)
+    R_bt = np.asarray(R_bt if target else np.eye(3), dtype=float)
+    b = np.asarray(np.zeros(3) if bias is None else bias, dtype=float)
+    lead = np.broadcast_shapes(R_gb.shape[:-2], R_bt.shape[:-2] if target else (), b.shape[:-1])
+    flat = lambda v, tail: np.ascontiguousarray(np.broadcast_to(v, lead + tail).reshape((-1,) + tail))  # noqa: E731
+    Rgb, Rbt, bb = flat(R_gb, (3, 3)), flat(R_bt, (3, 3)), flat(b, (3,))
+    n = Rgb.shape[0]
+    h, H_gb, H_bt = np.empty((n, 3)), np.empty((n, 3, 3)), np.empty((n, 3, 3))
+    _inclination_batch(Rgb, float(gravity), Rbt, bb, target, h, H_gb, H_bt)
+    if not target:
+        h += bb                     # the base unit's bias, where one is given (the kernel's base form has none)
+    h = h.reshape(lead + (3,))
     if not jacobians:
         return h
-    S = skew(g_x)
-    if R_bt is None:
-        return h, S, None, _EYE3
-    # R_gb Exp(d) R_bt = R_gb R_bt Exp(R_bt^T d): the base perturbation enters rotated.
-    return h, S @ np.swapaxes(R_bt, -1, -2), S, _EYE3
+    H_gb = H_gb.reshape(lead + (3, 3))
+    return h, H_gb, (H_bt.reshape(lead + (3, 3)) if target else None), _EYE3
 
 
 def relative_accelerometer_model(R_bt, base_acc, target_bias=None, jacobians: bool = False):
     """Target accelerometer predicted from the base one when both feel the same acceleration (eq. 17).
+
+    The vectorised form of :func:`relative_accelerometer_kernel` (the one implementation).
 
     ``h = R_bt^T y_b + b_t``; valid when hand and trunk move as one rigid body
     with negligible rotation-induced difference (a gating test decides).
@@ -93,11 +100,18 @@ def relative_accelerometer_model(R_bt, base_acc, target_bias=None, jacobians: bo
     H_bias : (3, 3) array
         Identity.
     """
-    f = (np.asarray(base_acc, dtype=float)[..., None, :] @ np.asarray(R_bt, dtype=float))[..., 0, :]   # R_bt^T y_b
-    h = f if target_bias is None else f + target_bias
+    R_bt = np.asarray(R_bt, dtype=float)
+    f_b = np.asarray(base_acc, dtype=float)
+    b = np.asarray(np.zeros(3) if target_bias is None else target_bias, dtype=float)
+    lead = np.broadcast_shapes(R_bt.shape[:-2], f_b.shape[:-1], b.shape[:-1])
+    flat = lambda v, tail: np.ascontiguousarray(np.broadcast_to(v, lead + tail).reshape((-1,) + tail))  # noqa: E731
+    Rbt, fb, bb = flat(R_bt, (3, 3)), flat(f_b, (3,)), flat(b, (3,))
+    h, H_bt = np.empty((Rbt.shape[0], 3)), np.empty((Rbt.shape[0], 3, 3))
+    _relative_accelerometer_batch(Rbt, fb, bb, h, H_bt)
+    h = h.reshape(lead + (3,))
     if not jacobians:
         return h
-    return h, skew(f), _EYE3
+    return h, H_bt.reshape(lead + (3, 3)), _EYE3
 
 
 @njit
@@ -135,3 +149,17 @@ def relative_accelerometer_kernel(R_bt, base_acc, target_bias, h, H_bt):
     skew_into(h[0], h[1], h[2], H_bt)
     for j in range(3):
         h[j] += target_bias[j]
+
+
+@njit
+def _inclination_batch(R_gb, gravity, R_bt, bias, target, h, H_gb, H_bt):
+    """:func:`inclination_kernel` over the first axis."""
+    for k in range(R_gb.shape[0]):
+        inclination_kernel(R_gb[k], gravity, R_bt[k], bias[k], target, h[k], H_gb[k], H_bt[k])
+
+
+@njit
+def _relative_accelerometer_batch(R_bt, base_acc, target_bias, h, H_bt):
+    """:func:`relative_accelerometer_kernel` over the first axis."""
+    for k in range(R_bt.shape[0]):
+        relative_accelerometer_kernel(R_bt[k], base_acc[k], target_bias[k], h[k], H_bt[k])
