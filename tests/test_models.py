@@ -377,3 +377,14 @@ def test_strapdown_kernel_integrates_a_known_motion(full):
     e1 = np.linalg.norm(run(1)[0] - run(64)[0])
     e2 = np.linalg.norm(run(2)[0] - run(64)[0])
     assert e2 < 0.4 * e1
+
+
+def test_earth_field_reading_is_the_model_without_the_magnet():
+    rng = np.random.default_rng(7)
+    P = random_params(rng)
+    R_gb, B = random_rotation(rng, 5), rng.normal(size=(5, 3))
+    no_magnet = magnetic.MagneticParams(**{**{k: getattr(P, k) for k in P.__dataclass_fields__}, "moment_scale": 0.0})
+    y = magnetic.magnetometer_model(rng.normal(size=(5, 3)), random_rotation(rng, 5), R_gb, B, no_magnet)
+    np.testing.assert_allclose(magnetic.earth_field_reading(R_gb, B, P), y, rtol=1e-12, atol=1e-12)
+    # one rotation and field for all: broadcasts
+    np.testing.assert_allclose(magnetic.earth_field_reading(R_gb[0], B[0], P), y[0], rtol=1e-12, atol=1e-12)

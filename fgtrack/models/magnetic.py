@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fgtrack.models.jit import mat3_mul, mat3_tvec, mat3_vec, njit
+from fgtrack.models.segment import earth_field_reading as earth_field_reading_one
 from fgtrack.rotations import quat_to_rot
 
 
@@ -348,7 +349,8 @@ def snr_db(mag_normalized: np.ndarray) -> np.ndarray:
 def earth_field_reading(R_gb, B_g, params: MagneticParams) -> np.ndarray:
     """The earth-field part of every magnetometer's reading, ``A_l R_bl^T R_gb^T B_g``.
 
-    The magnet's part is ``magnetometer_model(...) - earth_field_reading(...)``.
+    The magnet's part is ``magnetometer_model(...) - earth_field_reading(...)``. The reading of
+    one magnetometer is :func:`fgtrack.models.segment.earth_field_reading` (the one implementation).
 
     Parameters
     ----------
@@ -360,6 +362,20 @@ def earth_field_reading(R_gb, B_g, params: MagneticParams) -> np.ndarray:
     -------
     (..., L, 3) array, unit of /mag
     """
-    B_b = (np.asarray(B_g, dtype=float)[..., None, :] @ np.asarray(R_gb, dtype=float))[..., 0, :]   # R_gb^T B_g
-    M = params.calibration @ np.swapaxes(params.mag_rotation, -1, -2)
-    return (M @ B_b[..., None, :, None])[..., 0]
+    R_gb, B_g = np.asarray(R_gb, dtype=float), np.asarray(B_g, dtype=float)
+    lead = np.broadcast_shapes(R_gb.shape[:-2], B_g.shape[:-1])
+    Rgb = np.ascontiguousarray(np.broadcast_to(R_gb, lead + (3, 3)).reshape(-1, 3, 3))
+    B = np.ascontiguousarray(np.broadcast_to(B_g, lead + (3,)).reshape(-1, 3))
+    h = np.empty((Rgb.shape[0], params.n_mag, 3))
+    _earth_field_batch(Rgb, B, np.ascontiguousarray(params.calibration, dtype=float),
+                       np.ascontiguousarray(params.mag_rotation, dtype=float), h)
+    return h.reshape(lead + (params.n_mag, 3))
+
+
+@njit
+def _earth_field_batch(R_gb, B_g, calibration, mag_rotation, h):
+    """:func:`fgtrack.models.segment.earth_field_reading` (no offset) of every magnetometer and sample."""
+    zero = np.zeros(3)
+    for k in range(R_gb.shape[0]):
+        for l in range(calibration.shape[0]):
+            h[k, l] = earth_field_reading_one(R_gb[k], B_g[k], calibration[l], zero, mag_rotation[l])[0]
