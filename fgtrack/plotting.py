@@ -148,7 +148,7 @@ def plot_timeseries(
         for i in range(5):
             for j in range(2):
                 axes[i, j] = fig.add_subplot(grid[i, j], sharex=axes[0, 0] if i or j else None)
-                if i < 4 or with_status:
+                if i < 4:
                     axes[i, j].tick_params(labelbottom=False)
         panels = list(axes.flat)
         if with_status:
@@ -212,12 +212,12 @@ def plot_timeseries(
             ax.set_ylim(lo - 0.05 * (hi - lo + 1e-9), hi + 0.45 * (hi - lo + 1e-9))
         if snr.shape[1] <= 6:
             ax.legend(loc="upper right", ncols=min(4, snr.shape[1] + 1), fontsize=7, framealpha=0.9)
+        # each column has its own time axis: the magnetometer-use panel spans both, at another scale
+        for ax in axes[-1]:
+            ax.set_xlabel("time [s]")
         if with_status:
             _plot_magnetometer_use(use_ax, with_status, labels, t_min)
             use_ax.set_xlabel("time [s]")
-        else:
-            for ax in axes[-1]:
-                ax.set_xlabel("time [s]")
         if tk.size:
             axes[0, 0].set_xlim(tk[0], tk[-1])
 
