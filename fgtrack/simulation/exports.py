@@ -24,7 +24,7 @@ def xsens_export(path, time_s, acc, gyr, mag=None, start_fine=4294960000, gyr_un
         cols += ["Mag_X", "Mag_Y", "Mag_Z"]
     with open(path, "w") as fh:
         fh.write("// General information:\n//  MT Manager version: 2022.0.0\n//  XDA version: 2022.0.0\n")
-        fh.write("// Device information:\n//  DeviceId: 00B4XXXX\n")
+        fh.write("// Device information:\n//  DeviceId: 00B41A2C\n")
         fh.write("\t".join(cols) + "\n")
         for k in range(len(fine)):
             if not np.isfinite(acc[k, 0]) or not np.isfinite(gyr[k, 0]):
