@@ -47,14 +47,12 @@ from pathlib import Path
 
 import numpy as np
 
+from common import rms
+
 SKIP_S = 10.0
 TARGETS = {"pos_mm": 20.0, "rel_deg": 3.0, "glob_deg": 5.0}
 #: Issue #13's band for the mean NEES of p_tb and q_gb (3 dof) per condition.
 NEES_BAND = (2.5, 3.5)
-
-
-def _rms(x) -> float:
-    return float(np.sqrt(np.mean(np.square(x))))
 
 
 def scores(est, rec, skip: float) -> dict:
@@ -76,9 +74,9 @@ def scores(est, rec, skip: float) -> dict:
     th = Rotation.from_matrix(R_err).as_rotvec()
     nees_gb = np.sum(th**2 / est.extra["cov_diag"][m][:, TH_GB], axis=1)
     return dict(
-        pos_mm=1e3 * _rms(np.linalg.norm(d, axis=1)),
-        rel_deg=float(np.rad2deg(_rms(quat_angle(est.q_bt, ref.q_bt)[m]))),
-        glob_deg=float(np.rad2deg(_rms(quat_angle(est.q_gb, ref.q_gb)[m]))),
+        pos_mm=1e3 * rms(np.linalg.norm(d, axis=1)),
+        rel_deg=float(np.rad2deg(rms(quat_angle(est.q_bt, ref.q_bt)[m]))),
+        glob_deg=float(np.rad2deg(rms(quat_angle(est.q_gb, ref.q_gb)[m]))),
         nees=float(np.mean(nees)),
         nees_gb=float(np.mean(nees_gb)),
     )
@@ -127,7 +125,7 @@ def disturbance_windows(seeds, conditions, duration: float = 30.0) -> list[float
             rms = []
             for rec in (clean, faulty):
                 est = run_ekf(rec)
-                rms.append(1e3 * _rms(np.linalg.norm(est.p_tb - rec.reference.p_tb, axis=1)[w]))
+                rms.append(1e3 * rms(np.linalg.norm(est.p_tb - rec.reference.p_tb, axis=1)[w]))
             excluded = np.mean(est.extra["mag_status"][w, index] != MAG_ACCEPTED)
             back = np.mean(est.extra["mag_status"][faulty.time >= start + length + 1.0, index] == MAG_ACCEPTED)
             ratios.append(rms[1] / rms[0])

@@ -41,24 +41,14 @@ from pathlib import Path
 
 import numpy as np
 
+from common import rms, score
+
 SKIP_S = 10.0
 
 
-def _rms(x) -> float:
-    return float(np.sqrt(np.mean(np.square(x))))
-
-
 def scores(est, rec) -> dict:
-    """Position RMS [mm], relative / global orientation RMS [deg] after the first 10 s."""
-    from fgtrack.rotations import quat_angle
-
-    ref = rec.reference
-    m = rec.time >= SKIP_S
-    return dict(
-        pos_mm=1e3 * _rms(np.linalg.norm(est.p_tb - ref.p_tb, axis=1)[m]),
-        rel_deg=float(np.rad2deg(_rms(quat_angle(est.q_bt, ref.q_bt)[m]))),
-        glob_deg=float(np.rad2deg(_rms(quat_angle(est.q_gb, ref.q_gb)[m]))),
-    )
+    """Position RMS [mm], relative / global orientation RMS [deg] after the first 10 s (``fgtrack evaluate``'s)."""
+    return {k: v for k, v in score(rec, est, SKIP_S).items() if k in ("pos_mm", "rel_deg", "glob_deg")}
 
 
 def one_trial(condition: int, seed: int, calibrate: str, duration: float, spacing: int = 1) -> dict:
@@ -140,11 +130,11 @@ def summary(rows: list[dict]) -> list[str]:
                        and r.get("spacing", 1) == kf]
                 if not sel:
                     continue
-                e = _rms([r["ekf"]["pos_mm"] for r in sel])
-                s = _rms([r["smoother"]["pos_mm"] for r in sel])
+                e = rms([r["ekf"]["pos_mm"] for r in sel])
+                s = rms([r["smoother"]["pos_mm"] for r in sel])
                 lines.append(f"{c:>4} {cal:>8} {kf:>3} {e:8.2f} {s:7.2f} {s / e:6.2f} "
-                             f"{_rms([r['smoother']['rel_deg'] for r in sel]):8.2f} "
-                             f"{_rms([r['smoother']['glob_deg'] for r in sel]):9.2f} "
+                             f"{rms([r['smoother']['rel_deg'] for r in sel]):8.2f} "
+                             f"{rms([r['smoother']['glob_deg'] for r in sel]):9.2f} "
                              f"{max(r['smoother']['pos_mm'] for r in sel):12.2f} "
                              f"{np.mean([r['smoother_s'] for r in sel]):7.1f} "
                              f"{max(r['peak_rss_mb'] for r in sel):7.0f}")
@@ -169,8 +159,8 @@ def summary(rows: list[dict]) -> list[str]:
                              f"{rng(ratio(lambda r: r['smoother_cpu_s'])):>18}  "
                              f"{rng(ratio(lambda r: r['peak_rss_mb'])):>18}  "
                              f"{rng(ratio(lambda r: r['smoother']['pos_mm'])):>18}   "
-                             f"{_rms([a['smoother']['pos_mm'] for a, _ in pairs]):6.2f} / "
-                             f"{_rms([b['smoother']['pos_mm'] for _, b in pairs]):6.2f}")
+                             f"{rms([a['smoother']['pos_mm'] for a, _ in pairs]):6.2f} / "
+                             f"{rms([b['smoother']['pos_mm'] for _, b in pairs]):6.2f}")
     return lines
 
 
