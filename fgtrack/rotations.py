@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fgtrack.models.jit import rodrigues
+from fgtrack.models.jit import right_jacobian_into, rodrigues
 
 _EPS = 1e-8
 
@@ -193,16 +193,16 @@ def rotvec_to_quat(phi: np.ndarray) -> np.ndarray:
 
 
 def right_jacobian(phi: np.ndarray) -> np.ndarray:
-    """Right Jacobian of SO(3), ``Exp(phi + d) ~ Exp(phi) Exp(Jr(phi) d)``: (..., 3) -> (..., 3, 3)."""
+    """Right Jacobian of SO(3), ``Exp(phi + d) ~ Exp(phi) Exp(Jr(phi) d)``: (..., 3) -> (..., 3, 3).
+
+    :func:`fgtrack.models.jit.right_jacobian_into` over the leading axes.
+    """
     phi = np.asarray(phi, dtype=float)
-    th2 = np.sum(phi * phi, axis=-1)[..., None, None]
-    th = np.sqrt(th2)
-    small = th < 1e-4
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 0.5 - th2 / 24, (1 - np.cos(ths)) / ths**2)
-    b = np.where(small, 1.0 / 6 - th2 / 120, (ths - np.sin(ths)) / ths**3)
-    K = skew(phi)
-    return np.eye(3) - a * K + b * (K @ K)
+    flat = phi.reshape(-1, 3)
+    out = np.empty((flat.shape[0], 3, 3))
+    for i, (x, y, z) in enumerate(flat.tolist()):
+        right_jacobian_into.py_func(x, y, z, out[i])
+    return out.reshape(phi.shape[:-1] + (3, 3))
 
 
 def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:

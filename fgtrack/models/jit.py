@@ -176,6 +176,27 @@ def exp_so3_into(x, y, z, out):
 
 
 @njit
+def right_jacobian_into(x, y, z, out):
+    """``out = J_r((x, y, z))``, the right Jacobian of SO(3): ``Exp(phi + d) ~ Exp(phi) Exp(J_r(phi) d)``.
+
+    The one implementation (see :func:`fgtrack.rotations.right_jacobian`); ``out`` is (3, 3).
+    """
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-8:
+        a = 0.5 - th2 / 24.0 + th2 * th2 / 720.0
+        b = 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0
+    else:
+        th = math.sqrt(th2)
+        a = (1.0 - math.cos(th)) / th2
+        b = (th - math.sin(th)) / (th2 * th)
+    # I - a K + b K^2 with K^2 = phi phi^T - |phi|^2 I
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    out[0, 0], out[0, 1], out[0, 2] = 1.0 + b * (x * x - th2), bxy + a * z, bxz - a * y
+    out[1, 0], out[1, 1], out[1, 2] = bxy - a * z, 1.0 + b * (y * y - th2), byz + a * x
+    out[2, 0], out[2, 1], out[2, 2] = bxz + a * y, byz - a * x, 1.0 + b * (z * z - th2)
+
+
+@njit
 def rotate_right(R, x, y, z, out):
     """``out = R @ Exp((x, y, z))`` (the right retraction on SO(3)); ``out`` may be R itself."""
     E = np.empty((3, 3))

@@ -22,19 +22,14 @@ them per update and the smoother's factors wrap them.
 from __future__ import annotations
 
 import numpy as np
-from fgtrack.models.jit import njit
+from fgtrack.models.jit import njit, skew_into
 
 
 @njit
 def skew3(v):
-    """``[v]x`` of a (3,) vector, (3, 3) (numba)."""
-    S = np.zeros((3, 3))
-    S[0, 1] = -v[2]
-    S[0, 2] = v[1]
-    S[1, 0] = v[2]
-    S[1, 2] = -v[0]
-    S[2, 0] = -v[1]
-    S[2, 1] = v[0]
+    """``[v]x`` of a (3,) vector as a new (3, 3) array (:func:`fgtrack.models.jit.skew_into`)."""
+    S = np.empty((3, 3))
+    skew_into(v[0], v[1], v[2], S)
     return S
 
 

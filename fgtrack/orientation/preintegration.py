@@ -16,26 +16,16 @@ A lost gyroscope sample (NaN row) is bridged with the last valid rate.
 from __future__ import annotations
 
 import numpy as np
-from fgtrack.models.jit import njit
-
-from fgtrack.models.segment import skew3
+from fgtrack.models.jit import exp_so3_into, njit, right_jacobian_into
 
 
 @njit
 def _exp(phi):
-    """SO(3) exponential of a rotation vector and the right Jacobian ``J_r(phi)``."""
-    theta2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
-    theta = np.sqrt(theta2)
-    K = skew3(phi)
-    if theta < 1e-6:
-        a, b, c = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0, 1.0 / 6.0
-    else:
-        a = np.sin(theta) / theta
-        b = (1.0 - np.cos(theta)) / theta2
-        c = (theta - np.sin(theta)) / (theta2 * theta)
-    KK = K @ K
-    R = np.eye(3) + a * K + b * KK
-    Jr = np.eye(3) - b * K + c * KK
+    """SO(3) exponential of a rotation vector and the right Jacobian ``J_r(phi)`` (the kernels of :mod:`fgtrack.models.jit`)."""
+    R = np.empty((3, 3))
+    Jr = np.empty((3, 3))
+    exp_so3_into(phi[0], phi[1], phi[2], R)
+    right_jacobian_into(phi[0], phi[1], phi[2], Jr)
     return R, Jr
 
 

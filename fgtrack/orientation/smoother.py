@@ -39,7 +39,7 @@ from fgtrack.orientation.ekf import run_orientation_ekf
 from fgtrack.orientation.inputs import prepare, still
 from fgtrack.orientation.options import OrientationOptions
 from fgtrack.orientation.preintegration import _exp, integrate_all, integrate_window, rotated_means
-from fgtrack.rotations import quat_to_rot, rot_to_quat
+from fgtrack.rotations import log_so3, quat_to_rot, rot_to_quat
 from fgtrack.smoother.lm import levenberg_marquardt
 from fgtrack.errors import InputError
 from fgtrack.types import Estimate
@@ -273,7 +273,7 @@ def _interpolate(inp, R_kf, bias_kf):
         i0, i1 = int(kf[j - 1]), int(kf[j])
         dR, _, _, dR_seq, _, _, _ = integrate_window(inp.gyr, inp.acc, inp.dt, np.asarray(bias_kf[j - 1], float),
                                                      i0, i1, inp.density_sq, last_rate, inp.timing)
-        mismatch = _log((R_kf[j - 1] @ dR).T @ R_kf[j])
+        mismatch = log_so3((R_kf[j - 1] @ dR).T @ R_kf[j])
         for m in range(1, i1 - i0 + 1):
             E, _ = _exp(mismatch * (m / (i1 - i0)))
             R[i0 + m] = R_kf[j - 1] @ dR_seq[m] @ E
@@ -368,14 +368,6 @@ def _held(a):
     ok = np.all(np.isfinite(a), axis=1)
     idx = np.maximum.accumulate(np.where(ok, np.arange(a.shape[0]), -1))
     return np.where((idx >= 0)[:, None], a[np.maximum(idx, 0)], 0.0)
-
-
-def _log(R):
-    """Rotation vector of a rotation matrix (angles below pi)."""
-    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    th = np.arccos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return 0.5 * w if th < 1e-8 else th / (2.0 * np.sin(th)) * w
 
 
 def _keyframe_covariances(graph, values, K):
