@@ -71,6 +71,9 @@ class CalibrationLayout:
     def of(cls, sigma, mode: str) -> "CalibrationLayout":
         """The groups of ``mode`` whose prior sigma (``sigma``, keys :data:`SIGMA_KEYS`) is positive.
 
+        The maps' prior sigma is ``sigma["mag_map"]`` where given (a calibration's
+        uncertainty), else ``mag_gain``.
+
         Raises
         ------
         ValueError
@@ -80,11 +83,13 @@ class CalibrationLayout:
             raise ValueError(f"calibrate: {mode!r}, expected one of {', '.join(CALIBRATE_MODES)}")
         geometry, full = mode in ("geometry", "full"), mode == "full"
         positive = lambda key: bool(np.all(np.asarray(sigma[key], dtype=float) > 0))  # noqa: E731
+        # A calibration's per-entry sigma (mag_map) is the maps' prior wherever present; mag_gain then plays no part.
+        maps_key = "mag_map" if sigma.get("mag_map") is not None else "mag_gain"
         return cls(
             scale=geometry and positive("magnet_moment"),
             magnet=geometry and positive("magnet_position"),
             positions=geometry and positive("mag_position"),
-            maps=full and positive("mag_gain"),
+            maps=full and positive(maps_key),
         )
 
 

@@ -176,3 +176,26 @@ def test_both_estimators_take_the_mag_map_prior():
     graph = prior_factors(setup, CalibrationLayout(maps=True), setup_sigmas(setup))
     for l in range(L):
         np.testing.assert_allclose(graph.at(l).noiseModel().sigmas(), sigma_map[l].ravel())
+
+
+def test_mag_map_prior_makes_the_smoother_estimate_the_maps_whatever_mag_gain_says():
+    """A calibration's mag_map replaces mag_gain: the maps are estimated even where mag_gain is 0.
+
+    (The import writes mag_map next to a setup's mag_gain, which a setup may declare exact.)
+    With neither a positive mag_gain nor a mag_map the maps stay fixed.
+    """
+    from fgtrack.smoother.options import SmootherOptions
+    from fgtrack.smoother.problem import build_problem
+    from fgtrack.smoother.run import _initial_guess
+    from factors import keys
+
+    rec = synthetic_recording()
+    L = rec.setup.n_mag
+    sigma_map = np.full((L, 3, 3), 0.002)
+    rec.setup.sigma = {"mag_gain": 0.0, "mag_orientation": 0.01, "mag_map": sigma_map}
+    assert CalibrationLayout.of(setup_sigmas(rec.setup), "full").maps
+    assert not CalibrationLayout.of(setup_sigmas(rec.setup), "geometry").maps
+    problem = build_problem(rec, _initial_guess(rec, None), SmootherOptions())
+    assert all(problem.values.exists(keys.mag_calibration(l)) for l in range(L))
+    del rec.setup.sigma["mag_map"]
+    assert not CalibrationLayout.of(setup_sigmas(rec.setup), "full").maps
