@@ -199,3 +199,31 @@ def test_mag_map_prior_makes_the_smoother_estimate_the_maps_whatever_mag_gain_sa
     assert all(problem.values.exists(keys.mag_calibration(l)) for l in range(L))
     del rec.setup.sigma["mag_map"]
     assert not CalibrationLayout.of(setup_sigmas(rec.setup), "full").maps
+
+
+@pytest.mark.slow
+def test_smoother_estimates_the_maps_within_the_mag_map_prior_in_condition_2():
+    """End to end: a calibration's mag_map over a setup whose mag_gain is 0 makes the smoother estimate the maps.
+
+    Their posterior 1-sigma is reported and no wider than the prior; the estimates stay within
+    a few prior sigmas of the identity (condition 2 hardly informs them). The magnet offset,
+    which the hand still relative to the trunk cannot separate from the hand's position,
+    keeps most of its prior sigma.
+    """
+    import dataclasses
+
+    from fgtrack.simulation import SimulationOptions, simulate
+    from fgtrack.smoother import SmootherOptions, run_smoother
+    from fgtrack.types import Extra
+
+    rec = simulate(SimulationOptions(condition=2, seed=3, duration=30.0, mag_unit="uT"))
+    L = rec.setup.n_mag
+    sigma_map = np.where(np.eye(3, dtype=bool), 0.0005, 0.0016) * np.ones((L, 1, 1))
+    rec.setup = dataclasses.replace(rec.setup, sigma={**rec.setup.sigma, "mag_gain": 0.0, "mag_map": sigma_map})
+    est = run_smoother(rec, SmootherOptions(calibration_covariance=True))
+    post = est.extra[Extra.CALIBRATION_SIGMA + "mag_gain"]
+    assert post.shape == (L, 3, 3) and np.all(post <= sigma_map * 1.001)
+    d = est.extra[Extra.CALIBRATION + "mag_gain"] - np.eye(3)
+    assert np.any(d != 0.0) and np.all(np.abs(d) <= 4 * sigma_map)
+    prior_m = float(rec.setup.sigma["magnet_position"])
+    assert np.all(est.extra[Extra.CALIBRATION_SIGMA + "magnet_position"] >= 0.7 * prior_m)
