@@ -13,7 +13,12 @@ Part ``calibration``: a condition-2 trial whose magnetometers are uncalibrated (
 scale, 3 deg misalignment, 10 uT offsets), a one-minute calibration trial of the same
 board (`fgtrack.simulation.calibration_motion`), `calibrate_recording`, then the import
 applying it (``/setup/sigma/mag_map``, q_bl from the calibration). Prints the EKF's and
-the smoother's position RMS, and the smoother's without the ``mag_map`` prior.
+the smoother's position RMS and their ratio; the smoother's with the calibration taken as
+exact (maps held at identity); what condition 2 cannot observe: the setup file's magnet
+offset error |p^t_m true - file| and the smoother's posterior 1-sigma of that offset
+(its prior: ``sigma/magnet_position``); and both estimators on the same recording with
+the setup's geometry (moment, magnet offset, magnetometer positions) replaced by the
+truth, priors unchanged.
 
 Usage: ``python experiments/import_round_trip.py [--part roundtrip calibration] [--seeds 0 1] [--duration 70]``
 """
@@ -36,8 +41,8 @@ from fgtrack.simulation.calibration_motion import CalibrationTrialOptions, lab_r
 from fgtrack.simulation.calibration_motion import soft_iron_map
 from fgtrack.simulation.exports import HMC_UT_PER_COUNT, write_trial_exports
 from fgtrack.simulation.sensors import ImuErrorOptions, MagnetometerErrorOptions
-from fgtrack.smoother import run_smoother
-from fgtrack.types import Recording, Reference
+from fgtrack.smoother import SmootherOptions, run_smoother
+from fgtrack.types import Extra, Recording, Reference, setup_sigma
 
 SKIP_S = 10.0
 FINE, EVERY_BASE, EVERY_BOARD = 240.0, 4, 3
@@ -97,12 +102,23 @@ def roundtrip(seeds, duration, board_every=EVERY_BOARD, estimate_clock=True) -> 
                   f"{s0:>13.1f}mm{s1:>5.1f}mm{s1 / s0:>7.3f}{s2 / s0:>9.3f}", flush=True)
 
 
-def calibration(seeds, duration) -> None:
-    print(f"{'seed':>5}{'cal |B| RMS':>13}{'EKF':>9}{'smoother':>10}{'ratio':>7}{'no mag_map':>12}")
+def _exact_geometry(rec: Recording) -> Recording:
+    """``rec`` with the setup's moment, magnet offset and magnetometer positions at the truth (sigmas kept)."""
+    truth = rec.reference.setup
+    return dataclasses.replace(rec, setup=dataclasses.replace(
+        rec.setup, magnet_moment=truth.magnet_moment, magnet_position=truth.magnet_position,
+        mag_position=truth.mag_position))
+
+
+def calibration(seeds, duration, gradient: float | None = None) -> None:
+    print(f"{'seed':>5}{'cal |B| RMS':>13}{'EKF':>9}{'smoother':>10}{'ratio':>7}{'maps exact':>12}"
+          f"{'|dm| file':>11}{'sigma_m post/prior':>20}{'exact geometry: EKF':>21}{'smoother':>10}{'ratio':>7}")
+    field_gradient = {} if gradient is None else {"gradient_uT_per_m": float(gradient)}
     for seed in seeds:
         fine = simulate(SimulationOptions(
             condition=2, seed=seed, duration=duration, rate=FINE, mag_unit="uT", imu=_imu_at_60hz(),
-            magnetometer=MagnetometerErrorOptions(scale_sigma=0.0, cross_axis_sigma=0.0), lab_seed=100 + seed))
+            magnetometer=MagnetometerErrorOptions(scale_sigma=0.0, cross_axis_sigma=0.0, **field_gradient),
+            lab_seed=100 + seed))
         rng = np.random.default_rng(500 + seed)
         L = fine.setup.n_mag
         S = np.array([soft_iron_map(rng, 0.05, 3.0) for _ in range(L)])
@@ -116,13 +132,24 @@ def calibration(seeds, duration) -> None:
             cfg = write_trial_exports(d, fine, mag_uT=raw, every_base=EVERY_BASE, every_board=EVERY_BOARD,
                                       calibration="cal.toml")
             rec = with_reference(import_csv(cfg).recording, every(fine, EVERY_BASE))
-        ekf, smo = errors(rec)
-        plain = dataclasses.replace(rec, setup=dataclasses.replace(
-            rec.setup, sigma={k: v for k, v in rec.setup.sigma.items() if k != "mag_map"}))
-        smo_plain = evaluate(plain, run_smoother(plain, initial=run_ekf(plain)), skip=SKIP_S).pos_rms_mm
+        ekf_est = run_ekf(rec)
+        smo_est = run_smoother(rec, SmootherOptions(calibration_covariance=True), initial=ekf_est)
+        ekf, smo = evaluate(rec, ekf_est, skip=SKIP_S).pos_rms_mm, evaluate(rec, smo_est, skip=SKIP_S).pos_rms_mm
+        # The calibration taken as exact: no mag_map, mag_gain 0 (the maps are not estimated).
+        sigma = {k: v for k, v in rec.setup.sigma.items() if k != "mag_map"}
+        exact = dataclasses.replace(rec, setup=dataclasses.replace(rec.setup, sigma={**sigma, "mag_gain": 0.0}))
+        smo_exact = evaluate(exact, run_smoother(exact, initial=ekf_est), skip=SKIP_S).pos_rms_mm
+        dm = 1e3 * np.linalg.norm(rec.reference.setup.magnet_position - rec.setup.magnet_position)
+        post = smo_est.extra[Extra.CALIBRATION_SIGMA + "magnet_position"]
+        prior = float(setup_sigma(rec.setup, "magnet_position"))
+        geo = _exact_geometry(rec)
+        geo_ekf = run_ekf(geo)
+        e_geo = evaluate(geo, geo_ekf, skip=SKIP_S).pos_rms_mm
+        s_geo = evaluate(geo, run_smoother(geo, initial=geo_ekf), skip=SKIP_S).pos_rms_mm
         rms_after = max(f.rms_after for f in cal.magnetometers)
-        print(f"{seed:>5}{rms_after:>10.3f} uT{ekf:>7.1f}mm{smo:>8.1f}mm{smo / ekf:>7.2f}{smo_plain:>10.1f}mm",
-              flush=True)
+        print(f"{seed:>5}{rms_after:>10.3f} uT{ekf:>7.1f}mm{smo:>8.1f}mm{smo / ekf:>7.2f}{smo_exact:>10.1f}mm"
+              f"{dm:>9.1f}mm{'  ' + ' '.join(f'{v / prior:.2f}' for v in post):>20}"
+              f"{e_geo:>19.1f}mm{s_geo:>8.1f}mm{s_geo / e_geo:>7.2f}", flush=True)
 
 
 def main(argv=None) -> int:
@@ -133,13 +160,15 @@ def main(argv=None) -> int:
     parser.add_argument("--board-every", type=int, default=EVERY_BOARD,
                         help=f"the board samples every this many {FINE:g} Hz samples ({EVERY_BASE}: the IMUs' rate)")
     parser.add_argument("--given-clock", action="store_true", help="give the board's clock instead of estimating it")
+    parser.add_argument("--gradient", type=float, default=None, metavar="UT_PER_M",
+                        help="part calibration: the earth field's gradient (default: the simulator's)")
     args = parser.parse_args(argv)
     if "roundtrip" in args.part:
         print(f"board at {FINE / args.board_every:g} Hz, IMUs at {FINE / EVERY_BASE:g} Hz, board clock "
               + ("given" if args.given_clock else "estimated (given in condition 1)"))
         roundtrip(args.seeds, args.duration, args.board_every, not args.given_clock)
     if "calibration" in args.part:
-        calibration(args.seeds, args.duration)
+        calibration(args.seeds, args.duration, args.gradient)
     print(f"(position RMS after the first {SKIP_S:g} s; {args.duration:g} s trials)")
     return 0
 
