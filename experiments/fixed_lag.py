@@ -9,14 +9,20 @@ over the stretches, and the time ratio fixed-lag / batch.
 
 Targets (issue 13 item 5): fixed-lag within 1.5x of the batch RMS over every
 10-s stretch, in every condition, at no more than half the batch smoother's time.
+Every stretch is scored, the first 10 s included; the summary also gives the
+worst ratio from ``--skip`` seconds on (default 10: the paper's protocol leaves
+out the first 10 s of each trial). Before anything is timed, both smoothers run
+once on the trial's first seconds, so that loading compiled kernels is in
+neither figure.
 
-``--causal-batch`` adds, per stretch, the batch smoother of only the data the
-fixed-lag smoother has used for it (up to the stretch's end + lag): what the
-data available by then allow, the yardstick of a causal estimate.
+``--causal-batch [N]`` adds, for the first N stretches (all without N), the
+batch smoother of only the data the fixed-lag smoother has used for the
+stretch (up to its end + lag): what the data available by then allow, the
+yardstick of a causal estimate.
 
 Usage: ``python experiments/fixed_lag.py [--conditions 1 2 3] [--seeds 0 1 2]
-[--lag 2] [--lag-step S] [--lag-margin S] [--duration 70] [--cache DIR] [--causal-batch]`` (``--cache``: keep each
-trial's batch result there and reuse it, for repeated runs of the fixed-lag side only).
+[--lag 2] [--lag-step S] [--lag-margin S] [--duration 70] [--skip 10] [--cache DIR] [--causal-batch [N]]``
+(``--cache``: keep each trial's batch result there and reuse it, for repeated runs of the fixed-lag side only).
 """
 
 from __future__ import annotations
@@ -47,7 +53,7 @@ def _timed(fn):
 
 
 def one_trial(condition: int, seed: int, lag: float, duration: float, calibrate: str, cache: str | None,
-              causal: bool = False, lag_step: float | None = None, lag_margin: float | None = None) -> dict:
+              causal: int = 0, lag_step: float | None = None, lag_margin: float | None = None) -> dict:
     from fgtrack.ekf import run_ekf
     from fgtrack.simulation import SimulationOptions, simulate
     from fgtrack.smoother import SmootherOptions, run_smoother
@@ -56,6 +62,17 @@ def one_trial(condition: int, seed: int, lag: float, duration: float, calibrate:
     ekf = run_ekf(rec)
     ref = rec.reference.p_tb
     out = dict(condition=condition, seed=seed, lag=lag, ekf=stretch_rms(rec.time, ekf.p_tb, ref))
+    lag_opts = SmootherOptions(calibrate=calibrate, lag=lag, lag_step=lag_step)
+    if lag_margin is not None:
+        lag_opts.lag_margin = lag_margin
+    # Warm-up (compiled kernels loaded from their cache), outside both timings.
+    from fgtrack.smoother.initial import from_estimate
+    from fgtrack.smoother.run import slice_recording
+
+    guess = from_estimate(ekf, rec.n)
+    k_warm = int(np.searchsorted(rec.time - rec.time[0], 3 * lag))
+    for opts in (SmootherOptions(calibrate=calibrate), lag_opts):
+        run_smoother(slice_recording(rec, 0, k_warm), opts, initial=guess.slice(0, k_warm))
     path = None if cache is None else Path(cache) / f"batch_{condition}_{seed}_{duration:g}_{calibrate}.json"
     if path is not None and path.exists():
         out.update(json.loads(path.read_text()))
@@ -68,22 +85,15 @@ def one_trial(condition: int, seed: int, lag: float, duration: float, calibrate:
         out.update(batch)
     if causal:
         # The batch smoother given the data the fixed-lag one has used for each stretch: up to its end + lag.
-        from fgtrack.smoother.initial import from_estimate
-        from fgtrack.smoother.run import slice_recording
-
-        guess = from_estimate(ekf, rec.n)
         edges = np.arange(0.0, rec.time[-1] - rec.time[0] + STRETCH_S, STRETCH_S)
         out["causal_batch"] = []
-        for t_end in edges[1:]:
+        for t_end in edges[1:causal + 1]:
             k1 = int(np.searchsorted(rec.time - rec.time[0], t_end + lag))
             k_a, k_b = np.searchsorted(rec.time - rec.time[0], [t_end - STRETCH_S, t_end])
             est = run_smoother(slice_recording(rec, 0, k1), SmootherOptions(calibrate=calibrate),
                                initial=guess.slice(0, k1))
             err = np.linalg.norm(est.p_tb[k_a:k_b] - ref[k_a:k_b], axis=1)
             out["causal_batch"].append(1e3 * float(np.sqrt(np.mean(err**2))))
-    lag_opts = SmootherOptions(calibrate=calibrate, lag=lag, lag_step=lag_step)
-    if lag_margin is not None:
-        lag_opts.lag_margin = lag_margin
     est, wall, cpu = _timed(lambda: run_smoother(rec, lag_opts, initial=ekf))
     out.update(fixed_lag=stretch_rms(rec.time, est.p_tb, ref), lag_wall=wall, lag_cpu=cpu,
                lag_iterations=est.attrs["iterations"], lag_windows=est.attrs["lag_windows"])
@@ -100,15 +110,20 @@ def main(argv=None) -> int:
     parser.add_argument("--lag-step", type=float, help="SmootherOptions.lag_step (default: its default)")
     parser.add_argument("--lag-margin", type=float, help="SmootherOptions.lag_margin (default: its default)")
     parser.add_argument("--cache", metavar="DIR")
-    parser.add_argument("--causal-batch", action="store_true",
-                        help="also the batch smoother of the data up to each stretch's end + lag, on that stretch")
+    parser.add_argument("--causal-batch", type=int, nargs="?", const=10**6, default=0, metavar="N",
+                        help="also the batch smoother of the data up to each stretch's end + lag, on that stretch "
+                             "(the first N stretches; all without N)")
+    parser.add_argument("--skip", type=float, default=STRETCH_S,
+                        help="the summary's second worst ratio leaves out the stretches before this (s)")
     parser.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
         print(json.dumps(one_trial(*args.child, args.lag, args.duration, args.calibrate, args.cache,
                                    args.causal_batch, args.lag_step, args.lag_margin)))
         return 0
-    worst, cpu_b, cpu_l = [], 0.0, 0.0
+    worst, worst_skip, cpu_b, cpu_l, wall_b, wall_l = [], [], 0.0, 0.0, 0.0, 0.0
+    first = int(round(args.skip / STRETCH_S))
+    fmt = lambda xs: " ".join(f"{x:6.2f}" for x in xs)  # noqa: E731
     print(f"lag {args.lag:g} s; position RMS [mm] per {STRETCH_S:g}-s stretch; ratio = fixed-lag / batch")
     for c in args.conditions:
         for s in args.seeds:
@@ -117,7 +132,7 @@ def main(argv=None) -> int:
             if args.cache:
                 cmd += ["--cache", args.cache]
             if args.causal_batch:
-                cmd += ["--causal-batch"]
+                cmd += ["--causal-batch", str(args.causal_batch)]
             for flag, v in (("--lag-step", args.lag_step), ("--lag-margin", args.lag_margin)):
                 if v is not None:
                     cmd += [flag, str(v)]
@@ -126,22 +141,28 @@ def main(argv=None) -> int:
                 print(f"condition {c} seed {s} failed:\n{res.stderr[-3000:]}", flush=True)
                 continue
             r = json.loads(res.stdout.strip().splitlines()[-1])
-            ratio = np.array(r["fixed_lag"]) / np.array(r["batch"])
+            lag_rms, batch_rms = np.array(r["fixed_lag"]), np.array(r["batch"])
+            ratio = lag_rms / batch_rms
             worst.append(float(ratio.max()))
+            worst_skip.append(float(ratio[first:].max()) if ratio.size > first else 0.0)
             cpu_b, cpu_l = cpu_b + r["batch_cpu"], cpu_l + r["lag_cpu"]
-            fmt = lambda xs: " ".join(f"{x:6.2f}" for x in xs)  # noqa: E731
+            wall_b, wall_l = wall_b + r["batch_wall"], wall_l + r["lag_wall"]
+            causal = ""
+            if "causal_batch" in r:
+                cb = np.array(r["causal_batch"])
+                causal = (f"  batch of the data up to each stretch's end + lag\n            {fmt(cb)}\n"
+                          f"  that / batch  {fmt(cb / batch_rms[:cb.size])}\n"
+                          f"  fixed-lag / that {fmt(lag_rms[:cb.size] / cb)}\n")
             print(f"condition {c} seed {s}: {r['lag_windows']} windows, {r['lag_iterations']} iterations\n"
-                  f"  EKF       {fmt(r['ekf'])}\n  batch     {fmt(r['batch'])}\n  fixed-lag {fmt(r['fixed_lag'])}\n"
-                  f"  ratio     {fmt(ratio)}   worst {ratio.max():.2f}\n"
-                  + (f"  batch of the data up to each stretch's end + lag\n            {fmt(r['causal_batch'])}\n"
-                     f"  ratio     {fmt(np.array(r['fixed_lag']) / np.array(r['causal_batch']))}\n"
-                     if "causal_batch" in r else "") +
+                  f"  EKF       {fmt(r['ekf'])}\n  batch     {fmt(batch_rms)}\n  fixed-lag {fmt(lag_rms)}\n"
+                  f"  ratio     {fmt(ratio)}   worst {ratio.max():.2f}\n" + causal +
                   f"  time fixed-lag / batch: CPU {r['lag_cpu']:.1f} / {r['batch_cpu']:.1f} s = "
                   f"{r['lag_cpu'] / r['batch_cpu']:.2f}, wall {r['lag_wall']:.1f} / {r['batch_wall']:.1f} s = "
                   f"{r['lag_wall'] / r['batch_wall']:.2f}", flush=True)
     if worst:
-        print(f"\nall trials: worst stretch ratio {max(worst):.2f} (target <= 1.5); "
-              f"CPU time fixed-lag / batch {cpu_l / cpu_b:.2f} (target <= 0.5)", flush=True)
+        print(f"\nall trials: worst stretch ratio {max(worst):.2f}, from {args.skip:g} s on {max(worst_skip):.2f} "
+              f"(target <= 1.5); time fixed-lag / batch: CPU {cpu_l / cpu_b:.2f}, wall {wall_l / wall_b:.2f} "
+              f"(target <= 0.5)", flush=True)
     return 0
 
 
