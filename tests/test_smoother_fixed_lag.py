@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -11,7 +12,7 @@ from fgtrack.simulation import SimulationOptions, simulate
 from fgtrack.smoother import SmootherOptions, run_smoother
 from fgtrack.smoother.batch import read_states, solve_stretch
 from fgtrack.smoother.fixed_lag import _new_key, _start_values, marginal, schedule
-from fgtrack.smoother.problem import build_problem
+from fgtrack.smoother.problem import ImuCache, build_problem
 from fgtrack.smoother.run import _initial_guess, slice_recording
 from fgtrack.types import Recording
 from test_smoother import IDEAL, errors, ideal_ekf, ideal_rec  # noqa: F401 (fixtures)
@@ -103,3 +104,27 @@ def test_last_samples_are_as_good_as_the_others(rec, ekf):
     end = rec.time >= rec.time[-1] - 1.0
     d_end = np.linalg.norm(est.p_tb[end] - rec.reference.p_tb[end], axis=1)
     assert rms < 2e-3 and d_end.max() < 2e-3
+
+
+@pytest.mark.parametrize("spacing", [1, 2, 3])
+def test_preintegrations_shared_by_overlapping_windows_are_those_built_afresh(spacing):
+    """A window built with the cache an overlapping window filled has the IMU factors and deltas of one built alone."""
+    rec = simulate(SimulationOptions(condition=3, seed=0, duration=4.0, n_mag=4))
+    guess = _initial_guess(rec, None)
+    opts = SmootherOptions(keyframe_spacing=spacing)
+    cache = ImuCache()
+    window = lambda k0, k1, c: build_problem(slice_recording(rec, k0, k1), guess.slice(k0, k1), opts,  # noqa: E731
+                                             imu_cache=c)
+    window(0, 120, cache)
+    filled = len(cache._entries)
+    shared, alone = window(60, 180, cache), window(60, 180, None)
+    built = sum(isinstance(shared.rest.at(i), gtsam.ImuFactor) for i in range(shared.rest.size()))
+    assert 0 < len(cache._entries) - filled < built  # some were shared, the edge and the new ones built
+    imu = lambda p: [p.rest.at(i) for i in range(p.rest.size()) if isinstance(p.rest.at(i), gtsam.ImuFactor)]  # noqa
+    for a, b in zip(imu(shared), imu(alone), strict=True):
+        assert a.keys() == b.keys()
+        assert a.error(alone.values) == b.error(alone.values)
+    for unit in ("trunk", "hand"):
+        for name in ("dt", "dR", "dp", "dv"):
+            np.testing.assert_array_equal(getattr(getattr(shared.keyframes, unit), name),
+                                          getattr(getattr(alone.keyframes, unit), name))

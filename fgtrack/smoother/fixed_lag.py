@@ -22,7 +22,17 @@ local disturbances detected); later windows start from the previous solution
 (new samples predicted from it by their IMU factors) in one stage. Each window
 rebuilds its own factors from its samples, so factors whose weight depends on
 a run of samples (stillness, relative rest) or on statistics of the data
-(bridging errors) see the window's part of the run or data only.
+(bridging errors) see the window's part of the run or data only; an IMU
+factor whose inputs are those of one an earlier window built (the overlap) is
+taken from it (:class:`fgtrack.smoother.problem.ImuCache`: the same inputs
+give the same preintegration), and a later window's states are not built
+from the initial guess at all.
+
+Each window's Levenberg-Marquardt stops, like the batch's, when an accepted
+step lowers its cost by less than ``relative_tolerance`` of it; that cost
+includes the carried factor's, which holds the cost of every sample dropped
+before, so the test is the batch test on the data seen so far (tighter in
+the first windows, while the calibration is still moving).
 
 Causality: the estimate of sample k is final when it is given, and depends only
 on data up to ``k + lag``: on the window that gives it (which ends at or before
@@ -47,7 +57,7 @@ from fgtrack.smoother.batch import StretchResult, read_states, solve_stretch
 from fgtrack.smoother.initial import InitialGuess
 from fgtrack.smoother.lm import linearize
 from fgtrack.smoother.options import SmootherOptions
-from fgtrack.smoother.problem import Problem, build_problem
+from fgtrack.smoother.problem import ImuCache, Problem, build_problem
 
 _STATES = "xvhu"  # per keyframe
 _FIELDS = ("p_tb", "v_tb", "q_bt", "q_gb", "earth_field", "bias_base", "bias_target")
@@ -248,20 +258,26 @@ def smooth_fixed_lag(rec, guess: InitialGuess, options: SmootherOptions) -> Stre
     info = dict(iterations=0, initial_cost=0.0, final_cost=0.0, converged=True, qr_steps=0, windows=len(plan),
                 build_seconds=0.0, lm_seconds=0.0)
     disturbed = np.zeros((n, rec.setup.n_mag), dtype=bool)
+    imu_cache = ImuCache()  # the windows overlap: each interval preintegrated once
     for k0, k1, out0, out1 in plan:
         part, g = slice_recording(rec, k0, k1), guess.slice(k0, k1)
         if prev is None:
-            solved = solve_stretch(part, g, options)
+            t0 = time.perf_counter()
+            problem = build_problem(part, g, options, imu_cache=imu_cache)
+            t_build = time.perf_counter() - t0
+            solved = solve_stretch(part, g, options, problem)
+            solved.build_seconds += t_build
         else:
             t0 = time.perf_counter()
             d = k0 - prev_k0
-            problem = build_problem(part, g, later, start_priors=k0 == 0)
+            # The states start from the previous solution (_start_values), not from the guess.
+            problem = build_problem(part, g, later, start_priors=k0 == 0, guess_states=False, imu_cache=imu_cache)
             # At LM's last linearisation, one converged step from the solution: no extra linearisation.
             at, linearized = prev.lm.linearization
             carried = marginal(prev.problem, at, d, linearized)
             if carried is not None:
                 problem.rest.add(carried.rekey([_new_key(k, d, prev.problem, problem) for k in carried.keys()]))
-            start = _start_values(prev_values, prev.problem, problem, d)
+            problem.values = start = _start_values(prev_values, prev.problem, problem, d)
             t_build = time.perf_counter() - t0
             solved = solve_stretch(part, g, later, problem, start)
             solved.build_seconds += t_build

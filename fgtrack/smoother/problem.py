@@ -563,8 +563,37 @@ def magnetometer_factors(rec, guess: InitialGuess, layout: CalibrationLayout, op
     return batch
 
 
+class ImuCache:
+    """Preintegrated IMU factors by their inputs, for problems built from overlapping stretches of one recording.
+
+    Keyed by everything :func:`preintegrate` reads (the input rows it
+    interpolates, edge rows repeated as it repeats them, the sample times, the
+    bias, the added noise densities; the options are the builder's, so one
+    cache serves one set of options): a hit is what preintegrating again would
+    give, deltas to the samples between the keyframes included.
+    """
+
+    def __init__(self):
+        self._entries = {}
+
+    def get(self, key, make, deltas: ImuDeltas, k: int, k2: int):
+        """The preintegration of ``key`` (``make()`` on a miss); its deltas written into rows ``k+1:k2``."""
+        hit = self._entries.get(key)
+        if hit is None:
+            pim = make()
+            rows = slice(k + 1, k2)
+            self._entries[key] = (pim, deltas.dt[rows].copy(), deltas.dR[rows].copy(), deltas.dp[rows].copy(),
+                                  deltas.dv[rows].copy())
+            return pim
+        pim, dt, dR, dp, dv = hit
+        rows = slice(k + 1, k2)
+        deltas.dt[rows], deltas.dR[rows], deltas.dp[rows], deltas.dv[rows] = dt, dR, dp, dv
+        return pim
+
+
 def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: np.ndarray | None = None,
-                  start_priors: bool = True) -> Problem:
+                  start_priors: bool = True, guess_states: bool = True,
+                  imu_cache: "ImuCache | None" = None) -> Problem:
     """Graph and initial values for the whole of ``rec`` (a recording or a window of one).
 
     Parameters
@@ -582,6 +611,14 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
         position (the gauge), first velocities and biases, calibration at the
         setup. False for a stretch whose start is known from a previous one
         (a fixed-lag window with its carried marginal).
+    guess_states : bool
+        Insert the navigation states of the keyframes into the values from
+        ``guess``; False: the caller inserts them (a fixed-lag window started
+        from the previous one's solution). Biases, knots and calibration are
+        inserted either way.
+    imu_cache : ImuCache, optional
+        Preintegrations shared with other problems built with the same options
+        (overlapping fixed-lag windows).
 
     Returns
     -------
@@ -620,7 +657,7 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
         bias_block = kf_pos
     else:
         bias_block = np.unique(knots_of(t[kfi], options.bias_spacing), return_inverse=True)[1].reshape(-1)[kf_pos]
-    insert_states(values, guess, gyr_b, bias_block, kfi)
+    insert_states(values, guess, gyr_b, bias_block, kfi if guess_states else ())
     kb_b = lambda k: keys.trunk_bias(int(bias_block[k]))
     kb_t = lambda k: keys.hand_bias(int(bias_block[k]))
 
@@ -630,31 +667,42 @@ def build_problem(rec, guess: InitialGuess, options: SmootherOptions, exclude: n
     params = make_params(g, options)
     counts["imu_inflated"] = bridged
 
-    def params_of(infl, k, m=1):
-        # One noise density for an IMU factor spanning m intervals: their mean keeps the integrated variance.
-        q_a, q_g = (infl[0][k], infl[1][k]) if m == 1 else (float(np.mean(infl[0][k:k + m])),
-                                                            float(np.mean(infl[1][k:k + m])))
-        return params if not (q_a or q_g) else make_params(g, options, q_a, q_g)
+    # One noise density for an IMU factor spanning several intervals: their mean keeps the integrated variance.
+    spans = np.diff(kfi)
+    q_of = lambda infl: (np.add.reduceat(infl[0], kfi[:-1]) / spans, np.add.reduceat(infl[1], kfi[:-1]) / spans) \
+        if kfi.size > 1 else (np.zeros(0), np.zeros(0))  # noqa: E731
+    q_b, q_t = q_of(infl_b), q_of(infl_t)
+    kf_index = {int(k): i for i, k in enumerate(kfi[:-1])}
+
+    def preintegrated(q, acc, gyr, k, k2, bias, combined, deltas):
+        i = kf_index[int(k)]
+        q_a, q_g = float(q[0][i]), float(q[1][i])
+        make = lambda: preintegrate(params if not (q_a or q_g) else make_params(g, options, q_a, q_g), acc, gyr, t,
+                                    k, bias, weights, combined=combined, span=k2 - k, deltas=deltas)  # noqa: E731
+        if imu_cache is None:
+            return make()
+        # What preintegrate reads: rows k-1 .. k2+1, edge rows repeated at the ends as it repeats them.
+        rows = slice(k - 1, k2 + 2) if k >= 1 and k2 + 2 <= n else np.clip(np.arange(k - 1, k2 + 2), 0, n - 1)
+        return imu_cache.get((combined, q_a, q_g, acc[rows].tobytes(), gyr[rows].tobytes(), t[k:k2 + 1].tobytes(),
+                              np.asarray(bias, dtype=float).tobytes()), make, deltas, k, k2)
 
     if per_sample_bias:
         for k, k2 in zip(kfi[:-1], kfi[1:]):
-            for kp, kv, kb, acc, gyr, b, infl, d in ((keys.trunk_pose, keys.trunk_vel, kb_b, acc_b, gyr_b,
-                                                      guess.bias_base, infl_b, kf.trunk),
-                                                     (keys.hand_pose, keys.hand_vel, kb_t, acc_t, gyr_t,
-                                                      guess.bias_target, infl_t, kf.hand)):
+            for kp, kv, kb, acc, gyr, b, q, d in ((keys.trunk_pose, keys.trunk_vel, kb_b, acc_b, gyr_b,
+                                                   guess.bias_base, q_b, kf.trunk),
+                                                  (keys.hand_pose, keys.hand_vel, kb_t, acc_t, gyr_t,
+                                                   guess.bias_target, q_t, kf.hand)):
                 graph.add(gtsam.CombinedImuFactor(kp(k), kv(k), kp(k2), kv(k2), kb(k), kb(k2),
-                                                  preintegrate(params_of(infl, k, k2 - k), acc, gyr, t, k, b[k],
-                                                               weights, span=k2 - k, deltas=d)))
+                                                  preintegrated(q, acc, gyr, k, k2, b[k], True, d)))
     else:
         for k, k2 in zip(kfi[:-1], kfi[1:]):
-            for kp, kv, kb, acc, gyr, key_b, infl, d in ((keys.trunk_pose, keys.trunk_vel, kb_b, acc_b, gyr_b, kb_b,
-                                                          infl_b, kf.trunk),
-                                                         (keys.hand_pose, keys.hand_vel, kb_t, acc_t, gyr_t, kb_t,
-                                                          infl_t, kf.hand)):
+            for kp, kv, kb, acc, gyr, key_b, q, d in ((keys.trunk_pose, keys.trunk_vel, kb_b, acc_b, gyr_b, kb_b,
+                                                       q_b, kf.trunk),
+                                                      (keys.hand_pose, keys.hand_vel, kb_t, acc_t, gyr_t, kb_t,
+                                                       q_t, kf.hand)):
                 b = values.atConstantBias(key_b(k)).vector()
                 graph.add(gtsam.ImuFactor(kp(k), kv(k), kp(k2), kv(k2), key_b(k),
-                                          preintegrate(params_of(infl, k, k2 - k), acc, gyr, t, k, b, weights,
-                                                       combined=False, span=k2 - k, deltas=d)))
+                                          preintegrated(q, acc, gyr, k, k2, b, False, d)))
         walk = np.r_[np.full(3, noise.acc_bias_walk), np.full(3, noise.gyr_bias_walk)] * np.sqrt(options.bias_spacing)
         for j in range(1, int(bias_block[-1]) + 1):
             for kb in (keys.trunk_bias, keys.hand_bias):
