@@ -15,13 +15,15 @@ out the first 10 s of each trial). Before anything is timed, both smoothers run
 once on the trial's first seconds, so that loading compiled kernels is in
 neither figure.
 
-``--causal-batch [N]`` adds, for the first N stretches (all without N), the
-batch smoother of only the data the fixed-lag smoother has used for the
-stretch (up to its end + lag): what the data available by then allow, the
-yardstick of a causal estimate.
+``--causal-batch [S]`` adds, over the first S seconds (default 10: the first
+stretch), the batch smoother of only the data the fixed-lag smoother has for
+each sample: each fixed-lag window's output given by the batch smoother of all
+the data up to that window's end (at most the sample's time + lag), nothing
+marginalised. It is what the data available with that lag allow, the
+yardstick of a near-causal estimate (it costs a batch solve per window).
 
 Usage: ``python experiments/fixed_lag.py [--conditions 1 2 3] [--seeds 0 1 2]
-[--lag 2] [--lag-step S] [--lag-margin S] [--duration 70] [--skip 10] [--cache DIR] [--causal-batch [N]]``
+[--lag 2] [--lag-step S] [--lag-margin S] [--duration 70] [--skip 10] [--cache DIR] [--causal-batch [S]]``
 (``--cache``: keep each trial's batch result there and reuse it, for repeated runs of the fixed-lag side only).
 """
 
@@ -53,7 +55,7 @@ def _timed(fn):
 
 
 def one_trial(condition: int, seed: int, lag: float, duration: float, calibrate: str, cache: str | None,
-              causal: int = 0, lag_step: float | None = None, lag_margin: float | None = None) -> dict:
+              causal: float = 0.0, lag_step: float | None = None, lag_margin: float | None = None) -> dict:
     from fgtrack.ekf import run_ekf
     from fgtrack.simulation import SimulationOptions, simulate
     from fgtrack.smoother import SmootherOptions, run_smoother
@@ -84,16 +86,20 @@ def one_trial(condition: int, seed: int, lag: float, duration: float, calibrate:
             path.write_text(json.dumps(batch))
         out.update(batch)
     if causal:
-        # The batch smoother given the data the fixed-lag one has used for each stretch: up to its end + lag.
-        edges = np.arange(0.0, rec.time[-1] - rec.time[0] + STRETCH_S, STRETCH_S)
-        out["causal_batch"] = []
-        for t_end in edges[1:causal + 1]:
-            k1 = int(np.searchsorted(rec.time - rec.time[0], t_end + lag))
-            k_a, k_b = np.searchsorted(rec.time - rec.time[0], [t_end - STRETCH_S, t_end])
+        # What the data the fixed-lag smoother has for each sample allow: each window's output given by the batch
+        # smoother of all the data up to that window's end (the samples up to k + lag at most), no marginalisation.
+        from fgtrack.smoother.fixed_lag import windows
+
+        err = np.full(rec.n, np.nan)
+        for k0, k1, out0, out1 in windows(rec, lag_opts):
+            if rec.time[out0] - rec.time[0] >= causal:
+                break
             est = run_smoother(slice_recording(rec, 0, k1), SmootherOptions(calibrate=calibrate),
                                initial=guess.slice(0, k1))
-            err = np.linalg.norm(est.p_tb[k_a:k_b] - ref[k_a:k_b], axis=1)
-            out["causal_batch"].append(1e3 * float(np.sqrt(np.mean(err**2))))
+            err[out0:out1] = np.linalg.norm(est.p_tb[out0:out1] - ref[out0:out1], axis=1)
+        stretch = np.floor((rec.time - rec.time[0]) / STRETCH_S + 1e-9).astype(int)
+        out["causal_batch"] = [1e3 * float(np.sqrt(np.mean(err[stretch == i] ** 2)))
+                               for i in range(int(stretch[-1]) + 1) if np.all(np.isfinite(err[stretch == i]))]
     est, wall, cpu = _timed(lambda: run_smoother(rec, lag_opts, initial=ekf))
     out.update(fixed_lag=stretch_rms(rec.time, est.p_tb, ref), lag_wall=wall, lag_cpu=cpu,
                lag_iterations=est.attrs["iterations"], lag_windows=est.attrs["lag_windows"])
@@ -110,9 +116,9 @@ def main(argv=None) -> int:
     parser.add_argument("--lag-step", type=float, help="SmootherOptions.lag_step (default: its default)")
     parser.add_argument("--lag-margin", type=float, help="SmootherOptions.lag_margin (default: its default)")
     parser.add_argument("--cache", metavar="DIR")
-    parser.add_argument("--causal-batch", type=int, nargs="?", const=10**6, default=0, metavar="N",
-                        help="also the batch smoother of the data up to each stretch's end + lag, on that stretch "
-                             "(the first N stretches; all without N)")
+    parser.add_argument("--causal-batch", type=float, nargs="?", const=STRETCH_S, default=0.0, metavar="S",
+                        help="also the batch smoother of the data up to each window's end, on that window's output, "
+                             "over the first S seconds (default: the first stretch)")
     parser.add_argument("--skip", type=float, default=STRETCH_S,
                         help="the summary's second worst ratio leaves out the stretches before this (s)")
     parser.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
@@ -150,7 +156,7 @@ def main(argv=None) -> int:
             causal = ""
             if "causal_batch" in r:
                 cb = np.array(r["causal_batch"])
-                causal = (f"  batch of the data up to each stretch's end + lag\n            {fmt(cb)}\n"
+                causal = (f"  batch of the data each fixed-lag window has\n            {fmt(cb)}\n"
                           f"  that / batch  {fmt(cb / batch_rms[:cb.size])}\n"
                           f"  fixed-lag / that {fmt(lag_rms[:cb.size] / cb)}\n")
             print(f"condition {c} seed {s}: {r['lag_windows']} windows, {r['lag_iterations']} iterations\n"

@@ -221,7 +221,8 @@ def _insert(values: gtsam.Values, key: int, value) -> None:
         values.insert(key, np.asarray(value, dtype=float))
 
 
-def _plan(rec, options: SmootherOptions) -> list[tuple]:
+def windows(rec, options: SmootherOptions) -> list[tuple]:
+    """The fixed-lag windows of ``rec`` under ``options`` (:func:`schedule`): (k0, k1, out0, out1)."""
     step = options.lag / 2 if options.lag_step is None else options.lag_step
     return schedule(rec.n, rec.dt, options.lag, min(step, options.lag), options.lag_margin,
                     max(1, int(options.keyframe_spacing)))
@@ -229,7 +230,7 @@ def _plan(rec, options: SmootherOptions) -> list[tuple]:
 
 def first_window(rec, options: SmootherOptions) -> tuple:
     """(k0, k1, out0, out1) of the first fixed-lag window (:func:`schedule`)."""
-    return _plan(rec, options)[0]
+    return windows(rec, options)[0]
 
 
 def smooth_fixed_lag(rec, guess: InitialGuess, options: SmootherOptions) -> StretchResult:
@@ -251,7 +252,7 @@ def smooth_fixed_lag(rec, guess: InitialGuess, options: SmootherOptions) -> Stre
     from fgtrack.smoother.run import slice_recording
 
     n = rec.n
-    plan = _plan(rec, options)
+    plan = windows(rec, options)
     out = {name: None for name in _FIELDS}
     prev = prev_values = None
     later = dataclasses.replace(options, staged=False)  # one stage, from the previous window's solution
