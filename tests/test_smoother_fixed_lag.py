@@ -97,8 +97,9 @@ def test_window_started_from_the_carried_marginal_keeps_the_solution():
     assert np.abs(p_whole - p_alone).max() > 5 * np.abs(p_whole - p_rest).max()
 
 
-def test_last_samples_are_as_good_as_the_others(rec, ekf):
-    est = run_smoother(rec, SmootherOptions(lag=1.0, **IDEAL), initial=ekf)
+@pytest.mark.parametrize("margin", [0.0, 0.5])
+def test_last_samples_are_as_good_as_the_others(rec, ekf, margin):
+    est = run_smoother(rec, SmootherOptions(lag=1.0, lag_margin=margin, **IDEAL), initial=ekf)
     assert est.attrs["mode"] == "fixed-lag" and est.attrs["lag_windows"] > 10
     _, _, _, rms = errors(est, rec, 1.0)
     end = rec.time >= rec.time[-1] - 1.0

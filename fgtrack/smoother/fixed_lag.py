@@ -271,8 +271,9 @@ def smooth_fixed_lag(rec, guess: InitialGuess, options: SmootherOptions) -> Stre
         else:
             t0 = time.perf_counter()
             d = k0 - prev_k0
-            # The states start from the previous solution (_start_values), not from the guess.
-            problem = build_problem(part, g, later, start_priors=k0 == 0, guess_states=False, imu_cache=imu_cache)
+            # The states start from the previous solution (_start_values), not from the guess (which the
+            # first samples' priors need while a window with a margin still starts at the first sample).
+            problem = build_problem(part, g, later, start_priors=k0 == 0, guess_states=k0 == 0, imu_cache=imu_cache)
             # At LM's last linearisation, one converged step from the solution: no extra linearisation.
             at, linearized = prev.lm.linearization
             carried = marginal(prev.problem, at, d, linearized)
