@@ -16,14 +16,14 @@ once on the trial's first seconds, so that loading compiled kernels is in
 neither figure.
 
 ``--causal-batch [S]`` adds, over the first S seconds (default 10: the first
-stretch), the batch smoother of only the data the fixed-lag smoother has for
+stretch; ``--causal-from`` for a later start), the batch smoother of only the data the fixed-lag smoother has for
 each sample: each fixed-lag window's output given by the batch smoother of all
 the data up to that window's end (at most the sample's time + lag), nothing
 marginalised. It is what the data available with that lag allow, the
 yardstick of a near-causal estimate (it costs a batch solve per window).
 
 Usage: ``python experiments/fixed_lag.py [--conditions 1 2 3] [--seeds 0 1 2]
-[--lag 2] [--lag-step S] [--lag-margin S] [--duration 70] [--skip 10] [--cache DIR] [--causal-batch [S]]``
+[--lag 2] [--lag-step S] [--lag-margin S] [--duration 70] [--skip 10] [--cache DIR] [--causal-batch [S]] [--causal-from S]``
 (``--cache``: keep each trial's batch result there and reuse it, for repeated runs of the fixed-lag side only).
 """
 
@@ -55,7 +55,8 @@ def _timed(fn):
 
 
 def one_trial(condition: int, seed: int, lag: float, duration: float, calibrate: str, cache: str | None,
-              causal: float = 0.0, lag_step: float | None = None, lag_margin: float | None = None) -> dict:
+              causal: float = 0.0, lag_step: float | None = None, lag_margin: float | None = None,
+              causal_from: float = 0.0) -> dict:
     from fgtrack.ekf import run_ekf
     from fgtrack.simulation import SimulationOptions, simulate
     from fgtrack.smoother import SmootherOptions, run_smoother
@@ -92,14 +93,18 @@ def one_trial(condition: int, seed: int, lag: float, duration: float, calibrate:
 
         err = np.full(rec.n, np.nan)
         for k0, k1, out0, out1 in windows(rec, lag_opts):
-            if rec.time[out0] - rec.time[0] >= causal:
+            t_out = rec.time[out0] - rec.time[0]
+            if t_out < causal_from:
+                continue
+            if t_out >= causal:
                 break
             est = run_smoother(slice_recording(rec, 0, k1), SmootherOptions(calibrate=calibrate),
                                initial=guess.slice(0, k1))
             err[out0:out1] = np.linalg.norm(est.p_tb[out0:out1] - ref[out0:out1], axis=1)
         stretch = np.floor((rec.time - rec.time[0]) / STRETCH_S + 1e-9).astype(int)
+        # Per stretch; NaN where the yardstick was not computed.
         out["causal_batch"] = [1e3 * float(np.sqrt(np.mean(err[stretch == i] ** 2)))
-                               for i in range(int(stretch[-1]) + 1) if np.all(np.isfinite(err[stretch == i]))]
+                               for i in range(int(stretch[-1]) + 1)]
     est, wall, cpu = _timed(lambda: run_smoother(rec, lag_opts, initial=ekf))
     out.update(fixed_lag=stretch_rms(rec.time, est.p_tb, ref), lag_wall=wall, lag_cpu=cpu,
                lag_iterations=est.attrs["iterations"], lag_windows=est.attrs["lag_windows"])
@@ -119,13 +124,15 @@ def main(argv=None) -> int:
     parser.add_argument("--causal-batch", type=float, nargs="?", const=STRETCH_S, default=0.0, metavar="S",
                         help="also the batch smoother of the data up to each window's end, on that window's output, "
                              "over the first S seconds (default: the first stretch)")
+    parser.add_argument("--causal-from", type=float, default=0.0, metavar="S",
+                        help="... from S seconds on (the stretches it covers whole)")
     parser.add_argument("--skip", type=float, default=STRETCH_S,
                         help="the summary's second worst ratio leaves out the stretches before this (s)")
     parser.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
         print(json.dumps(one_trial(*args.child, args.lag, args.duration, args.calibrate, args.cache,
-                                   args.causal_batch, args.lag_step, args.lag_margin)))
+                                   args.causal_batch, args.lag_step, args.lag_margin, args.causal_from)))
         return 0
     worst, worst_skip, cpu_b, cpu_l, wall_b, wall_l = [], [], 0.0, 0.0, 0.0, 0.0
     first = int(round(args.skip / STRETCH_S))
@@ -138,7 +145,7 @@ def main(argv=None) -> int:
             if args.cache:
                 cmd += ["--cache", args.cache]
             if args.causal_batch:
-                cmd += ["--causal-batch", str(args.causal_batch)]
+                cmd += ["--causal-batch", str(args.causal_batch), "--causal-from", str(args.causal_from)]
             for flag, v in (("--lag-step", args.lag_step), ("--lag-margin", args.lag_margin)):
                 if v is not None:
                     cmd += [flag, str(v)]
@@ -157,8 +164,8 @@ def main(argv=None) -> int:
             if "causal_batch" in r:
                 cb = np.array(r["causal_batch"])
                 causal = (f"  batch of the data each fixed-lag window has\n            {fmt(cb)}\n"
-                          f"  that / batch  {fmt(cb / batch_rms[:cb.size])}\n"
-                          f"  fixed-lag / that {fmt(lag_rms[:cb.size] / cb)}\n")
+                          f"  that / batch  {fmt(cb / batch_rms)}\n"
+                          f"  fixed-lag / that {fmt(lag_rms / cb)}\n")
             print(f"condition {c} seed {s}: {r['lag_windows']} windows, {r['lag_iterations']} iterations\n"
                   f"  EKF       {fmt(r['ekf'])}\n  batch     {fmt(batch_rms)}\n  fixed-lag {fmt(lag_rms)}\n"
                   f"  ratio     {fmt(ratio)}   worst {ratio.max():.2f}\n" + causal +
