@@ -23,8 +23,8 @@ marginalised. It is what the data available with that lag allow, the
 yardstick of a near-causal estimate (it costs a batch solve per window).
 
 Usage: ``python experiments/fixed_lag.py [--conditions 1 2 3] [--seeds 0 1 2]
-[--lag 2] [--lag-step S] [--lag-margin S] [--duration 70] [--skip 10] [--cache DIR] [--causal-batch [S]] [--causal-from S]``
-(``--cache``: keep each trial's batch result there and reuse it, for repeated runs of the fixed-lag side only).
+[--lag 2] [--lag-step S] [--lag-margin S] [--duration 70] [--skip 10] [--cache DIR]
+[--causal-batch [S]] [--causal-from S]`` (``--cache``: keep each trial's batch result there and reuse it, for repeated runs of the fixed-lag side only).
 """
 
 from __future__ import annotations
