@@ -20,9 +20,25 @@ about that axis unobservable from this equation; a *reference* magnetometer
 whose frame is known and whose samples are on the IMU's clock (the base IMU's
 own magnetometer) fixes it: in frame b both see the same earth field,
 ``R_bl (B_l - c_l) = R_br (B_r - c_r)``, added as a second block of residuals
-(each block weighted by its own residual RMS). Uncertainties are the Gauss-Newton
-covariance scaled by the residuals' variance and their correlation time (the
-derivative filter makes neighbouring residuals correlated).
+(each block weighted by its own residual RMS).
+
+A room's field is not uniform (steel in floors, desks and walls), so
+magnetometers tens of centimetres apart see fields that differ by hundredths of
+a uT, turning with the trunk: ``G_b (r_l - r_r)`` in the second block, with G_b
+the field's gradient in frame b and r_l the magnetometers' positions. A turn about
+one axis cannot tell that term from each magnetometer's rotation about the axis
+(a free gradient, five parameters of a symmetric traceless matrix, leaves those
+rotations several times looser than the effect it would remove), so the fit
+assumes a uniform field and takes the gradient as a *consider* parameter: its
+prior 1-sigma (``AlignmentOptions.gradient_sigma``), propagated through the
+least squares (the residuals are linear in it; G_b = A^T G A with A = R_b0b
+from the gyroscope, and the derivative block's ``R_lb G_b (w x r_l)``), widens
+the reported uncertainty by the bias such a gradient would cause (the trunk's
+translation through the gradient, alike for all magnetometers, is left out).
+
+Uncertainties are the Gauss-Newton covariance scaled by the residuals' variance
+and their correlation time (the derivative filter makes neighbouring residuals
+correlated), plus the gradient's.
 """
 
 from __future__ import annotations
@@ -59,6 +75,12 @@ class AlignmentOptions:
         trunk motion (below about 3 Hz).
     min_rotation : float, rad
         The trunk must turn at least this much in total.
+    gradient_sigma : float, 1/m
+        With a reference magnetometer and the magnetometers' positions: the 1-sigma
+        of each of the five components of the room field's gradient, relative to
+        the field's magnitude (0.01/m: 0.5 uT/m in a 50 uT field, a room's field
+        away from steel), whose effect the reported uncertainty includes (see
+        :func:`align_board`). 0: the field taken as uniform.
     """
 
     max_offset: float = 3.0
@@ -68,6 +90,7 @@ class AlignmentOptions:
     drift_min_duration: float = 300.0
     derivative_window: float = 0.15
     min_rotation: float = 1.0
+    gradient_sigma: float = 0.01
 
 
 @dataclass
@@ -189,6 +212,22 @@ def _correlation_factor(series: np.ndarray, max_lag: int) -> float:
     return max(1.0, 1.0 + 2.0 * float(np.sum(np.clip(rho, 0.0, None))))
 
 
+def _gyro_attitude(t: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """R_b0b(t) (K, 3, 3) from rates ``w`` (K, 3) in frame b at times ``t``: trapezoidal rates, exact steps."""
+    w = np.where(np.isfinite(w), w, 0.0)
+    steps = exp_so3(0.5 * (w[1:] + w[:-1]) * np.diff(t)[:, None])
+    A = np.empty((t.size, 3, 3))
+    A[0] = np.eye(3)
+    for k, S in enumerate(steps):
+        A[k + 1] = A[k] @ S
+    return A
+
+
+def _gradient_matrix(g: np.ndarray) -> np.ndarray:
+    """The symmetric traceless 3x3 gradient of a source-free field from its five parameters."""
+    return np.array([[g[0], g[1], g[2]], [g[1], g[3], g[4]], [g[2], g[4], -g[0] - g[3]]])
+
+
 def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """R minimising sum |R^T (a_k - mean a) - (b_k - mean b)|^2, i.e. R_lb with a in frame l, b in frame b."""
     H = (a - a.mean(axis=0)).T @ (b - b.mean(axis=0))      # sum a b^T
@@ -197,7 +236,8 @@ def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.ndarray,
                 options: AlignmentOptions | None = None, reference_mag: np.ndarray | None = None,
-                reference_q_bl: np.ndarray | None = None) -> BoardAlignment:
+                reference_q_bl: np.ndarray | None = None, positions: np.ndarray | None = None,
+                reference_position: np.ndarray | None = None) -> BoardAlignment:
     """Estimate the board's clock (offset, drift) and each magnetometer's rotation q_bl.
 
     Parameters
@@ -216,6 +256,11 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
         A reference magnetometer's readings at ``t_gyr`` (same unit as ``mag``).
     reference_q_bl : (4,) array or None
         Its rotation q_br (identity if None).
+    positions : (L, 3) array or None, m
+        The magnetometers' positions in frame b; with ``reference_mag``, the
+        uncertainty includes that of a field gradient (``options.gradient_sigma``).
+    reference_position : (3,) array or None, m
+        The reference magnetometer's position (origin of b if None).
 
     Returns
     -------
@@ -300,6 +345,11 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
         R0 = np.array([_kabsch(Bs[both, l], rb[both]) for l in range(L)])
     # ---- fine: all parameters, nonlinear least squares
     n_clock = int(o.estimate_offset) + int(drift_on)
+    n_ref = 0 if reference_mag is None else 3
+    gradient_on = o.gradient_sigma > 0 and reference_mag is not None and positions is not None
+    if gradient_on:
+        r_l = np.asarray(positions, float).reshape(L, 3)
+        r_lr = r_l - (np.zeros(3) if reference_position is None else np.asarray(reference_position, float))
 
     def unpack(p):
         offset = p[0] if o.estimate_offset else offset0
@@ -313,29 +363,34 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
 
     weights = [1.0, 1.0]
 
-    def blocks(p):
+    def blocks(p, G_b=None):
+        """The residual blocks; ``G_b`` (K, 3, 3): a gradient of the field in frame b at each sample."""
         offset, drift, phi, c, bias, c_ref = unpack(p)
         t_base = tau + offset + drift * (tau - t0)
         w = _interp_rows(t_gyr, gyr, t_base) - bias
         R = R0 @ exp_so3(phi)                                              # R_lb Exp(phi): perturbation in frame b
         w_l = np.einsum("lij,kj->kli", R, w)
         r = dB / (1.0 + drift) + np.cross(w_l, Bs - c)
+        if G_b is not None:  # magnetometer l moving through the gradient as the trunk turns, frame l
+            r -= np.einsum("lij,kjm,klm->kli", R, G_b, np.cross(w[:, None, :], r_l[None]))
         r[~np.isfinite(r)] = 0.0                                           # samples outside the IMU's span
         out = [r.reshape(-1)]
         if reference_mag is not None:
             rb = _interp_rows(t_gyr_ref, ref_s, t_base) - c_ref
             a = np.einsum("lji,klj->kli", R, Bs - c) - rb[:, None, :]     # R_bl (B_l - c_l) - (B_r - c_r)
+            if G_b is not None:
+                a -= np.einsum("kij,lj->kli", G_b, r_lr)
             a[~np.isfinite(a)] = 0.0
             out.append(a.reshape(-1))
         return out
 
-    def residual(p):
-        return np.concatenate([w * r for w, r in zip(weights, blocks(p))])
+    def residual(p, G_b=None):
+        return np.concatenate([w * r for w, r in zip(weights, blocks(p, G_b))])
 
     # c_l starts at the least-squares mean of B: a constant field in frame l.
     c_init = np.zeros((L, 3))
-    n_ref = 0 if reference_mag is None else 3
-    field_scale = max(1e-3, 0.01 * np.nanmedian(np.linalg.norm(Bs, axis=-1)))
+    field_norm = float(np.nanmedian(np.linalg.norm(Bs, axis=-1)))
+    field_scale = max(1e-3, 0.01 * field_norm)
     p0 = np.concatenate([[offset0] if o.estimate_offset else [], [0.0] if drift_on else [],
                          np.zeros(3 * L), c_init.ravel(), np.zeros(3), np.zeros(n_ref)])
     x_scale = np.concatenate([[1e-3] * int(o.estimate_offset), [1e-5] * int(drift_on), np.full(3 * L, 1e-3),
@@ -354,9 +409,19 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
     inflation = max(_correlation_factor(b.reshape(-1, 3 * L), 2 * win) for b in blocks(sol.x))
     J = sol.jac
     try:
-        cov = np.linalg.inv(J.T @ J) * var * inflation
+        JtJ_inv = np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:
-        cov = np.full((sol.x.size, sol.x.size), np.inf)
+        JtJ_inv = np.full((sol.x.size, sol.x.size), np.inf)
+    cov = JtJ_inv * var * inflation
+    if gradient_on and np.all(np.isfinite(JtJ_inv)):
+        # The gradient as a consider parameter: each of its five components, of prior 1-sigma sigma_g, moves
+        # the solution by S (the residuals are linear in it); that spread joins the covariance.
+        sigma_g = o.gradient_sigma * field_norm
+        A = _gyro_attitude(tau, _interp_rows(t_gyr, gyr, tau + offset + drift * (tau - t0)) - bias)
+        J_g = np.stack([residual(sol.x, np.einsum("kji,jm,kmn->kin", A, _gradient_matrix(e), A)) - sol.fun
+                        for e in sigma_g * np.eye(5)], axis=1)            # (rows, 5): per sigma_g of each component
+        S = -JtJ_inv @ (J.T @ J_g)
+        cov = cov + S @ S.T
     sd = np.sqrt(np.abs(np.diag(cov)))
     sd_phi = sd[n_clock: n_clock + 3 * L].reshape(L, 3)
     q_bl = rot_to_quat(np.swapaxes(R_lb, -1, -2))

@@ -491,7 +491,9 @@ def import_csv(config_path) -> ImportResult:
             guess = float(base.time[0] - dev.time[0])
             result = align_board(grid, on_grid_base(base.arrays["gyr"]), dev.time, raw,
                                  AlignmentOptions(max_offset=max_offset, offset_guess=guess), reference_mag=ref,
-                                 reference_q_bl=None if ref_index is None else setup.mag_orientation[ref_index])
+                                 reference_q_bl=None if ref_index is None else setup.mag_orientation[ref_index],
+                                 positions=setup.mag_position[idx],
+                                 reference_position=None if ref_index is None else setup.mag_position[ref_index])
             alignments[dev.name] = result
             t_base = result.to_base_time(dev.time)
             report.append(f"{dev.name}: clock estimated")

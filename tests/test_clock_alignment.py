@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from alignment_errors import axis_errors
 
 from fgtrack.clock_alignment import AlignmentOptions, align_board
 from fgtrack.errors import InputError
@@ -45,3 +46,35 @@ def test_offset_outside_the_search_range_refused(long_trial):
     n = 1200
     with pytest.raises(InputError, match="edge of the search range|do not overlap"):
         align_board(rec.time[:n], rec.base_gyr[:n], rec.time[:n] - 5.0, rec.mag[:n], AlignmentOptions(max_offset=1.0))
+
+
+@pytest.fixture(scope="module")
+def seated_in_gradient():
+    """60 s of seated trunk turning (condition 2) in the simulator's 0.3 uT/m earth-field gradient."""
+    from fgtrack.simulation import SimulationOptions, simulate
+    from fgtrack.simulation.sensors import MagnetometerErrorOptions
+
+    mag = MagnetometerErrorOptions(scale_sigma=0.0, cross_axis_sigma=0.0, gradient_uT_per_m=0.3)
+    return simulate(SimulationOptions(condition=2, seed=3, duration=60.0, rate=60.0, mag_unit="uT", magnetometer=mag))
+
+
+def test_a_field_gradient_is_within_the_reported_uncertainty(seated_in_gradient):
+    """Magnetometers 20 cm from the base IMU's see the gradient turn with the trunk: a bias about the
+    turn axis that a seated turn cannot separate from q_bl. Taken as a uniform field, the error about
+    that axis is many reported sigma; with the gradient's prior in the uncertainty, each axis's error is
+    within 3 sigma."""
+    rec = seated_in_gradient
+    setup, truth = rec.setup, rec.reference.setup.mag_orientation[1:]
+
+    def align(gradient_sigma):
+        return align_board(rec.time, rec.base_gyr, rec.time, rec.mag[:, 1:],
+                           AlignmentOptions(estimate_offset=False, gradient_sigma=gradient_sigma),
+                           reference_mag=rec.mag[:, 0], reference_q_bl=setup.mag_orientation[0],
+                           positions=setup.mag_position[1:], reference_position=setup.mag_position[0])
+
+    uniform, with_gradient = align(0.0), align(AlignmentOptions().gradient_sigma)
+    np.testing.assert_allclose(with_gradient.q_bl, uniform.q_bl, atol=1e-12)  # the estimate itself is the same
+    err = np.abs(axis_errors(uniform.q_bl, truth))
+    assert np.any(err > 3 * uniform.q_bl_sigma), (np.rad2deg(err), np.rad2deg(uniform.q_bl_sigma))
+    assert np.all(err < 3 * with_gradient.q_bl_sigma), (np.rad2deg(err), np.rad2deg(with_gradient.q_bl_sigma))
+    assert np.all(with_gradient.q_bl_sigma >= uniform.q_bl_sigma)

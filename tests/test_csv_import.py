@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from alignment_errors import axis_errors
 
 from fgtrack.simulation.exports import HMC_UT_PER_COUNT, board_log, xsens_export
 from fgtrack.cli import main
@@ -150,9 +151,10 @@ def seated_turning(gradient_uT_per_m):
 
 @pytest.mark.parametrize("gradient", [0.0, 0.3])
 def test_board_clock_and_orientation_estimated_on_import(tmp_path, gradient):
-    """Offset within 2 ms; q_bl within 0.2 deg in a uniform field, within 3 reported sigma in the
-    simulator's default 0.3 uT/m gradient (the magnetometers then see different fields)."""
-    from fgtrack.rotations import quat_angle
+    """Offset within 2 ms; q_bl within 0.2 deg in a uniform field, and in the simulator's default
+    0.3 uT/m gradient (the magnetometers then see different fields) each axis's error within 3
+    reported sigma (which include a gradient's); q_bl applied where its 1-sigma is below the setup's."""
+    from fgtrack.types import setup_sigma
 
     truth = seated_turning(gradient)
     cfg = write_exports(tmp_path, truth, board_clock='"estimate"\norientation = "estimate"')
@@ -164,19 +166,24 @@ def test_board_clock_and_orientation_estimated_on_import(tmp_path, gradient):
         written = tomllib.loads(out.read_text())["magnetometers_0"]
         assert written["offset"] == pytest.approx(result.alignments["magnetometers[0]"].offset, abs=1e-9)
         assert np.shape(written["q_bl"]) == (3, 4)
-    assert any("q_bl estimated, applied" in line for line in result.report)
     a = result.alignments["magnetometers[0]"]
     error = a.to_base_time(BOARD0) - (BASE0 + BOARD_OFFSET)
     assert abs(error) < 2e-3 and abs(error) < 3 * a.offset_sigma
-    err = np.rad2deg(quat_angle(result.recording.setup.mag_orientation[1:],
-                                truth.reference.setup.mag_orientation[1:]))
-    sigma = np.rad2deg(np.linalg.norm(a.q_bl_sigma, axis=1))
-    assert np.all(err < 3 * sigma), (err, sigma)
+    err = np.abs(axis_errors(a.q_bl, truth.reference.setup.mag_orientation[1:]))
+    assert np.all(err < 3 * a.q_bl_sigma), (np.rad2deg(err), np.rad2deg(a.q_bl_sigma))
     if gradient == 0.0:
-        assert np.all(err < 0.2), err
-    # The alignment's uncertainty is written as the setup's orientation sigma.
-    np.testing.assert_allclose(result.recording.setup.sigma["mag_orientation"][1:],
-                               np.linalg.norm(a.q_bl_sigma, axis=1))
+        assert np.all(np.rad2deg(np.linalg.norm(err, axis=1)) < 0.2), np.rad2deg(err)
+    # Applied where better determined than the setup has it, its 1-sigma then the setup's orientation sigma.
+    sigma = np.linalg.norm(a.q_bl_sigma, axis=1)
+    applied = sigma < setup_sigma(truth.setup, "mag_orientation")
+    assert np.any(applied)
+    for l in range(3):
+        q = result.recording.setup.mag_orientation[1 + l]
+        np.testing.assert_allclose(q, a.q_bl[l] if applied[l] else truth.setup.mag_orientation[1 + l])
+        assert any(f"magnetometer {1 + l}: q_bl " + ("estimated, applied" if applied[l] else "kept from the setup")
+                   in line for line in result.report)
+    written_sigma = result.recording.setup.sigma["mag_orientation"][1:]
+    np.testing.assert_allclose(written_sigma[applied], sigma[applied])
 
 
 def test_xsens_counter_wrap_and_gaps():
