@@ -5,9 +5,12 @@ Part ``roundtrip``: a simulated trial (240 Hz, IMU noise densities halved so tha
 files for both IMUs at 60 Hz, the board at 80 Hz on its own clock 1.3 s behind, raw
 counts; `fgtrack.simulation.exports`), imported with the board's clock estimated (given in condition 1, where the trunk hardly turns),
 and filtered and smoothed; so is the same trial taken directly (every 4th sample).
-Prints the position RMS of each and their ratio (imported / original), and as a control
-the ratio for the original with only its board readings rounded to counts: how much the
-estimators' error moves for a change of the data far below the noise.
+Prints the position RMS of each and their ratio (imported / original), the estimated
+board clock's error, and two controls: the ratio for the original with only its board
+readings rounded to counts (a change of the data far below the noise), and for the
+original with its board's noise drawn afresh (same truth, same 1-sigma): how much the
+estimators' error on one trial moves with the noise realization alone, the spread within
+which an import that adds nothing cannot be told from the original.
 
 Part ``calibration``: a condition-2 trial whose magnetometers are uncalibrated (5 %
 scale, 3 deg misalignment, 10 uT offsets), a one-minute calibration trial of the same
@@ -74,13 +77,25 @@ def errors(rec: Recording) -> tuple[float, float]:
     return evaluate(rec, ekf, skip=SKIP_S).pos_rms_mm, evaluate(rec, smo, skip=SKIP_S).pos_rms_mm
 
 
+def renoised(original: Recording, options: SimulationOptions, seed: int) -> Recording:
+    """``original`` with its board's noise drawn afresh: the same trial without noise, plus new noise."""
+    sigma = options.magnetometer.noise_uT
+    clean = every(simulate(dataclasses.replace(options, magnetometer=dataclasses.replace(
+        options.magnetometer, noise_uT=0.0))), EVERY_BASE)
+    out = dataclasses.replace(original, mag=original.mag.copy())
+    rng = np.random.default_rng(1000 + seed)
+    out.mag[:, 1:] = clean.mag[:, 1:] + sigma * rng.normal(size=clean.mag[:, 1:].shape)  # NaN rows stay NaN
+    return out
+
+
 def roundtrip(seeds, duration, board_every=EVERY_BOARD, estimate_clock=True) -> None:
-    print(f"{'cond':>4}{'seed':>5}{'EKF orig':>10}{'EKF imp':>9}{'ratio':>7}{'control':>9}"
-          f"{'smoother orig':>15}{'imp':>7}{'ratio':>7}{'control':>9}")
+    print(f"{'cond':>4}{'seed':>5}{'clock':>8}{'EKF orig':>10}{'EKF imp':>9}{'ratio':>7}{'rounded':>9}{'renoised':>9}"
+          f"{'smoother orig':>15}{'imp':>7}{'ratio':>7}{'rounded':>9}{'renoised':>9}")
     for condition in (1, 2, 3):
         for seed in seeds:
-            fine = simulate(SimulationOptions(condition=condition, seed=seed, duration=duration, rate=FINE,
-                                              mag_unit="uT", imu=_imu_at_60hz()))
+            options = SimulationOptions(condition=condition, seed=seed, duration=duration, rate=FINE, mag_unit="uT",
+                                        imu=_imu_at_60hz())
+            fine = simulate(options)
             original = every(fine, EVERY_BASE)
             with tempfile.TemporaryDirectory() as d:
                 # Condition 1's trunk hardly turns: its board clock is given (as from an earlier trial).
@@ -88,13 +103,18 @@ def roundtrip(seeds, duration, board_every=EVERY_BOARD, estimate_clock=True) -> 
                 clock = "estimate" if condition != 1 and estimate_clock else given
                 cfg = write_trial_exports(d, fine, every_base=EVERY_BASE, every_board=board_every,
                                           board_offset=BOARD_OFFSET, board_clock=clock)
-                imported = with_reference(import_csv(cfg).recording, original)
+                result = import_csv(cfg)
+                imported = with_reference(result.recording, original)
+            # The estimated clock's error [ms]: board time 100 s is the base's first sample + BOARD_OFFSET.
+            clock = "given" if not result.alignments else \
+                f"{1e3 * (result.alignments['magnetometers[0]'].to_base_time(100.0) - imported.time[0] - BOARD_OFFSET):+.1f}ms"
             # Control: the original with only the board's rounding to counts (the estimators' sensitivity).
             rounded = dataclasses.replace(original, mag=original.mag.copy())
             rounded.mag[:, 1:] = np.round(rounded.mag[:, 1:] / HMC_UT_PER_COUNT) * HMC_UT_PER_COUNT
             (e0, s0), (e1, s1), (e2, s2) = errors(original), errors(imported), errors(rounded)
-            print(f"{condition:>4}{seed:>5}{e0:>8.1f}mm{e1:>7.1f}mm{e1 / e0:>7.3f}{e2 / e0:>9.3f}"
-                  f"{s0:>13.1f}mm{s1:>5.1f}mm{s1 / s0:>7.3f}{s2 / s0:>9.3f}", flush=True)
+            e3, s3 = errors(renoised(original, options, seed))
+            print(f"{condition:>4}{seed:>5}{clock:>8}{e0:>8.1f}mm{e1:>7.1f}mm{e1 / e0:>7.3f}{e2 / e0:>9.3f}{e3 / e0:>9.3f}"
+                  f"{s0:>13.1f}mm{s1:>5.1f}mm{s1 / s0:>7.3f}{s2 / s0:>9.3f}{s3 / s0:>9.3f}", flush=True)
 
 
 def calibration(seeds, duration) -> None:
