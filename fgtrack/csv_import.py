@@ -437,6 +437,7 @@ def import_csv(config_path) -> ImportResult:
     setup = setup_file.setup
     max_gap = top.number("max_gap_s", default=DEFAULT_MAX_GAP_S, positive=True)
     max_offset = top.number("max_clock_offset_s", default=AlignmentOptions().max_offset, positive=True)
+    gradient = top.number("field_gradient_uT_per_m", nonnegative=True)
     base = _device(top.table("base"), "base", ("acc", "gyr", "mag"), setup)
     target_t = top.table("target", required=False)   # absent: a trunk-only recording
     target = None if target_t is None else _device(target_t, "target", ("acc", "gyr"), setup)
@@ -490,7 +491,10 @@ def import_csv(config_path) -> ImportResult:
             # The logs were started within max_clock_offset_s of each other.
             guess = float(base.time[0] - dev.time[0])
             result = align_board(grid, on_grid_base(base.arrays["gyr"]), dev.time, raw,
-                                 AlignmentOptions(max_offset=max_offset, offset_guess=guess), reference_mag=ref,
+                                 AlignmentOptions(max_offset=max_offset, offset_guess=guess,
+                                                  gradient_sigma=(AlignmentOptions().gradient_sigma if gradient is None
+                                                                  else gradient / setup.earth_field_uT)),
+                                 reference_mag=ref,
                                  reference_q_bl=None if ref_index is None else setup.mag_orientation[ref_index],
                                  positions=setup.mag_position[idx],
                                  reference_position=None if ref_index is None else setup.mag_position[ref_index])

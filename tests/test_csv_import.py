@@ -166,6 +166,12 @@ def test_board_clock_and_orientation_estimated_on_import(tmp_path, gradient):
         written = tomllib.loads(out.read_text())["magnetometers_0"]
         assert written["offset"] == pytest.approx(result.alignments["magnetometers[0]"].offset, abs=1e-9)
         assert np.shape(written["q_bl"]) == (3, 4)
+        # Declared uniform, the room's field adds nothing to q_bl's 1-sigma; the estimate is the same.
+        cfg.write_text("field_gradient_uT_per_m = 0\n" + cfg.read_text())
+        uniform = import_csv(cfg).alignments["magnetometers[0]"]
+        np.testing.assert_allclose(uniform.q_bl, result.alignments["magnetometers[0]"].q_bl, atol=1e-9)
+        assert np.all(uniform.q_bl_sigma <= result.alignments["magnetometers[0]"].q_bl_sigma)
+        assert np.any(uniform.q_bl_sigma < 0.5 * result.alignments["magnetometers[0]"].q_bl_sigma)
     a = result.alignments["magnetometers[0]"]
     error = a.to_base_time(BOARD0) - (BASE0 + BOARD_OFFSET)
     assert abs(error) < 2e-3 and abs(error) < 3 * a.offset_sigma
@@ -204,6 +210,7 @@ def test_xsens_counter_wrap_and_gaps():
     (lambda c: c.replace("[target]", "[targett]"), r"import.toml: targett: unknown key"),
     (lambda c: c.replace('comment = "//"\n', "", 1), r"trunk.txt: line 1: no column"),
     (lambda c: c + "\nmax_gap = 3\n", r"magnetometers\[0\].max_gap: unknown key"),
+    (lambda c: "field_gradient_uT_per_m = -0.5\n" + c, r"import.toml: field_gradient_uT_per_m: -0.5, expected a non-negative"),
     (lambda c: c.replace("wrap = 4294967296 }", "wrap = 4294967296, unit = \"s\" }", 1),
      r"base.time.unit: unknown key"),
     (lambda c: c.replace("[[magnetometers]]", "[[magnetometers]]\norientation = \"estimate\""),
