@@ -18,7 +18,8 @@ board (`fgtrack.simulation.calibration_motion`), `calibrate_recording`, then the
 applying it (``/setup/sigma/mag_map``, q_bl from the calibration). Prints the EKF's and
 the smoother's position RMS, and the smoother's without the ``mag_map`` prior.
 
-Usage: ``python experiments/import_round_trip.py [--part roundtrip calibration] [--seeds 0 1] [--duration 70]``
+Usage: ``python experiments/import_round_trip.py [--part roundtrip calibration] [--seeds 0 1] [--duration 70]
+[--conditions 1 2 3]``
 """
 
 from __future__ import annotations
@@ -88,10 +89,10 @@ def renoised(original: Recording, options: SimulationOptions, seed: int) -> Reco
     return out
 
 
-def roundtrip(seeds, duration, board_every=EVERY_BOARD, estimate_clock=True) -> None:
+def roundtrip(seeds, duration, board_every=EVERY_BOARD, estimate_clock=True, conditions=(1, 2, 3)) -> None:
     print(f"{'cond':>4}{'seed':>5}{'clock':>8}{'EKF orig':>10}{'EKF imp':>9}{'ratio':>7}{'rounded':>9}{'renoised':>9}"
           f"{'smoother orig':>15}{'imp':>7}{'ratio':>7}{'rounded':>9}{'renoised':>9}")
-    for condition in (1, 2, 3):
+    for condition in conditions:
         for seed in seeds:
             options = SimulationOptions(condition=condition, seed=seed, duration=duration, rate=FINE, mag_unit="uT",
                                         imu=_imu_at_60hz())
@@ -153,11 +154,13 @@ def main(argv=None) -> int:
     parser.add_argument("--board-every", type=int, default=EVERY_BOARD,
                         help=f"the board samples every this many {FINE:g} Hz samples ({EVERY_BASE}: the IMUs' rate)")
     parser.add_argument("--given-clock", action="store_true", help="give the board's clock instead of estimating it")
+    parser.add_argument("--conditions", type=int, nargs="+", default=[1, 2, 3], choices=[1, 2, 3],
+                        help="conditions of the round trip")
     args = parser.parse_args(argv)
     if "roundtrip" in args.part:
         print(f"board at {FINE / args.board_every:g} Hz, IMUs at {FINE / EVERY_BASE:g} Hz, board clock "
               + ("given" if args.given_clock else "estimated (given in condition 1)"))
-        roundtrip(args.seeds, args.duration, args.board_every, not args.given_clock)
+        roundtrip(args.seeds, args.duration, args.board_every, not args.given_clock, args.conditions)
     if "calibration" in args.part:
         calibration(args.seeds, args.duration)
     print(f"(position RMS after the first {SKIP_S:g} s; {args.duration:g} s trials)")

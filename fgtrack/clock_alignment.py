@@ -20,7 +20,10 @@ about that axis unobservable from this equation; a *reference* magnetometer
 whose frame is known and whose samples are on the IMU's clock (the base IMU's
 own magnetometer) fixes it: in frame b both see the same earth field,
 ``R_bl (B_l - c_l) = R_br (B_r - c_r)``, added as a second block of residuals
-(each block weighted by its own residual RMS).
+(each block weighted by its own residual RMS). The clock is then taken from the
+rate law alone and held (its uncertainty carried into the other parameters'):
+comparing field values, the second block is pulled by any field that changes in
+step with the turns, such as a magnet on a hand that moves as the trunk turns.
 
 A room's field is not uniform (steel in floors, desks and walls), so
 magnetometers tens of centimetres apart see fields that differ by hundredths of
@@ -43,6 +46,7 @@ correlated), plus the gradient's.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,6 +55,10 @@ from scipy.signal import savgol_filter
 
 from fgtrack.errors import InputError
 from fgtrack.rotations import exp_so3, nearest_rotation, quat_to_rot, rot_to_quat, skew
+
+
+#: The clock's own fit (the rate law alone) searches this many board periods either side of the coarse offset.
+COARSE_REFINE_STEPS = 8
 
 
 @dataclass
@@ -343,8 +351,18 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
         rb = _interp_rows(t_gyr_ref, ref_s, tau + offset0)
         both = np.all(np.isfinite(rb), axis=1)
         R0 = np.array([_kabsch(Bs[both, l], rb[both]) for l in range(L)])
+    clock = None
+    if reference_mag is not None and o.estimate_offset:
+        # The clock from the rate law alone. The reference block compares field values, which a magnet
+        # moving near the board as the trunk turns (a hand reaching while the trunk turns) shifts in step
+        # with the turn, pulling the clock towards the hand's timing; the law's derivatives hold up.
+        clock = align_board(t_gyr, gyr, t_mag, mag, dataclasses.replace(
+            o, offset_guess=offset0, max_offset=COARSE_REFINE_STEPS * dt, gradient_sigma=0.0))
+    fit_clock = o.estimate_offset and clock is None
+    drift_fit = drift_on and fit_clock
+    clock_fixed = [offset0, 0.0] if clock is None else [clock.offset, clock.drift]
     # ---- fine: all parameters, nonlinear least squares
-    n_clock = int(o.estimate_offset) + int(drift_on)
+    n_clock = int(fit_clock) + int(drift_fit)
     n_ref = 0 if reference_mag is None else 3
     gradient_on = o.gradient_sigma > 0 and reference_mag is not None and positions is not None
     if gradient_on:
@@ -352,8 +370,8 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
         r_lr = r_l - (np.zeros(3) if reference_position is None else np.asarray(reference_position, float))
 
     def unpack(p):
-        offset = p[0] if o.estimate_offset else offset0
-        drift = p[1] if drift_on else 0.0
+        offset = p[0] if fit_clock else clock_fixed[0]
+        drift = p[1] if drift_fit else clock_fixed[1]
         rest = p[n_clock:]
         phi = rest[: 3 * L].reshape(L, 3)
         c = rest[3 * L: 6 * L].reshape(L, 3)
@@ -391,9 +409,9 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
     c_init = np.zeros((L, 3))
     field_norm = float(np.nanmedian(np.linalg.norm(Bs, axis=-1)))
     field_scale = max(1e-3, 0.01 * field_norm)
-    p0 = np.concatenate([[offset0] if o.estimate_offset else [], [0.0] if drift_on else [],
+    p0 = np.concatenate([[offset0] if fit_clock else [], [0.0] if drift_fit else [],
                          np.zeros(3 * L), c_init.ravel(), np.zeros(3), np.zeros(n_ref)])
-    x_scale = np.concatenate([[1e-3] * int(o.estimate_offset), [1e-5] * int(drift_on), np.full(3 * L, 1e-3),
+    x_scale = np.concatenate([[1e-3] * int(fit_clock), [1e-5] * int(drift_fit), np.full(3 * L, 1e-3),
                               np.full(3 * L, field_scale), np.full(3, 1e-3), np.full(n_ref, field_scale)])
     sol = least_squares(residual, p0, x_scale=x_scale, method="lm")
     if reference_mag is not None:  # weight each block by its residual RMS, then solve again
@@ -413,24 +431,42 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
     except np.linalg.LinAlgError:
         JtJ_inv = np.full((sol.x.size, sol.x.size), np.inf)
     cov = JtJ_inv * var * inflation
-    if gradient_on and np.all(np.isfinite(JtJ_inv)):
-        # The gradient as a consider parameter: each of its five components, of prior 1-sigma sigma_g, moves
-        # the solution by S (the residuals are linear in it); that spread joins the covariance.
+
+    def consider(columns, C):
+        """Add the spread of parameters held fixed: ``columns`` (rows, m) the residuals' change per unit of
+        each, C (m, m) their covariance; the residuals are linear in them over their spread."""
+        S = -JtJ_inv @ (J.T @ columns)
+        return S @ C @ S.T
+
+    finite = np.all(np.isfinite(JtJ_inv))
+    if clock is not None and finite:  # the clock's uncertainty, from its own fit, in the other parameters'
+        C = clock.extra["clock_covariance"]
+        steps = np.sqrt(np.diag(C))
+        cols = []
+        for i, h in enumerate(steps):
+            saved = list(clock_fixed)
+            clock_fixed[i] += h if h > 0 else 1.0
+            cols.append((residual(sol.x) - sol.fun) / (h if h > 0 else 1.0))
+            clock_fixed[:] = saved
+        cov = cov + consider(np.stack(cols, axis=1), C)
+    if gradient_on and finite:
+        # The gradient as a consider parameter: each of its five components of prior 1-sigma sigma_g.
         sigma_g = o.gradient_sigma * field_norm
         A = _gyro_attitude(tau, _interp_rows(t_gyr, gyr, tau + offset + drift * (tau - t0)) - bias)
         J_g = np.stack([residual(sol.x, np.einsum("kji,jm,kmn->kin", A, _gradient_matrix(e), A)) - sol.fun
-                        for e in sigma_g * np.eye(5)], axis=1)            # (rows, 5): per sigma_g of each component
-        S = -JtJ_inv @ (J.T @ J_g)
-        cov = cov + S @ S.T
+                        for e in np.eye(5)], axis=1)                     # per unit of each component
+        cov = cov + consider(J_g, sigma_g**2 * np.eye(5))
     sd = np.sqrt(np.abs(np.diag(cov)))
     sd_phi = sd[n_clock: n_clock + 3 * L].reshape(L, 3)
     q_bl = rot_to_quat(np.swapaxes(R_lb, -1, -2))
     b0 = blocks(sol.x)[0]
     return BoardAlignment(
-        offset=float(offset), offset_sigma=float(sd[0]) if o.estimate_offset else 0.0,
-        drift=float(drift), drift_sigma=float(sd[1]) if drift_on else 0.0, t0=t0,
+        offset=float(offset), drift=float(drift), t0=t0,
+        offset_sigma=clock.offset_sigma if clock is not None else float(sd[0]) if fit_clock else 0.0,
+        drift_sigma=clock.drift_sigma if clock is not None else float(sd[1]) if drift_fit else 0.0,
         q_bl=np.where(q_bl[:, :1] < 0, -q_bl, q_bl), q_bl_sigma=sd_phi,
         constant_field=c, gyr_bias=np.asarray(bias, float),
         residual_rms=_rms(b0), rotation=rotation,
+        extra={"clock_covariance": cov[:n_clock, :n_clock]} if fit_clock else {},
     )
 

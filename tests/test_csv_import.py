@@ -267,3 +267,23 @@ def test_trunk_only_nine_axis_imu(tmp_path):
     np.testing.assert_allclose(rec.base_gyr[ok], truth.base_gyr[ok], rtol=1e-8, atol=1e-9)
     np.testing.assert_allclose(rec.mag[ok, 0], truth.mag[ok, 0], rtol=1e-8, atol=1e-7)
     np.testing.assert_array_equal(np.isnan(rec.base_gyr[:, 0]), ~ok)
+
+
+def test_board_clock_honest_while_the_magnet_moves_with_the_turns(tmp_path):
+    """Pick and place (condition 3): the hand moves while the trunk turns, so the magnet's field at the board
+    changes in step with the turns. The clock, from the rate law alone, stays within 3 reported sigma (the
+    field values' comparison with the base IMU's magnetometer would pull it 11 ms off, 4.5 of its sigma)."""
+    import dataclasses
+
+    from fgtrack.simulation.exports import write_trial_exports
+    from fgtrack.simulation.sensors import ImuErrorOptions
+
+    d = ImuErrorOptions()
+    imu = dataclasses.replace(d, gyr_noise_density=d.gyr_noise_density / 2, acc_noise_density=d.acc_noise_density / 2)
+    fine = simulate(SimulationOptions(condition=3, seed=0, duration=70.0, rate=240.0, mag_unit="uT", imu=imu))
+    cfg = write_trial_exports(tmp_path, fine, every_base=4, every_board=3, board_offset=1.3)
+    result = import_csv(cfg)
+    a = result.alignments["magnetometers[0]"]
+    error = a.to_base_time(100.0) - (result.recording.time[0] + 1.3)   # board time 100 s: base start + 1.3 s
+    assert abs(error) < 3 * a.offset_sigma, (error, a.offset_sigma)
+    assert a.offset_sigma < 0.01
