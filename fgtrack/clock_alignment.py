@@ -41,7 +41,7 @@ translation through the gradient, alike for all magnetometers, is left out).
 
 Uncertainties are the Gauss-Newton covariance scaled by the residuals' variance
 and their correlation time (the derivative filter makes neighbouring residuals
-correlated), plus the gradient's.
+correlated), plus the spread that the clock (where held) and the gradient bring.
 """
 
 from __future__ import annotations
@@ -123,6 +123,8 @@ class BoardAlignment:
         Of dB/dt, unit of the readings per s.
     rotation : float, rad
         Total trunk rotation the estimate rests on.
+    extra : dict
+        ``clock_covariance``: (offset, drift) covariance where the clock was fitted here.
     """
 
     offset: float
