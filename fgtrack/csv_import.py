@@ -361,7 +361,8 @@ def resample(t: np.ndarray, x: np.ndarray, tq: np.ndarray) -> np.ndarray:
     second: a board at another rate than the IMUs adds little to the magnetometer noise even
     where the magnet's field changes fast. A slope falls back to the interval's chord where a
     neighbour is missing. NaN outside the log, across lost samples and between samples more
-    than 1.5 median periods apart.
+    than 1.5 median periods apart, except at a sample itself (within 0.1 of a period): a
+    device on the base's clock and rate keeps every sample next to a lost one.
     """
     ok = np.all(np.isfinite(x), axis=1)
     t, x = t[ok], x[ok]
@@ -369,7 +370,8 @@ def resample(t: np.ndarray, x: np.ndarray, tq: np.ndarray) -> np.ndarray:
     if t.size < 2:
         return out
     period = float(np.median(np.diff(t)))
-    inside = np.flatnonzero((tq >= t[0]) & (tq <= t[-1]))
+    edge = REGULAR_CLOCK_TOLERANCE * period             # a time at the first or last sample, within rounding
+    inside = np.flatnonzero((tq >= t[0] - edge) & (tq <= t[-1] + edge))
     j = np.clip(np.searchsorted(t, tq[inside], side="right") - 1, 0, t.size - 2)
     h = t[j + 1] - t[j]
     chord = (x[j + 1] - x[j]) / h[:, None]
@@ -383,7 +385,9 @@ def resample(t: np.ndarray, x: np.ndarray, tq: np.ndarray) -> np.ndarray:
     s = (tq[inside] - t[j]) / h
     m0, m1 = slope(j) * h[:, None], slope(j + 1) * h[:, None]
     y = _hermite_rows(s, x[j], m0, x[j + 1], m1)
-    y[h > 1.5 * period] = np.nan
+    # Across a lost sample nothing is filled in, but a time at a sample (within the clocks' rounding) keeps it.
+    at_sample = np.minimum(s, 1.0 - s) * h <= edge
+    y[(h > 1.5 * period) & ~at_sample] = np.nan
     out[inside] = y
     return out
 

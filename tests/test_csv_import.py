@@ -9,7 +9,7 @@ from alignment_errors import axis_errors
 
 from fgtrack.simulation.exports import HMC_UT_PER_COUNT, board_log, xsens_export
 from fgtrack.cli import main
-from fgtrack.csv_import import base_time_grid, import_csv, read_columns
+from fgtrack.csv_import import base_time_grid, import_csv, read_columns, resample
 from fgtrack.errors import InputError
 from fgtrack.recording import read_recording
 from fgtrack.simulation import SimulationOptions, simulate
@@ -190,6 +190,21 @@ def test_board_clock_and_orientation_estimated_on_import(tmp_path, gradient):
                    in line for line in result.report)
     written_sigma = result.recording.setup.sigma["mag_orientation"][1:]
     np.testing.assert_allclose(written_sigma[applied], sigma[applied])
+
+
+def test_resampling_keeps_the_samples_next_to_a_lost_one():
+    """On the base's times (same clock and rate), a lost sample is one NaN row; its neighbours are kept
+    exactly, also with the clocks' rounding; between samples across the gap nothing is filled in."""
+    t = np.arange(20) * 0.01
+    x = np.column_stack([np.sin(t), np.cos(t), t])
+    keep = np.ones(t.size, bool)
+    keep[7] = False
+    got = resample(t[keep] + 3e-5, x[keep], t)
+    assert np.all(np.isnan(got[7]))
+    ok = np.flatnonzero(keep)
+    np.testing.assert_allclose(got[ok], x[ok], atol=1e-4)
+    between = resample(t[keep], x[keep], np.array([0.065, 0.075]))
+    assert np.all(np.isnan(between))
 
 
 def test_xsens_counter_wrap_and_gaps():
