@@ -12,7 +12,8 @@ base IMU's samples:
   given offset and drift, or ``"estimate"``: :func:`fgtrack.clock_alignment.align_board`)
   and interpolated (cubic Hermite) onto the base's times; a base time that falls
   between two samples of the device more than 1.5 of its periods apart, or
-  outside its log, is a NaN row of that device;
+  outside its log, is a NaN row of that device (a time at one of its samples,
+  within the clocks' rounding, keeps it);
 - magnetometer readings are converted to microtesla, calibrated (the setup's
   calibration file, :mod:`fgtrack.mag_calibration`) and written in the setup's unit.
 """
