@@ -20,13 +20,33 @@ about that axis unobservable from this equation; a *reference* magnetometer
 whose frame is known and whose samples are on the IMU's clock (the base IMU's
 own magnetometer) fixes it: in frame b both see the same earth field,
 ``R_bl (B_l - c_l) = R_br (B_r - c_r)``, added as a second block of residuals
-(each block weighted by its own residual RMS). Uncertainties are the Gauss-Newton
-covariance scaled by the residuals' variance and their correlation time (the
-derivative filter makes neighbouring residuals correlated).
+(each block weighted by its own residual RMS). The clock is then taken from the
+rate law alone and held (its uncertainty carried into the other parameters'):
+comparing field values, the second block is pulled by any field that changes in
+step with the turns, such as a magnet on a hand that moves as the trunk turns.
+
+A room's field is not uniform (steel in floors, desks and walls), so
+magnetometers tens of centimetres apart see fields that differ by hundredths of
+a uT, turning with the trunk: ``G_b (r_l - r_r)`` in the second block, with G_b
+the field's gradient in frame b and r_l the magnetometers' positions. A turn about
+one axis cannot tell that term from each magnetometer's rotation about the axis
+(a free gradient, five parameters of a symmetric traceless matrix, leaves those
+rotations several times looser than the effect it would remove), so the fit
+assumes a uniform field and takes the gradient as a *consider* parameter: its
+prior 1-sigma (``AlignmentOptions.gradient_sigma``), propagated through the
+least squares (the residuals are linear in it; G_b = A^T G A with A = R_b0b
+from the gyroscope, and the derivative block's ``R_lb G_b (w x r_l)``), widens
+the reported uncertainty by the bias such a gradient would cause (the trunk's
+translation through the gradient, alike for all magnetometers, is left out).
+
+Uncertainties are the Gauss-Newton covariance scaled by the residuals' variance
+and their correlation time (the derivative filter makes neighbouring residuals
+correlated), plus the spread that the clock (where held) and the gradient bring.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,6 +55,10 @@ from scipy.signal import savgol_filter
 
 from fgtrack.errors import InputError
 from fgtrack.rotations import exp_so3, nearest_rotation, quat_to_rot, rot_to_quat, skew
+
+
+#: The clock's own fit (the rate law alone) searches this many board periods either side of the coarse offset.
+COARSE_REFINE_STEPS = 8
 
 
 @dataclass
@@ -59,6 +83,12 @@ class AlignmentOptions:
         trunk motion (below about 3 Hz).
     min_rotation : float, rad
         The trunk must turn at least this much in total.
+    gradient_sigma : float, 1/m
+        With a reference magnetometer and the magnetometers' positions: the 1-sigma
+        of each of the five components of the room field's gradient, relative to
+        the field's magnitude (0.01/m: 0.5 uT/m in a 50 uT field, a room's field
+        away from steel), whose effect the reported uncertainty includes (see
+        :func:`align_board`). 0: the field taken as uniform.
     """
 
     max_offset: float = 3.0
@@ -68,6 +98,7 @@ class AlignmentOptions:
     drift_min_duration: float = 300.0
     derivative_window: float = 0.15
     min_rotation: float = 1.0
+    gradient_sigma: float = 0.01
 
 
 @dataclass
@@ -92,6 +123,8 @@ class BoardAlignment:
         Of dB/dt, unit of the readings per s.
     rotation : float, rad
         Total trunk rotation the estimate rests on.
+    extra : dict
+        ``clock_covariance``: (offset, drift) covariance where the clock was fitted here.
     """
 
     offset: float
@@ -189,6 +222,22 @@ def _correlation_factor(series: np.ndarray, max_lag: int) -> float:
     return max(1.0, 1.0 + 2.0 * float(np.sum(np.clip(rho, 0.0, None))))
 
 
+def _gyro_attitude(t: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """R_b0b(t) (K, 3, 3) from rates ``w`` (K, 3) in frame b at times ``t``: trapezoidal rates, exact steps."""
+    w = np.where(np.isfinite(w), w, 0.0)
+    steps = exp_so3(0.5 * (w[1:] + w[:-1]) * np.diff(t)[:, None])
+    A = np.empty((t.size, 3, 3))
+    A[0] = np.eye(3)
+    for k, S in enumerate(steps):
+        A[k + 1] = A[k] @ S
+    return A
+
+
+def _gradient_matrix(g: np.ndarray) -> np.ndarray:
+    """The symmetric traceless 3x3 gradient of a source-free field from its five parameters."""
+    return np.array([[g[0], g[1], g[2]], [g[1], g[3], g[4]], [g[2], g[4], -g[0] - g[3]]])
+
+
 def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """R minimising sum |R^T (a_k - mean a) - (b_k - mean b)|^2, i.e. R_lb with a in frame l, b in frame b."""
     H = (a - a.mean(axis=0)).T @ (b - b.mean(axis=0))      # sum a b^T
@@ -197,7 +246,8 @@ def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.ndarray,
                 options: AlignmentOptions | None = None, reference_mag: np.ndarray | None = None,
-                reference_q_bl: np.ndarray | None = None) -> BoardAlignment:
+                reference_q_bl: np.ndarray | None = None, positions: np.ndarray | None = None,
+                reference_position: np.ndarray | None = None) -> BoardAlignment:
     """Estimate the board's clock (offset, drift) and each magnetometer's rotation q_bl.
 
     Parameters
@@ -216,6 +266,11 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
         A reference magnetometer's readings at ``t_gyr`` (same unit as ``mag``).
     reference_q_bl : (4,) array or None
         Its rotation q_br (identity if None).
+    positions : (L, 3) array or None, m
+        The magnetometers' positions in frame b; with ``reference_mag``, the
+        uncertainty includes that of a field gradient (``options.gradient_sigma``).
+    reference_position : (3,) array or None, m
+        The reference magnetometer's position (origin of b if None).
 
     Returns
     -------
@@ -298,12 +353,27 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
         rb = _interp_rows(t_gyr_ref, ref_s, tau + offset0)
         both = np.all(np.isfinite(rb), axis=1)
         R0 = np.array([_kabsch(Bs[both, l], rb[both]) for l in range(L)])
+    clock = None
+    if reference_mag is not None and o.estimate_offset:
+        # The clock from the rate law alone. The reference block compares field values, which a magnet
+        # moving near the board as the trunk turns (a hand reaching while the trunk turns) shifts in step
+        # with the turn, pulling the clock towards the hand's timing; the law's derivatives hold up.
+        clock = align_board(t_gyr, gyr, t_mag, mag, dataclasses.replace(
+            o, offset_guess=offset0, max_offset=COARSE_REFINE_STEPS * dt, gradient_sigma=0.0))
+    fit_clock = o.estimate_offset and clock is None
+    drift_fit = drift_on and fit_clock
+    clock_fixed = [offset0, 0.0] if clock is None else [clock.offset, clock.drift]
     # ---- fine: all parameters, nonlinear least squares
-    n_clock = int(o.estimate_offset) + int(drift_on)
+    n_clock = int(fit_clock) + int(drift_fit)
+    n_ref = 0 if reference_mag is None else 3
+    gradient_on = o.gradient_sigma > 0 and reference_mag is not None and positions is not None
+    if gradient_on:
+        r_l = np.asarray(positions, float).reshape(L, 3)
+        r_lr = r_l - (np.zeros(3) if reference_position is None else np.asarray(reference_position, float))
 
     def unpack(p):
-        offset = p[0] if o.estimate_offset else offset0
-        drift = p[1] if drift_on else 0.0
+        offset = p[0] if fit_clock else clock_fixed[0]
+        drift = p[1] if drift_fit else clock_fixed[1]
         rest = p[n_clock:]
         phi = rest[: 3 * L].reshape(L, 3)
         c = rest[3 * L: 6 * L].reshape(L, 3)
@@ -313,32 +383,37 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
 
     weights = [1.0, 1.0]
 
-    def blocks(p):
+    def blocks(p, G_b=None):
+        """The residual blocks; ``G_b`` (K, 3, 3): a gradient of the field in frame b at each sample."""
         offset, drift, phi, c, bias, c_ref = unpack(p)
         t_base = tau + offset + drift * (tau - t0)
         w = _interp_rows(t_gyr, gyr, t_base) - bias
         R = R0 @ exp_so3(phi)                                              # R_lb Exp(phi): perturbation in frame b
         w_l = np.einsum("lij,kj->kli", R, w)
         r = dB / (1.0 + drift) + np.cross(w_l, Bs - c)
+        if G_b is not None:  # magnetometer l moving through the gradient as the trunk turns, frame l
+            r -= np.einsum("lij,kjm,klm->kli", R, G_b, np.cross(w[:, None, :], r_l[None]))
         r[~np.isfinite(r)] = 0.0                                           # samples outside the IMU's span
         out = [r.reshape(-1)]
         if reference_mag is not None:
             rb = _interp_rows(t_gyr_ref, ref_s, t_base) - c_ref
             a = np.einsum("lji,klj->kli", R, Bs - c) - rb[:, None, :]     # R_bl (B_l - c_l) - (B_r - c_r)
+            if G_b is not None:
+                a -= np.einsum("kij,lj->kli", G_b, r_lr)
             a[~np.isfinite(a)] = 0.0
             out.append(a.reshape(-1))
         return out
 
-    def residual(p):
-        return np.concatenate([w * r for w, r in zip(weights, blocks(p))])
+    def residual(p, G_b=None):
+        return np.concatenate([w * r for w, r in zip(weights, blocks(p, G_b))])
 
     # c_l starts at the least-squares mean of B: a constant field in frame l.
     c_init = np.zeros((L, 3))
-    n_ref = 0 if reference_mag is None else 3
-    field_scale = max(1e-3, 0.01 * np.nanmedian(np.linalg.norm(Bs, axis=-1)))
-    p0 = np.concatenate([[offset0] if o.estimate_offset else [], [0.0] if drift_on else [],
+    field_norm = float(np.nanmedian(np.linalg.norm(Bs, axis=-1)))
+    field_scale = max(1e-3, 0.01 * field_norm)
+    p0 = np.concatenate([[offset0] if fit_clock else [], [0.0] if drift_fit else [],
                          np.zeros(3 * L), c_init.ravel(), np.zeros(3), np.zeros(n_ref)])
-    x_scale = np.concatenate([[1e-3] * int(o.estimate_offset), [1e-5] * int(drift_on), np.full(3 * L, 1e-3),
+    x_scale = np.concatenate([[1e-3] * int(fit_clock), [1e-5] * int(drift_fit), np.full(3 * L, 1e-3),
                               np.full(3 * L, field_scale), np.full(3, 1e-3), np.full(n_ref, field_scale)])
     sol = least_squares(residual, p0, x_scale=x_scale, method="lm")
     if reference_mag is not None:  # weight each block by its residual RMS, then solve again
@@ -354,18 +429,46 @@ def align_board(t_gyr: np.ndarray, gyr: np.ndarray, t_mag: np.ndarray, mag: np.n
     inflation = max(_correlation_factor(b.reshape(-1, 3 * L), 2 * win) for b in blocks(sol.x))
     J = sol.jac
     try:
-        cov = np.linalg.inv(J.T @ J) * var * inflation
+        JtJ_inv = np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:
-        cov = np.full((sol.x.size, sol.x.size), np.inf)
+        JtJ_inv = np.full((sol.x.size, sol.x.size), np.inf)
+    cov = JtJ_inv * var * inflation
+
+    def consider(columns, C):
+        """Add the spread of parameters held fixed: ``columns`` (rows, m) the residuals' change per unit of
+        each, C (m, m) their covariance; the residuals are linear in them over their spread."""
+        S = -JtJ_inv @ (J.T @ columns)
+        return S @ C @ S.T
+
+    finite = np.all(np.isfinite(JtJ_inv))
+    if clock is not None and finite:  # the clock's uncertainty, from its own fit, in the other parameters'
+        C = clock.extra["clock_covariance"]
+        steps = np.sqrt(np.diag(C))
+        cols = []
+        for i, h in enumerate(steps):
+            saved = list(clock_fixed)
+            clock_fixed[i] += h if h > 0 else 1.0
+            cols.append((residual(sol.x) - sol.fun) / (h if h > 0 else 1.0))
+            clock_fixed[:] = saved
+        cov = cov + consider(np.stack(cols, axis=1), C)
+    if gradient_on and finite:
+        # The gradient as a consider parameter: each of its five components of prior 1-sigma sigma_g.
+        sigma_g = o.gradient_sigma * field_norm
+        A = _gyro_attitude(tau, _interp_rows(t_gyr, gyr, tau + offset + drift * (tau - t0)) - bias)
+        J_g = np.stack([residual(sol.x, np.einsum("kji,jm,kmn->kin", A, _gradient_matrix(e), A)) - sol.fun
+                        for e in np.eye(5)], axis=1)                     # per unit of each component
+        cov = cov + consider(J_g, sigma_g**2 * np.eye(5))
     sd = np.sqrt(np.abs(np.diag(cov)))
     sd_phi = sd[n_clock: n_clock + 3 * L].reshape(L, 3)
     q_bl = rot_to_quat(np.swapaxes(R_lb, -1, -2))
     b0 = blocks(sol.x)[0]
     return BoardAlignment(
-        offset=float(offset), offset_sigma=float(sd[0]) if o.estimate_offset else 0.0,
-        drift=float(drift), drift_sigma=float(sd[1]) if drift_on else 0.0, t0=t0,
+        offset=float(offset), drift=float(drift), t0=t0,
+        offset_sigma=clock.offset_sigma if clock is not None else float(sd[0]) if fit_clock else 0.0,
+        drift_sigma=clock.drift_sigma if clock is not None else float(sd[1]) if drift_fit else 0.0,
         q_bl=np.where(q_bl[:, :1] < 0, -q_bl, q_bl), q_bl_sigma=sd_phi,
         constant_field=c, gyr_bias=np.asarray(bias, float),
         residual_rms=_rms(b0), rotation=rotation,
+        extra={"clock_covariance": cov[:n_clock, :n_clock]} if fit_clock else {},
     )
 

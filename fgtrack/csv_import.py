@@ -12,7 +12,8 @@ base IMU's samples:
   given offset and drift, or ``"estimate"``: :func:`fgtrack.clock_alignment.align_board`)
   and interpolated (cubic Hermite) onto the base's times; a base time that falls
   between two samples of the device more than 1.5 of its periods apart, or
-  outside its log, is a NaN row of that device;
+  outside its log, is a NaN row of that device (a time at one of its samples,
+  within the clocks' rounding, keeps it);
 - magnetometer readings are converted to microtesla, calibrated (the setup's
   calibration file, :mod:`fgtrack.mag_calibration`) and written in the setup's unit.
 """
@@ -361,7 +362,8 @@ def resample(t: np.ndarray, x: np.ndarray, tq: np.ndarray) -> np.ndarray:
     second: a board at another rate than the IMUs adds little to the magnetometer noise even
     where the magnet's field changes fast. A slope falls back to the interval's chord where a
     neighbour is missing. NaN outside the log, across lost samples and between samples more
-    than 1.5 median periods apart.
+    than 1.5 median periods apart, except at a sample itself (within 0.1 of a period): a
+    device on the base's clock and rate keeps every sample next to a lost one.
     """
     ok = np.all(np.isfinite(x), axis=1)
     t, x = t[ok], x[ok]
@@ -369,7 +371,8 @@ def resample(t: np.ndarray, x: np.ndarray, tq: np.ndarray) -> np.ndarray:
     if t.size < 2:
         return out
     period = float(np.median(np.diff(t)))
-    inside = np.flatnonzero((tq >= t[0]) & (tq <= t[-1]))
+    edge = REGULAR_CLOCK_TOLERANCE * period             # a time at the first or last sample, within rounding
+    inside = np.flatnonzero((tq >= t[0] - edge) & (tq <= t[-1] + edge))
     j = np.clip(np.searchsorted(t, tq[inside], side="right") - 1, 0, t.size - 2)
     h = t[j + 1] - t[j]
     chord = (x[j + 1] - x[j]) / h[:, None]
@@ -383,7 +386,9 @@ def resample(t: np.ndarray, x: np.ndarray, tq: np.ndarray) -> np.ndarray:
     s = (tq[inside] - t[j]) / h
     m0, m1 = slope(j) * h[:, None], slope(j + 1) * h[:, None]
     y = _hermite_rows(s, x[j], m0, x[j + 1], m1)
-    y[h > 1.5 * period] = np.nan
+    # Across a lost sample nothing is filled in, but a time at a sample (within the clocks' rounding) keeps it.
+    at_sample = np.minimum(s, 1.0 - s) * h <= edge
+    y[(h > 1.5 * period) & ~at_sample] = np.nan
     out[inside] = y
     return out
 
@@ -437,6 +442,7 @@ def import_csv(config_path) -> ImportResult:
     setup = setup_file.setup
     max_gap = top.number("max_gap_s", default=DEFAULT_MAX_GAP_S, positive=True)
     max_offset = top.number("max_clock_offset_s", default=AlignmentOptions().max_offset, positive=True)
+    gradient = top.number("field_gradient_uT_per_m", nonnegative=True)
     base = _device(top.table("base"), "base", ("acc", "gyr", "mag"), setup)
     target_t = top.table("target", required=False)   # absent: a trunk-only recording
     target = None if target_t is None else _device(target_t, "target", ("acc", "gyr"), setup)
@@ -490,8 +496,13 @@ def import_csv(config_path) -> ImportResult:
             # The logs were started within max_clock_offset_s of each other.
             guess = float(base.time[0] - dev.time[0])
             result = align_board(grid, on_grid_base(base.arrays["gyr"]), dev.time, raw,
-                                 AlignmentOptions(max_offset=max_offset, offset_guess=guess), reference_mag=ref,
-                                 reference_q_bl=None if ref_index is None else setup.mag_orientation[ref_index])
+                                 AlignmentOptions(max_offset=max_offset, offset_guess=guess,
+                                                  gradient_sigma=(AlignmentOptions().gradient_sigma if gradient is None
+                                                                  else gradient / setup.earth_field_uT)),
+                                 reference_mag=ref,
+                                 reference_q_bl=None if ref_index is None else setup.mag_orientation[ref_index],
+                                 positions=setup.mag_position[idx],
+                                 reference_position=None if ref_index is None else setup.mag_position[ref_index])
             alignments[dev.name] = result
             t_base = result.to_base_time(dev.time)
             report.append(f"{dev.name}: clock estimated")

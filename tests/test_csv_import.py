@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from alignment_errors import axis_errors
 
 from fgtrack.simulation.exports import HMC_UT_PER_COUNT, board_log, xsens_export
 from fgtrack.cli import main
-from fgtrack.csv_import import base_time_grid, import_csv, read_columns
+from fgtrack.csv_import import base_time_grid, import_csv, read_columns, resample
 from fgtrack.errors import InputError
 from fgtrack.recording import read_recording
 from fgtrack.simulation import SimulationOptions, simulate
@@ -150,9 +151,10 @@ def seated_turning(gradient_uT_per_m):
 
 @pytest.mark.parametrize("gradient", [0.0, 0.3])
 def test_board_clock_and_orientation_estimated_on_import(tmp_path, gradient):
-    """Offset within 2 ms; q_bl within 0.2 deg in a uniform field, within 3 reported sigma in the
-    simulator's default 0.3 uT/m gradient (the magnetometers then see different fields)."""
-    from fgtrack.rotations import quat_angle
+    """Offset within 2 ms; q_bl within 0.2 deg in a uniform field, and in the simulator's default
+    0.3 uT/m gradient (the magnetometers then see different fields) each axis's error within 3
+    reported sigma (which include a gradient's); q_bl applied where its 1-sigma is below the setup's."""
+    from fgtrack.types import setup_sigma
 
     truth = seated_turning(gradient)
     cfg = write_exports(tmp_path, truth, board_clock='"estimate"\norientation = "estimate"')
@@ -164,19 +166,45 @@ def test_board_clock_and_orientation_estimated_on_import(tmp_path, gradient):
         written = tomllib.loads(out.read_text())["magnetometers_0"]
         assert written["offset"] == pytest.approx(result.alignments["magnetometers[0]"].offset, abs=1e-9)
         assert np.shape(written["q_bl"]) == (3, 4)
-    assert any("q_bl estimated, applied" in line for line in result.report)
+        # Declared uniform, the room's field adds nothing to q_bl's 1-sigma; the estimate is the same.
+        cfg.write_text("field_gradient_uT_per_m = 0\n" + cfg.read_text())
+        uniform = import_csv(cfg).alignments["magnetometers[0]"]
+        np.testing.assert_allclose(uniform.q_bl, result.alignments["magnetometers[0]"].q_bl, atol=1e-9)
+        assert np.all(uniform.q_bl_sigma <= result.alignments["magnetometers[0]"].q_bl_sigma)
+        assert np.any(uniform.q_bl_sigma < 0.5 * result.alignments["magnetometers[0]"].q_bl_sigma)
     a = result.alignments["magnetometers[0]"]
     error = a.to_base_time(BOARD0) - (BASE0 + BOARD_OFFSET)
     assert abs(error) < 2e-3 and abs(error) < 3 * a.offset_sigma
-    err = np.rad2deg(quat_angle(result.recording.setup.mag_orientation[1:],
-                                truth.reference.setup.mag_orientation[1:]))
-    sigma = np.rad2deg(np.linalg.norm(a.q_bl_sigma, axis=1))
-    assert np.all(err < 3 * sigma), (err, sigma)
+    err = np.abs(axis_errors(a.q_bl, truth.reference.setup.mag_orientation[1:]))
+    assert np.all(err < 3 * a.q_bl_sigma), (np.rad2deg(err), np.rad2deg(a.q_bl_sigma))
     if gradient == 0.0:
-        assert np.all(err < 0.2), err
-    # The alignment's uncertainty is written as the setup's orientation sigma.
-    np.testing.assert_allclose(result.recording.setup.sigma["mag_orientation"][1:],
-                               np.linalg.norm(a.q_bl_sigma, axis=1))
+        assert np.all(np.rad2deg(np.linalg.norm(err, axis=1)) < 0.2), np.rad2deg(err)
+    # Applied where better determined than the setup has it, its 1-sigma then the setup's orientation sigma.
+    sigma = np.linalg.norm(a.q_bl_sigma, axis=1)
+    applied = sigma < setup_sigma(truth.setup, "mag_orientation")
+    assert np.any(applied)
+    for l in range(3):
+        q = result.recording.setup.mag_orientation[1 + l]
+        np.testing.assert_allclose(q, a.q_bl[l] if applied[l] else truth.setup.mag_orientation[1 + l])
+        assert any(f"magnetometer {1 + l}: q_bl " + ("estimated, applied" if applied[l] else "kept from the setup")
+                   in line for line in result.report)
+    written_sigma = result.recording.setup.sigma["mag_orientation"][1:]
+    np.testing.assert_allclose(written_sigma[applied], sigma[applied])
+
+
+def test_resampling_keeps_the_samples_next_to_a_lost_one():
+    """On the base's times (same clock and rate), a lost sample is one NaN row; its neighbours are kept
+    exactly, also with the clocks' rounding; between samples across the gap nothing is filled in."""
+    t = np.arange(20) * 0.01
+    x = np.column_stack([np.sin(t), np.cos(t), t])
+    keep = np.ones(t.size, bool)
+    keep[7] = False
+    got = resample(t[keep] + 3e-5, x[keep], t)
+    assert np.all(np.isnan(got[7]))
+    ok = np.flatnonzero(keep)
+    np.testing.assert_allclose(got[ok], x[ok], atol=1e-4)
+    between = resample(t[keep], x[keep], np.array([0.065, 0.075]))
+    assert np.all(np.isnan(between))
 
 
 def test_xsens_counter_wrap_and_gaps():
@@ -197,6 +225,7 @@ def test_xsens_counter_wrap_and_gaps():
     (lambda c: c.replace("[target]", "[targett]"), r"import.toml: targett: unknown key"),
     (lambda c: c.replace('comment = "//"\n', "", 1), r"trunk.txt: line 1: no column"),
     (lambda c: c + "\nmax_gap = 3\n", r"magnetometers\[0\].max_gap: unknown key"),
+    (lambda c: "field_gradient_uT_per_m = -0.5\n" + c, r"import.toml: field_gradient_uT_per_m: -0.5, expected a non-negative"),
     (lambda c: c.replace("wrap = 4294967296 }", "wrap = 4294967296, unit = \"s\" }", 1),
      r"base.time.unit: unknown key"),
     (lambda c: c.replace("[[magnetometers]]", "[[magnetometers]]\norientation = \"estimate\""),
@@ -253,3 +282,23 @@ def test_trunk_only_nine_axis_imu(tmp_path):
     np.testing.assert_allclose(rec.base_gyr[ok], truth.base_gyr[ok], rtol=1e-8, atol=1e-9)
     np.testing.assert_allclose(rec.mag[ok, 0], truth.mag[ok, 0], rtol=1e-8, atol=1e-7)
     np.testing.assert_array_equal(np.isnan(rec.base_gyr[:, 0]), ~ok)
+
+
+def test_board_clock_honest_while_the_magnet_moves_with_the_turns(tmp_path):
+    """Pick and place (condition 3): the hand moves while the trunk turns, so the magnet's field at the board
+    changes in step with the turns. The clock, from the rate law alone, stays within 3 reported sigma (the
+    field values' comparison with the base IMU's magnetometer would pull it 11 ms off, 4.5 of its sigma)."""
+    import dataclasses
+
+    from fgtrack.simulation.exports import write_trial_exports
+    from fgtrack.simulation.sensors import ImuErrorOptions
+
+    d = ImuErrorOptions()
+    imu = dataclasses.replace(d, gyr_noise_density=d.gyr_noise_density / 2, acc_noise_density=d.acc_noise_density / 2)
+    fine = simulate(SimulationOptions(condition=3, seed=0, duration=70.0, rate=240.0, mag_unit="uT", imu=imu))
+    cfg = write_trial_exports(tmp_path, fine, every_base=4, every_board=3, board_offset=1.3)
+    result = import_csv(cfg)
+    a = result.alignments["magnetometers[0]"]
+    error = a.to_base_time(100.0) - (result.recording.time[0] + 1.3)   # board time 100 s: base start + 1.3 s
+    assert abs(error) < 3 * a.offset_sigma, (error, a.offset_sigma)
+    assert a.offset_sigma < 0.01
