@@ -14,6 +14,7 @@ import numpy as np
 
 from fgtrack.ekf.correction import hold_if_lost, measurement_update
 from fgtrack.ekf.inputs import prepare_inputs
+from fgtrack.ekf.loop import calibration_departed
 from fgtrack.ekf.layout import B_G, BA_T, BG_B, BG_T, P_TB, TH_BT, TH_GB, V_TB, StateLayout, calibration_prior
 from fgtrack.ekf.options import EkfOptions
 from fgtrack.ekf.propagator import propagate
@@ -67,8 +68,15 @@ class ErrorStateEkf:
         self.layout = StateLayout(self.L, options.calibrate)
         self.inputs = prepare_inputs(rec, options, self.unit_per_uT)
         self._params = MagneticParams.from_setup(rec.setup)
+        cal_prior = cal_sigma = None
+        if self.layout.calibrate:
+            cal_prior = np.concatenate([self._params.calibration.ravel(), [self._params.moment_scale]])
+            cal_sigma = calibration_prior(rec.setup)
+            if not options.estimate_moment_scale:
+                cal_sigma[-1] = 0.0
         self.model = make_model(self.layout, options, rec.setup, self._params, self.volume, self.unit_per_uT,
-                                self._lost_variance())
+                                self._lost_variance(), cal_prior, cal_sigma)
+        self.n_calibration_restarts = 0
         self.state = new_state(self.model)
         self.bank = None
         self.n_gap_resets = 0
@@ -176,6 +184,7 @@ class ErrorStateEkf:
         # Without a fix the magnet is located when it shows (with too few axes for one sample,
         # over a window: fgtrack.acquisition).
         self.lost = not st.magnet_found
+        self.earth_field_trusted = st.magnet_found
         self.last_attempt = NEVER
         self.p_hold = st.p_tb
         x = self.x
@@ -222,6 +231,7 @@ class ErrorStateEkf:
             x[B_G] = B_g
         self.R_bt, self.R_gb = R_bt, R_gb
         self.lost = False
+        self.earth_field_trusted = True
         for sl in (P_TB, TH_BT):
             P[sl, :] = 0.0
             P[:, sl] = 0.0
@@ -320,6 +330,8 @@ class ErrorStateEkf:
             self.gap_pending_t = True
         if (self.gap_pending_b or self.gap_pending_t) and d.mag_any[k]:
             recovery.reset_after_gap(self, k)
+        if not self.lost and calibration_departed(self.model, self.state):
+            recovery.restart_calibration(self, k)
         if d.visible[k] and (self.lost or 2 * self.n_rejecting > self.L):
             recovery.try_reacquire(self, k)
         if self.bank is not None and self._step_bank(k):

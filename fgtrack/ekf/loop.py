@@ -58,9 +58,25 @@ def record(model, s, out, k):
 
 
 @njit
+def calibration_departed(model, s):
+    """Whether a calibration state is more than ``model.cal_limit`` prior sigmas from its prior value
+    (``GateOptions.calibration_limit``; two or more magnetometers)."""
+    if not model.calibrate or model.n_mag < 2:
+        return False
+    c0 = model.cal0
+    for i in range(model.cal_prior.shape[0]):
+        sig = model.cal_sigma[i]
+        if sig > 0.0 and abs(s.x[c0 + i] - model.cal_prior[i]) > model.cal_limit * sig:
+            return True
+    return False
+
+
+@njit
 def needs_python(model, data, s, k):
     """Whether sample k's update has an event only the Python side handles (module docstring)."""
     f = s.flags
+    if f[F_LOST] == 0 and calibration_departed(model, s):
+        return True
     if f[F_BANK] != 0 or f[F_PENDING_B] != 0 or f[F_PENDING_T] != 0 or data.gap_end_b[k] or data.gap_end_t[k]:
         return True
     return (data.visible[k] and (f[F_LOST] != 0 or 2 * f[F_N_REJECTING] > model.n_mag)

@@ -12,7 +12,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fgtrack import acquisition
-from fgtrack.initialization import PoseFit, earth_field_b, pose_covariance, solve_pose_fit, tilt_rotation
+from fgtrack.ekf.layout import B_G, TH_GB
+from fgtrack.initialization import PoseFit, earth_field_b, heading_from_field, pose_covariance, solve_pose_fit, tilt_rotation
 
 _UP = np.array([0.0, 0.0, 1.0])
 
@@ -36,8 +37,12 @@ def try_reacquire(ekf, k: int) -> None:
     B_b = ekf.earth_field_b()
     R_gt = ekf.R_gb @ ekf.R_bt
     n_valid = int(np.count_nonzero(valid))
+    # An earth field learned without a fix on the magnet holds the part of a far magnet's field
+    # that is the same at every magnetometer: fitted afresh with the pose where the axes allow.
+    free_field = not ekf.earth_field_trusted and n_valid >= 8
     fit = PoseFit(y, valid, ekf.R_gb.copy(), R_gt, ekf.params, o.noise, ekf.unit_per_uT, fit_heading=n_valid >= 6,
-                  B_b=B_b, orientation_sigma=ekf.tilt_sigma(R_gt.T @ _UP), **inp.saturation(k))
+                  B_b=None if free_field else B_b, orientation_sigma=ekf.tilt_sigma(R_gt.T @ _UP),
+                  **inp.saturation(k))
     if n_valid < 6:
         # One sample cannot locate the magnet: over a window, by a bank of copies.
         if ekf.bank is None:
@@ -51,8 +56,62 @@ def try_reacquire(ekf, k: int) -> None:
         cost_now = np.sum(((y - y_now) / sig[:, None])[valid] ** 2)
         if cost_now <= 2.0 * res.cost + 10.0:
             return
+    if free_field:
+        restart_earth_field(ekf, res.B_b)
     ekf.reset_pose(res.p_tb, res.R_bt, pose_covariance(res.cov_pose, o.init))
     ekf.lost = False
+    ekf.earth_field_trusted = True
+
+
+def restart_earth_field(ekf, B_b: np.ndarray) -> None:
+    """Restart the earth field and the trunk's heading from the field ``B_b`` in frame b (a pose fit's).
+
+    The trunk keeps its inclination; its heading and ``B_g`` are the
+    start's (:func:`fgtrack.initialization.heading_from_field`), with the
+    start's covariances, uncorrelated with the rest.
+    """
+    o = ekf.options.init
+    R_gb, B_g = heading_from_field(ekf.R_gb, B_b)
+    ekf.reset_orientation_gb(R_gb, o.sigma_angle**2)
+    ekf.x[B_G] = B_g
+    P = ekf.P
+    P[B_G, :] = 0.0
+    P[:, B_G] = 0.0
+    sB = o.sigma_earth_field * float(np.linalg.norm(B_g))
+    P[B_G.start, B_G.start] = P[B_G.stop - 1, B_G.stop - 1] = sB**2       # not the gauge (y)
+
+
+def restart_calibration(ekf, k: int) -> None:
+    """Forget a fix that the calibration has absorbed: calibration back to its prior, the pose lost.
+
+    A calibration state far outside its prior (``GateOptions.calibration_limit``
+    prior sigmas; the magnet's moment known to a few per cent, the maps to
+    their build tolerances) is no calibration: it is a wrong pose that the
+    states most free to explain it took up. The maps and the moment scale
+    restart at their priors, uncorrelated, and the magnet is located afresh
+    (:func:`try_reacquire`), the earth field with it where the axes allow.
+    After ``GateOptions.calibration_restarts`` restarts the check is off: a
+    calibration that keeps leaving its prior says the setup's sigmas are
+    too small, not that the fixes are wrong.
+    """
+    lay, m = ekf.layout, ekf.model
+    ekf.n_calibration_restarts += 1
+    if ekf.n_calibration_restarts >= ekf.options.gates.calibration_restarts:
+        ekf.model = m._replace(cal_limit=np.inf)
+    c = np.arange(lay.cal.start, lay.n)
+    ekf.x[c] = m.cal_prior
+    P = ekf.P
+    P[c, :] = 0.0
+    P[:, c] = 0.0
+    P[c, c] = m.cal_sigma**2
+    o = ekf.options.init
+    cov = np.diag([o.sigma_position_lost**2] * 3 + [o.sigma_relative_heading_lost**2] * 3)
+    ekf.reset_pose(ekf.p.copy(), ekf.R_bt.copy(), cov)
+    ekf.lost = True
+    ekf.earth_field_trusted = False
+    ekf.last_attempt = -(10**9)
+    ekf.bank = None
+    ekf.p_hold = ekf.p
 
 
 def trunk_orientation(up_g: np.ndarray, B_g: np.ndarray, f_b: np.ndarray, B_b: np.ndarray,
@@ -123,9 +182,10 @@ def reset_after_gap(ekf, k: int) -> None:
         cov[3:, 3:] += sig_t**2 * np.eye(3)
         ekf.reset_pose(res.p_tb, res.R_bt, cov)
         ekf.lost = False
-    elif n_valid < 6 and not ekf.lost:
-        # One sample leaves a family of poses (fgtrack.acquisition): the coasted pose, its
-        # covariance grown over the gap, is the better start; a bank takes over if it is wrong.
+    elif not ekf.lost:
+        # No fit (one sample leaves a family of poses with one magnetometer, or a far magnet shows
+        # too weakly): the coasted pose, its covariance grown over the gap, is the better start;
+        # the gates and the re-acquisition (a bank with one magnetometer) take over if it is wrong.
         pass
     else:
         cov = np.diag([o.init.sigma_position_lost**2] * 3 + [o.init.sigma_relative_heading_lost**2] * 3)

@@ -82,11 +82,12 @@ def _run(ekf: ErrorStateEkf, rec: Recording, progress=None) -> Estimate:
     """
     n, L, nx = rec.n, ekf.L, ekf.layout.n
     out = _outputs(ekf, n)
-    model, data, state = ekf.model, ekf.inputs.data, ekf.state
+    data, state = ekf.inputs.data, ekf.state
     k = 0
     while k < n:
         # in stretches, so that a progress report sees the filter move
         stop = min(n, k + PROGRESS_STRIDE) if progress is not None else n
+        model = ekf.model                # its calibration check may be switched off on the way
         k_next = run_until_event(model, data, ekf.state, out, k, stop)
         if k_next == stop:
             if progress is not None:

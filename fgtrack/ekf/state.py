@@ -68,6 +68,9 @@ class Model(NamedTuple):
     magnet_position: np.ndarray
     field_scale: float
     step_bias: np.ndarray     # (U_COLS,) state entries subtracted from an input row (biases; else an angle slot, 0)
+    cal_prior: np.ndarray     # (n - cal0,) the calibration states' prior values
+    cal_sigma: np.ndarray     # (n - cal0,) and 1-sigma
+    cal_limit: float          # a calibration state this many prior sigmas from its prior: the fix is wrong
 
 
 class State(NamedTuple):
@@ -111,7 +114,7 @@ class Work(NamedTuple):
 
 
 def make_model(layout: StateLayout, options: EkfOptions, setup, params: MagneticParams, volume,
-               unit_per_uT: float, lost_var: float) -> Model:
+               unit_per_uT: float, lost_var: float, cal_prior=None, cal_sigma=None) -> Model:
     """The :class:`Model` of a filter on ``setup`` with ``options``."""
     nz, g = options.noise, options.gates
     L = layout.n_mag
@@ -146,6 +149,9 @@ def make_model(layout: StateLayout, options: EkfOptions, setup, params: Magnetic
         m_t=np.ascontiguousarray(params.magnet_rotation @ params.magnet_moment, dtype=float),
         magnet_position=np.asarray(params.magnet_position, dtype=float).copy(), field_scale=float(params.field_scale),
         step_bias=step_bias.astype(np.int64),
+        cal_prior=np.zeros(0) if cal_prior is None else np.asarray(cal_prior, dtype=float).copy(),
+        cal_sigma=np.zeros(0) if cal_sigma is None else np.asarray(cal_sigma, dtype=float).copy(),
+        cal_limit=float(options.gates.calibration_limit),
     )
 
 
