@@ -587,3 +587,60 @@ def test_trunk_orientation_covariance_is_consistent_while_the_trunk_rests():
     correlated = dataclasses.replace(EkfOptions().accelerometer, still_correlation_time=0.25)
     assert nees_gb(run_ekf(rec, EkfOptions(accelerometer=correlated))) <= chi2.ppf(0.999, 3)
     assert nees_gb(run_ekf(rec)) > chi2.ppf(0.999, 3)
+
+
+def _run_to(rec, k_end, options=None):
+    ekf = ErrorStateEkf(rec, options or EkfOptions())
+    for k in range(k_end + 1):
+        if k:
+            ekf.propagate(k)
+        ekf.update(k)
+    return ekf
+
+
+def test_a_calibration_far_outside_its_prior_is_restarted_and_the_magnet_relocated(realistic):
+    # A wrong fix absorbed by the moment scale (8 prior sigmas low, the pose 5 cm off): the next sample
+    # puts the calibration back at its prior and locates the magnet afresh.
+    rec = realistic[1]
+    k = 600
+    ekf = _run_to(rec, k)
+    lay, sigma = ekf.layout, ekf.model.cal_sigma
+    prior = ekf.model.cal_prior
+    ms = lay.moment_scale.start
+    ekf.x[ms] = prior[-1] - 8.0 * sigma[-1]
+    ekf.x[P_TB] += np.array([0.05, 0.0, 0.0])
+    ekf.propagate(k + 1)
+    ekf.update(k + 1)
+    assert ekf.n_calibration_restarts == 1 and not ekf.lost
+    assert abs(ekf.x[ms] - prior[-1]) < sigma[-1]
+    assert np.linalg.norm(ekf.x[P_TB] - rec.reference.p_tb[k + 1]) < 0.015
+    # the check off: the same state keeps its absorbed calibration
+    off = _run_to(rec, k, EkfOptions(gates=dataclasses.replace(EkfOptions().gates, calibration_limit=np.inf)))
+    off.x[ms] = prior[-1] - 8.0 * sigma[-1]
+    off.propagate(k + 1)
+    off.update(k + 1)
+    assert off.n_calibration_restarts == 0 and abs(off.x[ms] - prior[-1]) > 7.0 * sigma[-1]
+
+
+def test_an_earth_field_learned_without_a_fix_is_refitted_with_the_first_fix(realistic):
+    # A far magnet's field, nearly the same at every magnetometer, taken up by the earth field of a filter
+    # without a fix: the re-acquisition fits the field with the pose instead of trusting it.
+    from fgtrack.ekf import recovery
+
+    rec = realistic[1]
+    k = 600
+    results = {}
+    for trusted in (False, True):
+        ekf = _run_to(rec, k)
+        B_b = ekf.earth_field_b()
+        offset = 0.05 * np.linalg.norm(B_b) * np.array([0.6, -0.8, 0.0])
+        ekf.x[B_G] = ekf.R_gb @ (B_b + offset)
+        ekf.x[B_G.start + 1] = 0.0
+        ekf.lost, ekf.earth_field_trusted, ekf.last_attempt = True, trusted, -(10**9)
+        recovery.try_reacquire(ekf, k)
+        results[trusted] = (np.linalg.norm(ekf.x[P_TB] - rec.reference.p_tb[k]),
+                            np.linalg.norm(ekf.earth_field_b() - B_b) / np.linalg.norm(offset), ekf)
+    err, field_left, ekf = results[False]
+    assert not ekf.lost and ekf.earth_field_trusted
+    assert err < 0.01 and field_left < 0.3, results
+    assert results[True][1] > 0.8, results          # trusted, the field keeps the offset

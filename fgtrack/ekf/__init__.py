@@ -31,6 +31,13 @@ it when a big error has the gates rejecting most magnetometers. With fewer
 than 6 valid axes (one magnetometer) one sample leaves a family of poses: the
 filter then runs a copy of itself from each and adopts the one that keeps
 explaining the readings over the following samples (:mod:`fgtrack.acquisition`).
+An earth field learned before any fix holds the part of a far magnet's field
+that is the same at every magnetometer, so the first fix refits it with the
+pose (three or more magnetometers) and restarts the trunk's heading from it.
+With two or more magnetometers a calibration state far outside its prior
+(``GateOptions.calibration_limit`` prior sigmas) is taken for a wrong fix the
+calibration has absorbed: the calibration restarts at its prior and the
+magnet is located afresh (:func:`fgtrack.ekf.recovery.restart_calibration`).
 When the first samples give a fix, for ``InitOptions.calibration_hold_s``
 (default 0: not at all) the calibration maps and the moment scale are consider states (a Schmidt update: their uncertainty enters
 every gain, their values and variances stay at the prior), so that an error of

@@ -133,8 +133,9 @@ class GateOptions:
         covariance minus the posterior's), so 6 sigma is a margin over the
         setup's stated uncertainties, not a tuned value. With one magnetometer
         the check is off: re-locating the magnet there takes a bank of
-        hypotheses over seconds of motion, which costs more than the absorbed
-        fix it would replace (measured on the independent check).
+        hypotheses over seconds of motion, which cost more than the absorbed
+        fix it replaced (the one single-magnetometer trial of the independent
+        check where it fired went from 27.5 to 77 mm).
     calibration_restarts : int
         After this many restarts the check is off for the rest of the recording
         (a calibration that keeps leaving its prior says the setup's sigmas are
