@@ -127,6 +127,12 @@ class InitOptions:
     acquisition_nis_mean : float
         The adopted copy's mean capped NIS per axis must not exceed this
         (a consistent copy's is about 1).
+    refit_earth_field : bool
+        The filter's first fix after a start without one fits the earth field
+        with the pose (three or more magnetometers) and restarts the trunk's
+        heading from it (:func:`fgtrack.ekf.recovery.restart_earth_field`): the
+        field learned without a fix holds the part of a far magnet's field that
+        is the same at every magnetometer.
     calibration_hold_s : float, s
         When the first samples locate the magnet, the filter holds the
         magnetometers' calibration maps and the moment scale at their priors
@@ -166,6 +172,7 @@ class InitOptions:
     acquisition_nis_mean: float = 3.0
     acquisition_snr: float = 5.0
     acquisition_earth_floor: float = 0.05
+    refit_earth_field: bool = True
     calibration_hold_s: float = 0.0
 
 

@@ -612,6 +612,7 @@ def test_a_calibration_far_outside_its_prior_is_restarted_and_the_magnet_relocat
     ekf.propagate(k + 1)
     ekf.update(k + 1)
     assert ekf.n_calibration_restarts == 1 and not ekf.lost
+    assert run_ekf(rec).attrs["calibration_restarts"] == 0
     assert abs(ekf.x[ms] - prior[-1]) < sigma[-1]
     assert np.linalg.norm(ekf.x[P_TB] - rec.reference.p_tb[k + 1]) < 0.015
     # the check off: the same state keeps its absorbed calibration

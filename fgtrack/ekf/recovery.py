@@ -39,7 +39,7 @@ def try_reacquire(ekf, k: int) -> None:
     n_valid = int(np.count_nonzero(valid))
     # An earth field learned without a fix on the magnet holds the part of a far magnet's field
     # that is the same at every magnetometer: fitted afresh with the pose where the axes allow.
-    free_field = not ekf.earth_field_trusted and n_valid >= 8
+    free_field = o.init.refit_earth_field and not ekf.earth_field_trusted and n_valid >= 8
     fit = PoseFit(y, valid, ekf.R_gb.copy(), R_gt, ekf.params, o.noise, ekf.unit_per_uT, fit_heading=n_valid >= 6,
                   B_b=None if free_field else B_b, orientation_sigma=ekf.tilt_sigma(R_gt.T @ _UP),
                   **inp.saturation(k))

@@ -44,7 +44,11 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None, progress=No
         located; the position is then held);
         ``visible`` (N,) int8 (the magnet's field showed in the readings); with ``calibrate``,
         ``calibration/mag_gain`` (L, 3, 3) and ``calibration/moment_scale`` () at the last sample,
-        and ``moment_scale_series`` (N,).
+        and ``moment_scale_series`` (N,). ``attrs``: ``kinematics``,
+        ``magnet_found_at_start`` (0/1), ``calibration_restarts`` (how often a
+        calibration far outside its prior was restarted and the magnet located
+        afresh, :func:`fgtrack.ekf.recovery.restart_calibration`),
+        ``mag_noise_uT_max``, ``magnetometers``.
 
     Raises
     ------
@@ -129,6 +133,7 @@ def _run(ekf: ErrorStateEkf, rec: Recording, progress=None) -> Estimate:
         q_bt=rot_to_quat(out.R[:, 0]), q_gb=rot_to_quat(out.R[:, 1]), method="ekf",
         earth_field=x[:, col["B_g"]], cov_p_tb=cov_p, extra=extra,
         attrs={"kinematics": ekf.options.kinematics, "magnet_found_at_start": int(ekf.init.magnet_found),
+               "calibration_restarts": int(ekf.n_calibration_restarts),
                "mag_noise_uT_max": float(np.sqrt(floor_max)) / ekf.unit_per_uT,
                "magnetometers": ",".join(str(m) for m in (ekf.options.magnetometers or range(rec.setup.n_mag)))},
     )
