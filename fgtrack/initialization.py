@@ -127,6 +127,10 @@ class InitOptions:
     acquisition_nis_mean : float
         The adopted copy's mean capped NIS per axis must not exceed this
         (a consistent copy's is about 1).
+    correlate_calibration : bool
+        A filter started from a fit gives the pose the fit's dependence on the
+        calibration it assumed, as covariance with the calibration states
+        (:meth:`fgtrack.ekf.ErrorStateEkf.correlate_pose_with_calibration`).
     refit_earth_field : bool
         The filter's first fix after a start without one fits the earth field
         with the pose (three or more magnetometers) and restarts the trunk's
@@ -172,6 +176,7 @@ class InitOptions:
     acquisition_nis_mean: float = 3.0
     acquisition_snr: float = 5.0
     acquisition_earth_floor: float = 0.05
+    correlate_calibration: bool = True
     refit_earth_field: bool = True
     calibration_hold_s: float = 0.0
 
@@ -196,6 +201,9 @@ class InitialState:
         Initial 1-sigma of B_g's x and z components, relative to its norm.
     cov_gb : (3, 3) array, rad^2
         Covariance of R_gb's error angle.
+    pose_per_calibration : (6, 9 L + 1) array or None
+        The fit's error in ``(p_tb, dtheta_bt)`` per error of the calibration
+        it assumed (:attr:`FitResult.pose_per_calibration`); None without a fit.
     """
 
     p_tb: np.ndarray
@@ -209,6 +217,7 @@ class InitialState:
     sigma_velocity: float
     sigma_earth_field: float = InitOptions.sigma_earth_field
     cov_gb: np.ndarray = None
+    pose_per_calibration: np.ndarray | None = None
 
     def __post_init__(self):
         if self.cov_gb is None:
@@ -438,6 +447,11 @@ class FitResult:
         Covariance of ``(p_tb, dtheta_bt)`` (before the floors of :func:`pose_covariance`).
     magnet_field : float
         Predicted magnet field at the nearest magnetometer, unit of /mag.
+    pose_per_calibration : (6, 9 L + 1) array
+        ``d (p_tb, dtheta_bt)_fit / d c``: how the solution moves with an error
+        of the calibration the fit assumes, ``c`` = the maps ``A_l`` (row-major,
+        magnetometer by magnetometer) and the moment scale, in the order of the
+        filter's calibration states (:func:`calibration_sensitivity`).
     """
 
     p_tb: np.ndarray
@@ -448,6 +462,7 @@ class FitResult:
     dof: int
     cov_pose: np.ndarray
     magnet_field: float
+    pose_per_calibration: np.ndarray | None = None
 
     def found(self, options: "InitOptions") -> bool:
         """Whether the magnet shows clearly and the fit is good enough to trust."""
@@ -585,7 +600,47 @@ def solve_pose_fit(fit: PoseFit, options: InitOptions | None = None) -> FitResul
     return FitResult(p_tb=p.copy(), R_bt=fit.relative_rotation(dpsi), B_b=np.array(B_b, dtype=float),
                      cost=float(cost), cost_without_magnet=_cost_without_magnet(fit),
                      dof=n_obs - fit.n_unknowns, cov_pose=G @ cov @ G.T,
-                     magnet_field=float(np.max(np.linalg.norm((y - earth)[fit.valid.any(axis=1)], axis=-1))))
+                     magnet_field=float(np.max(np.linalg.norm((y - earth)[fit.valid.any(axis=1)], axis=-1))),
+                     pose_per_calibration=G @ calibration_sensitivity(fit, x, cov))
+
+
+def calibration_sensitivity(fit: PoseFit, x: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """How a fit's solution moves with an error of the calibration it assumes, (n_unknowns, 9 L + 1).
+
+    The fit takes the setup's maps ``A_l`` and moment scale as exact; their
+    error ``dc`` moves the weighted least-squares solution by
+    ``(J^T J)^-1 J^T J_c dc`` (``J``, ``J_c`` the weighted Jacobians of the
+    readings w.r.t. the unknowns and the calibration,
+    :func:`fgtrack.models.magnetic.magnetometer_model`). A filter started
+    from the fit carries this as the pose's covariance with its calibration
+    states, so that what it learns of the calibration corrects the pose.
+
+    Parameters
+    ----------
+    fit : PoseFit
+    x : (n_unknowns,) array
+        The solution.
+    cov : (n_unknowns, n_unknowns) array
+        Its covariance ``(J^T J)^-1`` (a pseudo-inverse where the data leave a direction free).
+
+    Returns
+    -------
+    (n_unknowns, 9 L + 1) array
+        Columns: ``A_l[i, j]`` at ``9 l + 3 i + j``, then the moment scale; units of the unknowns
+        (m, rad, unit of /mag) per unit of the calibration entry.
+    """
+    p, dpsi, B_b = fit.unpack(x)
+    _, _, sig = fit.predict(p, dpsi, B_b)
+    weights = np.broadcast_to((1.0 / sig)[:, None], fit.y.shape)
+    _, jac = magnetometer_model(p, fit.relative_rotation(dpsi), np.eye(3), B_b, fit.params, jacobians=True)
+    L = fit.params.n_mag
+    J_c = np.zeros((L, 3, 9 * L + 1))
+    for l in range(L):
+        J_c[l, :, 9 * l:9 * l + 9] = jac.calibration[l]
+    J_c[:, :, -1] = jac.moment_scale[..., 0]
+    J_c = (J_c * weights[..., None])[fit.valid]
+    J_x = -_jacobian(x, fit, weights)[: J_c.shape[0]]           # d y / d x, weighted (censored rows left out)
+    return cov @ J_x.T @ J_c
 
 
 def _cost_without_magnet(fit: PoseFit) -> float:
@@ -665,7 +720,7 @@ def initial_state(acc_b, acc_t, mag, params: MagneticParams, noise: NoiseParamet
         R_gb, B_g = heading_from_field(R_tilt_b, res.B_b)
         return InitialState(res.p_tb, np.zeros(3), res.R_bt, R_gb, B_g, True, res.cost,
                             pose_covariance(res.cov_pose, options), sigma_v, options.sigma_earth_field,
-                            options.sigma_angle**2 * np.eye(3))
+                            options.sigma_angle**2 * np.eye(3), res.pose_per_calibration)
     # The paper's start: zero position, large covariance; hand heading aligned with the trunk.
     use = np.all(valid, axis=1)
     B_b = earth_field_b(y, params, use) if use.any() else earth_field_b_axes(np.where(valid, y, np.nan), params)

@@ -645,3 +645,58 @@ def test_an_earth_field_learned_without_a_fix_is_refitted_with_the_first_fix(rea
     assert not ekf.lost and ekf.earth_field_trusted
     assert err < 0.01 and field_left < 0.3, results
     assert results[True][1] > 0.8, results          # trusted, the field keeps the offset
+
+
+def test_fit_sensitivity_to_the_calibration_matches_refits():
+    # FitResult.pose_per_calibration = d pose_fit / d (calibration error): fitting the same readings with a
+    # calibration assumed off by d moves the solution by -D d (first order).
+    import copy
+
+    from fgtrack.initialization import PoseFit, solve_pose_fit, tilt_rotation
+
+    rec = simulate(SimulationOptions(condition=3, seed=0, duration=2.0, ideal=True))
+    params = MagneticParams.from_setup(rec.setup)
+    y, valid = rec.mag[0], np.isfinite(rec.mag[0])
+
+    def fit(pr):
+        f = PoseFit(y, valid, tilt_rotation(rec.base_acc[0]), tilt_rotation(rec.target_acc[0]), pr,
+                    NoiseParameters(), 1.0)
+        return solve_pose_fit(f, InitOptions())
+
+    r0 = fit(params)
+    D = r0.pose_per_calibration
+    assert D.shape == (6, 9 * rec.setup.n_mag + 1)
+    for idx, d in [(-1, 0.02), (0, 0.004), (13, 0.004), (35, 0.004)]:
+        shifted = copy.deepcopy(params)
+        if idx == -1:
+            shifted.moment_scale = params.moment_scale + d
+        else:
+            c = shifted.calibration.ravel().copy()
+            c[idx] += d
+            shifted.calibration = c.reshape(params.calibration.shape)
+        moved = fit(shifted).p_tb - r0.p_tb
+        predicted = -D[:3, idx] * d
+        assert np.linalg.norm(moved - predicted) <= 0.1 * np.linalg.norm(predicted) + 2e-5, (idx, moved, predicted)
+
+
+def test_a_fitted_pose_is_correlated_with_the_calibration_and_the_covariance_stays_valid(realistic):
+    rec = realistic[3]
+    ekf = ErrorStateEkf(rec, EkfOptions())
+    assert ekf.init.magnet_found
+    lay = ekf.layout
+    cal = np.arange(lay.cal.start, lay.n)
+    P = ekf.P
+    D = ekf.init.pose_per_calibration
+    P_c = P[np.ix_(cal, cal)]
+    np.testing.assert_allclose(P[P_TB][:, cal], -D[:3] @ P_c, rtol=1e-9, atol=1e-15)
+    # positive semi-definite (the heading gauge B_g y has zero variance)
+    assert np.linalg.eigvalsh(0.5 * (P + P.T))[0] > -1e-12 * np.abs(P).max()
+    off = ErrorStateEkf(rec, EkfOptions(init=InitOptions(correlate_calibration=False)))
+    assert np.all(off.P[P_TB][:, cal] == 0.0)
+    # a restart from a fit in mid-run keeps P positive definite, with the other states' correlations
+    for k in range(1, 400):
+        ekf.propagate(k)
+        ekf.update(k)
+    ekf.reset_pose(ekf.p + 0.01, ekf.R_bt, 1e-4 * np.eye(6), D)
+    assert np.linalg.eigvalsh(0.5 * (ekf.P + ekf.P.T))[0] > -1e-12 * np.abs(ekf.P).max()
+    assert np.any(ekf.P[P_TB][:, B_G] != 0.0)          # through the calibration's own correlations

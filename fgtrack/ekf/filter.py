@@ -206,6 +206,8 @@ class ErrorStateEkf:
             if not o.estimate_moment_scale:
                 P[self.layout.moment_scale, self.layout.moment_scale] = 0.0
         self.P = P
+        if st.magnet_found:
+            self.correlate_pose_with_calibration(st.pose_per_calibration)
         self.state.flags[F_HOLD_CAL] = 0
         if st.magnet_found:
             self.hold_calibration(0)
@@ -253,11 +255,15 @@ class ErrorStateEkf:
         self.n_rejecting = 0
         self.state.flags[F_HAVE_LIN] = 0
 
-    def reset_pose(self, p: np.ndarray, R_bt: np.ndarray, cov_pose: np.ndarray) -> None:
-        """Restart position, velocity and relative orientation with a new covariance (uncorrelated).
+    def reset_pose(self, p: np.ndarray, R_bt: np.ndarray, cov_pose: np.ndarray,
+                   pose_per_calibration: np.ndarray | None = None) -> None:
+        """Restart position, velocity and relative orientation with a new covariance.
 
         ``cov_pose`` (6, 6) is that of ``(p_tb [m], dθ_bt [rad])``; the
-        velocity restarts at zero with ``init.sigma_velocity_moving``.
+        velocity restarts at zero with ``init.sigma_velocity_moving``. The
+        restarted states are uncorrelated with the rest but for the
+        calibration, given ``pose_per_calibration`` (see
+        :meth:`correlate_pose_with_calibration`).
         """
         self.x[P_TB], self.x[V_TB], self.R_bt = p, 0.0, R_bt
         P = self.P
@@ -269,6 +275,44 @@ class ErrorStateEkf:
         P[V_TB, V_TB] = self.options.init.sigma_velocity_moving**2 * _I3
         self.rejections[:] = 0
         self.n_rejecting = 0
+        self.correlate_pose_with_calibration(pose_per_calibration)
+
+    def correlate_pose_with_calibration(self, pose_per_calibration: np.ndarray | None) -> None:
+        """Give a pose from a magnetic fit its covariance with the calibration states.
+
+        The fit took the calibration as exact, so its pose error is
+        ``D dc`` plus the noise's (``D`` = ``pose_per_calibration``, (6, 9 L + 1),
+        :attr:`fgtrack.initialization.FitResult.pose_per_calibration`): with
+        the calibration's covariance ``P_c`` the pose's covariance grows by
+        ``D P_c D^T`` and its covariance with the calibration is ``-D P_c``
+        (error state = truth - estimate), and its covariance with every other
+        state is ``-D`` times the calibration's, so what the filter learns of
+        the calibration later moves the pose with it. No-op for None, without
+        calibration states or with ``init.correlate_calibration`` off.
+        """
+        D = pose_per_calibration
+        if D is None or not self.layout.calibrate or not self.options.init.correlate_calibration \
+                or not np.all(np.isfinite(D)):
+            return
+        P = self.P
+        cal = np.arange(self.layout.cal.start, self.layout.n)
+        pose = np.r_[P_TB, TH_BT]
+        P_c = P[np.ix_(cal, cal)]
+        # Along directions the fit left free the linear sensitivity means nothing: scaled down to the
+        # pose covariance's ceiling (any scale keeps the joint covariance positive definite).
+        o = self.options.init
+        cap = max(o.sigma_position_lost, o.sigma_relative_heading_lost)
+        top = float(np.sqrt(max(np.linalg.eigvalsh(D @ P_c @ D.T)[-1], 0.0)))
+        if top > cap:
+            D = D * (cap / top)
+        # pose error = -D (calibration error) + the fit's own: its covariance with every state
+        # follows from the calibration's (the pose's rows are zero here but for its own block)
+        own = P[np.ix_(pose, pose)].copy()
+        rows = -D @ P[cal, :]
+        rows[:, pose] = 0.0
+        P[pose, :] = rows
+        P[:, pose] = rows.T
+        P[np.ix_(pose, pose)] = own + D @ P_c @ D.T
 
     def hold_calibration(self, k: int) -> None:
         """Hold the calibration states at their values (consider states) for ``init.calibration_hold_s``

@@ -58,7 +58,7 @@ def try_reacquire(ekf, k: int) -> None:
             return
     if free_field:
         restart_earth_field(ekf, res.B_b)
-    ekf.reset_pose(res.p_tb, res.R_bt, pose_covariance(res.cov_pose, o.init))
+    ekf.reset_pose(res.p_tb, res.R_bt, pose_covariance(res.cov_pose, o.init), res.pose_per_calibration)
     ekf.lost = False
     ekf.earth_field_trusted = True
 
@@ -180,7 +180,7 @@ def reset_after_gap(ekf, k: int) -> None:
     if res is not None and res.found(o.init):
         cov = pose_covariance(res.cov_pose, o.init)
         cov[3:, 3:] += sig_t**2 * np.eye(3)
-        ekf.reset_pose(res.p_tb, res.R_bt, cov)
+        ekf.reset_pose(res.p_tb, res.R_bt, cov, res.pose_per_calibration)
         ekf.lost = False
     elif not ekf.lost:
         # No fit (one sample leaves a family of poses with one magnetometer, or a far magnet shows
