@@ -38,6 +38,12 @@ With two or more magnetometers a calibration state far outside its prior
 (``GateOptions.calibration_limit`` prior sigmas) is taken for a wrong fix the
 calibration has absorbed: the calibration restarts at its prior and the
 magnet is located afresh (:func:`fgtrack.ekf.recovery.restart_calibration`).
+A pose taken from a fit (at the start, at a re-acquisition, after a gap)
+carries the fit's dependence on the calibration it assumed as covariance
+with the calibration states
+(:meth:`~fgtrack.ekf.filter.ErrorStateEkf.correlate_pose_with_calibration`),
+so that what the filter learns of the maps and the moment later corrects
+the pose instead of the two drifting apart.
 When the first samples give a fix, for ``InitOptions.calibration_hold_s``
 (default 0: not at all) the calibration maps and the moment scale are consider states (a Schmidt update: their uncertainty enters
 every gain, their values and variances stay at the prior), so that an error of
