@@ -34,7 +34,7 @@ explaining the readings over the following samples (:mod:`fgtrack.acquisition`).
 An earth field learned before any fix holds the part of a far magnet's field
 that is the same at every magnetometer, so the first fix refits it with the
 pose (three or more magnetometers) and restarts the trunk's heading from it.
-With two or more magnetometers a calibration state far outside its prior
+A calibration state far outside its prior
 (``GateOptions.calibration_limit`` prior sigmas) is taken for a wrong fix the
 calibration has absorbed: the calibration restarts at its prior and the
 magnet is located afresh (:func:`fgtrack.ekf.recovery.restart_calibration`).

@@ -60,8 +60,8 @@ def record(model, s, out, k):
 @njit
 def calibration_departed(model, s):
     """Whether a calibration state is more than ``model.cal_limit`` prior sigmas from its prior value
-    (``GateOptions.calibration_limit``; two or more magnetometers)."""
-    if not model.calibrate or model.n_mag < 2:
+    (``GateOptions.calibration_limit``)."""
+    if not model.calibrate:
         return False
     c0 = model.cal0
     for i in range(model.cal_prior.shape[0]):

@@ -124,18 +124,15 @@ class GateOptions:
         fit of :mod:`fgtrack.initialization` while the filter has no valid fix
         (start out of reach) or while most magnetometers keep being rejected.
     calibration_limit : float
-        With two or more magnetometers, a calibration state (a map entry, the
-        moment scale) more than this many of its prior sigmas from its prior
-        value means that the calibration took up a wrong fix: the calibration
-        restarts at its prior and the magnet is located afresh
-        (:func:`fgtrack.ekf.recovery.restart_calibration`). A consistent filter's
-        estimate stays within its prior's spread (its departure has the prior's
-        covariance minus the posterior's), so 6 sigma is a margin over the
-        setup's stated uncertainties, not a tuned value. With one magnetometer
-        the check is off: re-locating the magnet there takes a bank of
-        hypotheses over seconds of motion, which cost more than the absorbed
-        fix it replaced (the one single-magnetometer trial of the independent
-        check where it fired went from 27.5 to 77 mm).
+        A calibration state (a map entry, the moment scale) more than this many
+        of its prior sigmas from its prior value means that the calibration
+        took up a wrong fix: the calibration restarts at its prior and the
+        magnet is located afresh (:func:`fgtrack.ekf.recovery.restart_calibration`;
+        with one magnetometer by a bank of hypotheses, which takes seconds of
+        motion). A consistent filter's estimate stays within its prior's
+        spread (its departure has the prior's covariance minus the
+        posterior's), so 6 sigma is a margin over the setup's stated
+        uncertainties, not a tuned value.
     calibration_restarts : int
         After this many restarts the check is off for the rest of the recording
         (a calibration that keeps leaving its prior says the setup's sigmas are
