@@ -700,3 +700,21 @@ def test_a_fitted_pose_is_correlated_with_the_calibration_and_the_covariance_sta
     ekf.reset_pose(ekf.p + 0.01, ekf.R_bt, 1e-4 * np.eye(6), D)
     assert np.linalg.eigvalsh(0.5 * (ekf.P + ekf.P.T))[0] > -1e-12 * np.abs(ekf.P).max()
     assert np.any(ekf.P[P_TB][:, B_G] != 0.0)          # through the calibration's own correlations
+
+
+def test_with_one_magnetometer_a_calibration_restart_starts_a_bank(realistic):
+    rec = realistic[1].select_magnetometers([0])
+    ekf = _run_to(rec, 600)
+    assert not ekf.lost                      # located by the bank at about 4 s
+    ms = ekf.layout.moment_scale.start
+    ekf.x[ms] = ekf.model.cal_prior[-1] + 7.0 * ekf.model.cal_sigma[-1]
+    k = 601
+    ekf.propagate(k)
+    ekf.update(k)
+    assert ekf.n_calibration_restarts == 1 and ekf.lost
+    assert abs(ekf.x[ms] - ekf.model.cal_prior[-1]) < ekf.model.cal_sigma[-1]
+    while ekf.bank is None and ekf.lost:
+        k += 1
+        ekf.propagate(k)
+        ekf.update(k)
+        assert k < 1200, "no bank started within 10 s"
