@@ -109,6 +109,7 @@ def spawn(main, candidate: Candidate | None):
         yaw = up @ P[TH_GB, TH_GB] @ up
         P[TH_GB, TH_GB] += max(0.0, (floor / max(abs(B_g[0]), floor)) ** 2 - yaw) * np.outer(up, up)
     h.last_attempt = np.iinfo(np.int64).max // 2     # a copy never starts a bank or a re-acquisition
+    h.model = h.model._replace(cal_limit=np.inf)      # nor restarts its calibration: the bank's score judges it
     h.lost = False
     if candidate is not None:
         h.reset_pose(candidate.p_tb, candidate.R_bt, candidate.cov_pose)

@@ -13,7 +13,9 @@ from scipy.spatial.transform import Rotation
 
 from fgtrack import acquisition
 from fgtrack.ekf.layout import B_G, TH_GB
-from fgtrack.initialization import PoseFit, earth_field_b, heading_from_field, pose_covariance, solve_pose_fit, tilt_rotation
+from fgtrack.ekf.state import NEVER
+from fgtrack.initialization import (PoseFit, earth_field_b, heading_from_field, pose_covariance, solve_pose_fit,
+                                   tilt_rotation)
 
 _UP = np.array([0.0, 0.0, 1.0])
 
@@ -104,12 +106,17 @@ def restart_calibration(ekf, k: int) -> None:
     P[c, :] = 0.0
     P[:, c] = 0.0
     P[c, c] = m.cal_sigma**2
+    go_lost(ekf)
+    ekf.earth_field_trusted = False
+
+
+def go_lost(ekf) -> None:
+    """No fix: the position held where it is, pose covariance at the lost sigmas, a re-acquisition due at once."""
     o = ekf.options.init
     cov = np.diag([o.sigma_position_lost**2] * 3 + [o.sigma_relative_heading_lost**2] * 3)
     ekf.reset_pose(ekf.p.copy(), ekf.R_bt.copy(), cov)
     ekf.lost = True
-    ekf.earth_field_trusted = False
-    ekf.last_attempt = -(10**9)
+    ekf.last_attempt = NEVER
     ekf.bank = None
     ekf.p_hold = ekf.p
 
@@ -188,9 +195,4 @@ def reset_after_gap(ekf, k: int) -> None:
         # the gates and the re-acquisition (a bank with one magnetometer) take over if it is wrong.
         pass
     else:
-        cov = np.diag([o.init.sigma_position_lost**2] * 3 + [o.init.sigma_relative_heading_lost**2] * 3)
-        ekf.reset_pose(ekf.p.copy(), ekf.R_bt.copy(), cov)
-        ekf.lost = True
-        ekf.last_attempt = -(10**9)
-        ekf.bank = None
-        ekf.p_hold = ekf.p
+        go_lost(ekf)
