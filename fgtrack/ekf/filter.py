@@ -81,8 +81,7 @@ class ErrorStateEkf:
         self.bank = None
         self.n_gap_resets = 0
         if self.layout.calibrate:
-            self.x[self.layout.cal] = self._params.calibration.ravel()
-            self.x[self.layout.moment_scale] = self._params.moment_scale
+            self.x[self.layout.cal.start:] = self.model.cal_prior
         self._start(rec)
 
     def _lost_variance(self) -> float:
@@ -188,24 +187,19 @@ class ErrorStateEkf:
         self.last_attempt = NEVER
         self.p_hold = st.p_tb
         x = self.x
-        x[P_TB], x[V_TB], x[B_G] = st.p_tb, st.v_tb, st.B_g
+        x[P_TB], x[V_TB] = st.p_tb, st.v_tb
         self.R_bt, self.R_gb = st.R_bt, st.R_gb
         n = self.layout.n
         P = np.zeros((n, n))
         pose = np.r_[P_TB, TH_BT]
         P[np.ix_(pose, pose)] = st.cov_pose
         P[V_TB, V_TB] = st.sigma_velocity**2 * _I3
-        sB = st.sigma_earth_field * np.linalg.norm(st.B_g)
-        P[B_G.start, B_G.start] = P[B_G.stop - 1, B_G.stop - 1] = sB**2      # not the gauge (y)
         P[BG_T, BG_T] = P[BG_B, BG_B] = o.noise.gyr_bias_initial**2 * _I3
         P[BA_T, BA_T] = o.noise.acc_bias_initial**2 * _I3
         P[TH_GB, TH_GB] = st.cov_gb
-        if self.layout.calibrate:
-            i = np.arange(self.layout.cal.start, n)
-            P[i, i] = calibration_prior(self.setup) ** 2
-            if not o.estimate_moment_scale:
-                P[self.layout.moment_scale, self.layout.moment_scale] = 0.0
         self.P = P
+        self.reset_earth_field(st.B_g, st.sigma_earth_field)
+        self.reset_calibration()
         if st.magnet_found:
             self.correlate_pose_with_calibration(st.pose_per_calibration)
         self.state.flags[F_HOLD_CAL] = 0
@@ -323,6 +317,27 @@ class ErrorStateEkf:
         t = self.inputs.time
         end = int(np.searchsorted(t, t[min(k, len(t) - 1)] + self.options.init.calibration_hold_s))
         self.state.flags[F_HOLD_CAL] = max(int(self.state.flags[F_HOLD_CAL]), end)
+
+    def reset_earth_field(self, B_g: np.ndarray, sigma_relative: float) -> None:
+        """Restart the earth field at ``B_g`` (``B_g[1] == 0``), 1-sigma ``sigma_relative`` times its norm
+        in x and z (uncorrelated); y is the heading gauge and keeps zero variance."""
+        self.x[B_G] = B_g
+        P = self.P
+        P[B_G, :] = 0.0
+        P[:, B_G] = 0.0
+        sB = sigma_relative * float(np.linalg.norm(B_g))
+        P[B_G.start, B_G.start] = P[B_G.stop - 1, B_G.stop - 1] = sB**2
+
+    def reset_calibration(self) -> None:
+        """Restart the calibration states (maps, moment scale) at their priors, uncorrelated (no-op without them)."""
+        if not self.layout.calibrate:
+            return
+        c = np.arange(self.layout.cal.start, self.layout.n)
+        self.x[c] = self.model.cal_prior
+        P = self.P
+        P[c, :] = 0.0
+        P[:, c] = 0.0
+        P[c, c] = self.model.cal_sigma**2
 
     def reset_orientation_gb(self, R_gb: np.ndarray, variance: float) -> None:
         """Restart the trunk's orientation with an isotropic error variance [rad^2] (uncorrelated)."""

@@ -12,7 +12,6 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fgtrack import acquisition
-from fgtrack.ekf.layout import B_G, TH_GB
 from fgtrack.ekf.state import NEVER
 from fgtrack.initialization import (PoseFit, earth_field_b, heading_from_field, pose_covariance, solve_pose_fit,
                                    tilt_rotation)
@@ -75,12 +74,7 @@ def restart_earth_field(ekf, B_b: np.ndarray) -> None:
     o = ekf.options.init
     R_gb, B_g = heading_from_field(ekf.R_gb, B_b)
     ekf.reset_orientation_gb(R_gb, o.sigma_angle**2)
-    ekf.x[B_G] = B_g
-    P = ekf.P
-    P[B_G, :] = 0.0
-    P[:, B_G] = 0.0
-    sB = o.sigma_earth_field * float(np.linalg.norm(B_g))
-    P[B_G.start, B_G.start] = P[B_G.stop - 1, B_G.stop - 1] = sB**2       # not the gauge (y)
+    ekf.reset_earth_field(B_g, o.sigma_earth_field)
 
 
 def restart_calibration(ekf, k: int) -> None:
@@ -96,16 +90,10 @@ def restart_calibration(ekf, k: int) -> None:
     calibration that keeps leaving its prior says the setup's sigmas are
     too small, not that the fixes are wrong.
     """
-    lay, m = ekf.layout, ekf.model
     ekf.n_calibration_restarts += 1
     if ekf.n_calibration_restarts >= ekf.options.gates.calibration_restarts:
-        ekf.model = m._replace(cal_limit=np.inf)
-    c = np.arange(lay.cal.start, lay.n)
-    ekf.x[c] = m.cal_prior
-    P = ekf.P
-    P[c, :] = 0.0
-    P[:, c] = 0.0
-    P[c, c] = m.cal_sigma**2
+        ekf.model = ekf.model._replace(cal_limit=np.inf)
+    ekf.reset_calibration()
     go_lost(ekf)
     ekf.earth_field_trusted = False
 
