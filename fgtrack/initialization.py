@@ -201,7 +201,7 @@ class InitialState:
         Initial 1-sigma of B_g's x and z components, relative to its norm.
     cov_gb : (3, 3) array, rad^2
         Covariance of R_gb's error angle.
-    pose_per_calibration : (6, 9 L + 1) array or None
+    pose_per_calibration : (6, 12 L + 4) array or None
         The fit's error in ``(p_tb, dtheta_bt)`` per error of the calibration
         it assumed (:attr:`FitResult.pose_per_calibration`); None without a fit.
     """
@@ -447,7 +447,7 @@ class FitResult:
         Covariance of ``(p_tb, dtheta_bt)`` (before the floors of :func:`pose_covariance`).
     magnet_field : float
         Predicted magnet field at the nearest magnetometer, unit of /mag.
-    pose_per_calibration : (6, 9 L + 1) array
+    pose_per_calibration : (6, 12 L + 4) array
         ``d (p_tb, dtheta_bt)_fit / d c``: how the solution moves with an error
         of the calibration the fit assumes, ``c`` = the maps ``A_l`` (row-major,
         magnetometer by magnetometer) and the moment scale, in the order of the
@@ -605,10 +605,10 @@ def solve_pose_fit(fit: PoseFit, options: InitOptions | None = None) -> FitResul
 
 
 def calibration_sensitivity(fit: PoseFit, x: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """How a fit's solution moves with an error of the calibration it assumes, (n_unknowns, 9 L + 1).
+    """How a fit's solution moves with an error of the calibration it assumes, (n_unknowns, 12 L + 4).
 
-    The fit takes the setup's maps ``A_l`` and moment scale as exact; their
-    error ``dc`` moves the weighted least-squares solution by
+    The fit takes the setup's maps ``A_l``, moment scale, magnet offset and
+    magnetometer positions as exact; their error ``dc`` moves the weighted least-squares solution by
     ``(J^T J)^-1 J^T J_c dc`` (``J``, ``J_c`` the weighted Jacobians of the
     readings w.r.t. the unknowns and the calibration,
     :func:`fgtrack.models.magnetic.magnetometer_model`). A filter started
@@ -625,19 +625,23 @@ def calibration_sensitivity(fit: PoseFit, x: np.ndarray, cov: np.ndarray) -> np.
 
     Returns
     -------
-    (n_unknowns, 9 L + 1) array
-        Columns: ``A_l[i, j]`` at ``9 l + 3 i + j``, then the moment scale; units of the unknowns
-        (m, rad, unit of /mag) per unit of the calibration entry.
+    (n_unknowns, 12 L + 4) array
+        Columns laid out as the filter's calibration block (:mod:`fgtrack.ekf.layout`):
+        ``A_l[i, j]`` at ``9 l + 3 i + j``, the moment scale at ``9 L``, the magnet offset
+        p^t_m at ``9 L + 1 + i``, magnetometer l's position at ``9 L + 4 + 3 l + i``; units of
+        the unknowns (m, rad, unit of /mag) per unit of the calibration entry (1, m).
     """
     p, dpsi, B_b = fit.unpack(x)
     _, _, sig = fit.predict(p, dpsi, B_b)
     weights = np.broadcast_to((1.0 / sig)[:, None], fit.y.shape)
     _, jac = magnetometer_model(p, fit.relative_rotation(dpsi), np.eye(3), B_b, fit.params, jacobians=True)
     L = fit.params.n_mag
-    J_c = np.zeros((L, 3, 9 * L + 1))
+    J_c = np.zeros((L, 3, 12 * L + 4))
     for l in range(L):
         J_c[l, :, 9 * l:9 * l + 9] = jac.calibration[l]
-    J_c[:, :, -1] = jac.moment_scale[..., 0]
+        J_c[l, :, 9 * L + 4 + 3 * l:9 * L + 7 + 3 * l] = jac.mag_position[l]
+    J_c[:, :, 9 * L] = jac.moment_scale[..., 0]
+    J_c[:, :, 9 * L + 1:9 * L + 4] = jac.magnet_position
     J_c = (J_c * weights[..., None])[fit.valid]
     J_x = -_jacobian(x, fit, weights)[: J_c.shape[0]]           # d y / d x, weighted (censored rows left out)
     return cov @ J_x.T @ J_c

@@ -22,7 +22,8 @@ def _one_line_error(capsys, *words):
 
 @pytest.mark.parametrize("args, word", [(["smooth", "--covariance"], "--covariance"),
                                         (["smooth", "--calibrate", "geometry"], "--calibrate"),
-                                        (["filter", "--kinematics", "paper"], "--kinematics")])
+                                        (["filter", "--kinematics", "paper"], "--kinematics"),
+                                        (["filter", "--geometry", "consider"], "--geometry")])
 def test_hand_pose_options_are_refused_on_a_trunk_only_recording(trunk_only, tmp_path, capsys, args, word):
     out = tmp_path / "e.h5"
     assert main([args[0], str(trunk_only), "-o", str(out), *args[1:]]) == 2

@@ -11,7 +11,7 @@ from scipy.stats import chi2
 
 from fgtrack.cli import main
 from fgtrack.ekf import (MAG_ACCEPTED, MAG_INFLATED, MAG_REJECTED, MAG_UNUSED, B_G, BA_T, BG_B, BG_T, P_TB, TH_BT,
-                         TH_GB, V_TB, EkfOptions, ErrorStateEkf, run_ekf)
+                         TH_GB, V_TB, EkfOptions, ErrorStateEkf, StateLayout, run_ekf)
 from fgtrack.errors import InputError
 from fgtrack.initialization import InitOptions, initial_state
 from fgtrack.models.magnetic import MagneticParams
@@ -263,6 +263,10 @@ def test_cli_filter_writes_a_valid_estimate(recording_file, tmp_path, capsys):
     assert est.method == "ekf" and est.p_tb.shape == (600, 3) and est.cov_p_tb.shape == (600, 3, 3)
     assert main(["filter", str(recording_file), "-o", str(out), "--magnetometers", "0", "--kinematics", "paper"]) == 0
     assert read_estimate(out).extra["mag_status"].shape == (600, 1)
+    # consider states: the position covariance carries the ruler's uncertainty too
+    assert main(["filter", str(recording_file), "-o", str(out), "--geometry", "consider"]) == 0
+    wider = read_estimate(out)
+    assert np.all(np.trace(wider.cov_p_tb[300:], axis1=1, axis2=2) > np.trace(est.cov_p_tb[300:], axis1=1, axis2=2))
 
 
 @pytest.mark.parametrize("bad", ["0,4", "a", "1,1", "-1"])
@@ -363,18 +367,22 @@ def test_filter_mag_rows_match_the_model():
     from fgtrack.simulation import SimulationOptions, simulate
 
     rec = simulate(SimulationOptions(condition=3, seed=0, duration=2.0))
-    ekf = ErrorStateEkf(rec, EkfOptions())
+    ekf = ErrorStateEkf(rec, EkfOptions(geometry="estimate"))
     for k in range(30):
         if k:
             ekf.propagate(k)
         ekf.update(k)
     assert not ekf.lost
     ekf.x[ekf.layout.moment_scale] = 1.02
+    # estimated geometry: the model reads the setup's offsets plus the state's
+    ekf.x[ekf.layout.magnet_offset] = [0.002, -0.001, 0.0015]
+    ekf.x[ekf.layout.mag_positions] = np.linspace(-0.002, 0.002, 3 * ekf.L)
     k = next(k for k in range(30, rec.n) if ekf.inputs.data.mag_all[k])
     assert fill_magnetometers(ekf.model, ekf.inputs.data, ekf.state, k, 0) == 3 * ekf.L
     p, B_g = ekf.x[P_TB], ekf.x[B_G]
     params = ekf.params
     assert params.moment_scale == 1.02
+    np.testing.assert_allclose(params.magnet_position - rec.setup.magnet_position, [0.002, -0.001, 0.0015])
     y, jac = magnetometer_model(p, ekf.R_bt, ekf.R_gb, B_g, params, jacobians=True)
     earth = jac.earth_field @ B_g
     noise = dataclasses.replace(ekf.options.noise, mag_noise_uT=np.sqrt(ekf.inputs.data.noise_floor_sq[k])
@@ -390,6 +398,10 @@ def test_filter_mag_rows_match_the_model():
     for l in range(L):
         expect[l, :, 24 + 9 * l:33 + 9 * l] = jac.calibration[l]
     expect[:, :, ekf.layout.moment_scale] = jac.moment_scale
+    expect[:, :, ekf.layout.magnet_offset] = jac.magnet_position
+    for l in range(L):
+        expect[l, :, ekf.layout.mag_positions.start + 3 * l:ekf.layout.mag_positions.start + 3 * l + 3] = \
+            jac.mag_position[l]
     np.testing.assert_allclose(H, expect, rtol=1e-10, atol=1e-12)
     st = ekf.state
     np.testing.assert_allclose(st.r[: 3 * L].reshape(L, 3), ekf.inputs.data.mag[k] - y, rtol=1e-10, atol=1e-12)
@@ -537,7 +549,8 @@ def test_calibration_is_held_at_its_prior_until_the_fix_is_confirmed(realistic):
     rec = realistic[2]
     hold = 3.0
     est = run_ekf(rec, EkfOptions(init=InitOptions(calibration_hold_s=hold)))
-    ms, var = est.extra["moment_scale_series"], est.extra["cov_diag"][:, -1]
+    ms_col = StateLayout(rec.setup.n_mag, True, True).moment_scale.start
+    ms, var = est.extra["moment_scale_series"], est.extra["cov_diag"][:, ms_col]
     before, after = rec.time < hold - 0.05, rec.time > hold + 1.0
     assert np.all(ms[before] == ms[0]) and np.all(var[before] == var[0])
     assert np.ptp(ms[after]) > 0.0 and var[after].max() < var[0]
@@ -607,20 +620,21 @@ def test_a_calibration_far_outside_its_prior_is_restarted_and_the_magnet_relocat
     lay, sigma = ekf.layout, ekf.model.cal_sigma
     prior = ekf.model.cal_prior
     ms = lay.moment_scale.start
-    ekf.x[ms] = prior[-1] - 8.0 * sigma[-1]
+    i = ms - lay.cal.start
+    ekf.x[ms] = prior[i] - 8.0 * sigma[i]
     ekf.x[P_TB] += np.array([0.05, 0.0, 0.0])
     ekf.propagate(k + 1)
     ekf.update(k + 1)
     assert ekf.n_calibration_restarts == 1 and not ekf.lost
     assert run_ekf(rec).attrs["calibration_restarts"] == 0
-    assert abs(ekf.x[ms] - prior[-1]) < sigma[-1]
+    assert abs(ekf.x[ms] - prior[i]) < sigma[i]
     assert np.linalg.norm(ekf.x[P_TB] - rec.reference.p_tb[k + 1]) < 0.015
     # the check off: the same state keeps its absorbed calibration
     off = _run_to(rec, k, EkfOptions(gates=dataclasses.replace(EkfOptions().gates, calibration_limit=np.inf)))
-    off.x[ms] = prior[-1] - 8.0 * sigma[-1]
+    off.x[ms] = prior[i] - 8.0 * sigma[i]
     off.propagate(k + 1)
     off.update(k + 1)
-    assert off.n_calibration_restarts == 0 and abs(off.x[ms] - prior[-1]) > 7.0 * sigma[-1]
+    assert off.n_calibration_restarts == 0 and abs(off.x[ms] - prior[i]) > 7.0 * sigma[i]
 
 
 def test_an_earth_field_learned_without_a_fix_is_refitted_with_the_first_fix(realistic):
@@ -665,11 +679,16 @@ def test_fit_sensitivity_to_the_calibration_matches_refits():
 
     r0 = fit(params)
     D = r0.pose_per_calibration
-    assert D.shape == (6, 9 * rec.setup.n_mag + 1)
-    for idx, d in [(-1, 0.02), (0, 0.004), (13, 0.004), (35, 0.004)]:
+    assert D.shape == (6, 12 * rec.setup.n_mag + 4)
+    L = rec.setup.n_mag
+    for idx, d in [(9 * L, 0.02), (0, 0.004), (13, 0.004), (35, 0.004), (9 * L + 2, 0.001), (9 * L + 4 + 3 * 2, 0.001)]:
         shifted = copy.deepcopy(params)
-        if idx == -1:
+        if idx == 9 * L:
             shifted.moment_scale = params.moment_scale + d
+        elif idx > 9 * L:
+            geo = np.r_[params.magnet_position, params.mag_position.ravel()]
+            geo[idx - 9 * L - 1] += d
+            shifted.magnet_position, shifted.mag_position = geo[:3], geo[3:].reshape(L, 3)
         else:
             c = shifted.calibration.ravel().copy()
             c[idx] += d
@@ -686,7 +705,7 @@ def test_a_fitted_pose_is_correlated_with_the_calibration_and_the_covariance_sta
     lay = ekf.layout
     cal = np.arange(lay.cal.start, lay.n)
     P = ekf.P
-    D = ekf.init.pose_per_calibration
+    D = ekf.init.pose_per_calibration[:, :cal.size]         # no geometry states: maps and moment scale
     P_c = P[np.ix_(cal, cal)]
     np.testing.assert_allclose(P[P_TB][:, cal], -D[:3] @ P_c, rtol=1e-9, atol=1e-15)
     # positive semi-definite (the heading gauge B_g y has zero variance)
@@ -707,14 +726,47 @@ def test_with_one_magnetometer_a_calibration_restart_starts_a_bank(realistic):
     ekf = _run_to(rec, 600)
     assert not ekf.lost                      # located by the bank at about 4 s
     ms = ekf.layout.moment_scale.start
-    ekf.x[ms] = ekf.model.cal_prior[-1] + 7.0 * ekf.model.cal_sigma[-1]
+    i = ms - ekf.layout.cal.start
+    ekf.x[ms] = ekf.model.cal_prior[i] + 7.0 * ekf.model.cal_sigma[i]
     k = 601
     ekf.propagate(k)
     ekf.update(k)
     assert ekf.n_calibration_restarts == 1 and ekf.lost
-    assert abs(ekf.x[ms] - ekf.model.cal_prior[-1]) < ekf.model.cal_sigma[-1]
+    assert abs(ekf.x[ms] - ekf.model.cal_prior[i]) < ekf.model.cal_sigma[i]
     while ekf.bank is None and ekf.lost:
         k += 1
         ekf.propagate(k)
         ekf.update(k)
         assert k < 1200, "no bank started within 10 s"
+
+
+def test_geometry_states_carry_a_wrong_ruler_offset_into_the_covariance():
+    # The file's magnet offset 4 mm off the truth, with a 4-mm sigma: without geometry states the position
+    # covariance ignores it (NEES 8-17 over seeds 0-2); as consider states it enters the covariance (their
+    # value and variance never updated, their covariance with the pose is: NEES 0.6-1.3); estimated likewise.
+    from fgtrack.evaluation import evaluate
+
+    rec = simulate(SimulationOptions(condition=3, seed=1, duration=40.0))
+    rec.setup.magnet_position = rec.setup.magnet_position + np.array([0.004, 0.0, -0.0015])
+    rec.setup.sigma = dict(rec.setup.sigma, magnet_position=0.004)
+    res = {g: run_ekf(rec, EkfOptions(geometry=g)) for g in ("none", "consider", "estimate")}
+    ev = {g: evaluate(rec, e, skip=10.0) for g, e in res.items()}
+    assert ev["none"].nees_mean > 6.0, ev["none"].nees_mean
+    assert ev["consider"].nees_mean < 0.6 * ev["none"].nees_mean, (ev["consider"].nees_mean, ev["none"].nees_mean)
+    lay = StateLayout(rec.setup.n_mag, True, True)
+    var = res["consider"].extra["cov_diag"][:, lay.magnet_offset]
+    np.testing.assert_allclose(var, 0.004**2, rtol=1e-12)            # a consider state's variance stays its prior
+    assert "calibration/magnet_position" not in res["consider"].extra
+    # estimated: the data move the offset and shrink its variance (how well 40 s of motion pin it down
+    # varies: 1.7-5 mm from the truth over seeds 0-2), and the covariance stays honest
+    est = res["estimate"]
+    learnt = est.extra["calibration/magnet_position"]
+    assert np.all(np.isfinite(learnt)) and np.linalg.norm(learnt - rec.setup.magnet_position) > 1e-4
+    assert np.all(est.extra["cov_diag"][-1, lay.magnet_offset] < 0.5 * 0.004**2)
+    assert ev["estimate"].nees_mean < 0.6 * ev["none"].nees_mean
+
+
+def test_geometry_option_is_validated():
+    rec = simulate(SimulationOptions(condition=3, seed=0, duration=1.0))
+    with pytest.raises(InputError, match="geometry 'ruler'"):
+        run_ekf(rec, EkfOptions(geometry="ruler"))

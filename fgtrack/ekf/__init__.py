@@ -50,6 +50,16 @@ every gain, their values and variances stay at the prior), so that an error of
 the first pose -- a far or weak magnet fits loosely -- is corrected in the pose
 and not absorbed by the calibration.
 
+**The ruler's geometry.** The magnet's offset from the hand IMU and the
+magnetometers' positions are taken from the setup; their error is a constant
+error of the model, which white model noise cannot describe (the filter
+averages it down and claims a position better than the ruler allows).
+``EkfOptions.geometry`` puts them in the state, with the setup's sigmas (the
+priors of the smoother's geometry calibration): as consider states
+(``"consider"``: their uncertainty enters every gain and the covariance, their
+values stay the setup's) or estimated (``"estimate"``). Off by default
+(``"none"``); the README's limitations give what each does to accuracy and NEES.
+
 **Faults.** A short IMU loss is bridged (:mod:`fgtrack.bridging`) with process
 noise growing with its age; beyond ``GapOptions.hold_s`` the held input is no
 longer integrated (the relative pose coasts), and after a gap of

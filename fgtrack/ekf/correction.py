@@ -64,14 +64,14 @@ def measurement_update(model, data, s, k):
     if mk == 0:
         return
     hold = model.calibrate and k < s.flags[F_HOLD_CAL]
-    if hold:
-        c0 = model.cal0
-        P_cal = s.P[c0:, c0:].copy()
+    # Schmidt (consider) update: the consider states keep their value and variance; the other
+    # states' gains and their cross-covariances with them are the full filter's.
+    c0 = model.cal0 if hold else (model.geo0 if model.geo_consider else model.n)
+    if c0 < model.n:
+        P_con = s.P[c0:, c0:].copy()
     dx = kalman_update(s.P, w, s.r, mk)
-    if hold:
-        # Schmidt (consider) update: the calibration keeps its value and variance; the other
-        # states' gains and their cross-covariances with it are the full filter's.
-        s.P[c0:, c0:] = P_cal
+    if c0 < model.n:
+        s.P[c0:, c0:] = P_con
         dx[c0:] = 0.0
     s.flags[F_N_UPDATES] += 1
     if s.flags[F_N_UPDATES] % SYMMETRIZE_EVERY == 0:

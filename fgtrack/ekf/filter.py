@@ -65,15 +65,16 @@ class ErrorStateEkf:
         self.gravity = rec.setup.gravity
         self.unit_per_uT = 1.0 if rec.setup.mag_unit == "uT" else 1.0 / rec.setup.earth_field_uT
         self.volume = options.volume or MeasurementVolume.around(rec.setup.mag_position, 0.8)
-        self.layout = StateLayout(self.L, options.calibrate)
+        self.layout = StateLayout(self.L, options.calibrate, options.geometry != "none")
         self.inputs = prepare_inputs(rec, options, self.unit_per_uT)
         self._params = MagneticParams.from_setup(rec.setup)
         cal_prior = cal_sigma = None
         if self.layout.calibrate:
-            cal_prior = np.concatenate([self._params.calibration.ravel(), [self._params.moment_scale]])
-            cal_sigma = calibration_prior(rec.setup)
+            cal_prior = np.concatenate([self._params.calibration.ravel(), [self._params.moment_scale]]
+                                       + ([np.zeros(3 + 3 * self.L)] if self.layout.has_geometry else []))
+            cal_sigma = calibration_prior(rec.setup, self.layout.has_geometry)
             if not options.estimate_moment_scale:
-                cal_sigma[-1] = 0.0
+                cal_sigma[self.layout.moment_scale] = 0.0
         self.model = make_model(self.layout, options, rec.setup, self._params, self.volume, self.unit_per_uT,
                                 self._lost_variance(), cal_prior, cal_sigma)
         self.n_calibration_restarts = 0
@@ -161,6 +162,9 @@ class ErrorStateEkf:
         if self.layout.calibrate:
             p.calibration = self.x[self.layout.cal].reshape(self.L, 3, 3).copy()
             p.moment_scale = float(self.x[self.layout.moment_scale.start])
+            if self.layout.has_geometry:
+                p.magnet_position = p.magnet_position + self.x[self.layout.magnet_offset]
+                p.mag_position = p.mag_position + self.x[self.layout.mag_positions].reshape(self.L, 3)
         return p
 
     @property
@@ -275,7 +279,7 @@ class ErrorStateEkf:
         """Give a pose from a magnetic fit its covariance with the calibration states.
 
         The fit took the calibration as exact, so its pose error is
-        ``D dc`` plus the noise's (``D`` = ``pose_per_calibration``, (6, 9 L + 1),
+        ``D dc`` plus the noise's (``D`` = ``pose_per_calibration``, (6, 12 L + 4),
         :attr:`fgtrack.initialization.FitResult.pose_per_calibration`): with
         the calibration's covariance ``P_c`` the pose's covariance grows by
         ``D P_c D^T`` and its covariance with the calibration is ``-D P_c``
@@ -290,6 +294,7 @@ class ErrorStateEkf:
             return
         P = self.P
         cal = np.arange(self.layout.cal.start, self.layout.n)
+        D = D[:, :cal.size]                          # without geometry states: the maps and the scale
         pose = np.r_[P_TB, TH_BT]
         P_c = P[np.ix_(cal, cal)]
         # Along directions the fit left free the linear sensitivity means nothing: scaled down to the

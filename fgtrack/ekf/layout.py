@@ -13,10 +13,16 @@ rows     symbol     meaning
 21:24    b_gb       base gyroscope bias [rad/s]
 24:24+9L A_l        (``calibrate``) residual calibration map of each magnetometer, row-major
 24+9L    s          (``calibrate``) the magnet's moment scale
++1:+4    p^t_m      (``geometry``) error of the magnet's offset from the hand IMU, frame t [m]
++4:+4+3L p^b_l      (``geometry``) error of each magnetometer's position, frame b [m]
 =======  =========  ==========================================================
 
 The first 24 are the paper's eight 3-vectors (eq. 2); the base accelerometer
-bias is not estimated (not observable, paper II-D). The nominal state is one
+bias is not estimated (not observable, paper II-D). The geometry block (the
+ruler-measured offsets the smoother calibrates as ``calibrate="geometry"``)
+follows the calibration block where ``EkfOptions.geometry`` asks for it:
+consider states by default (their uncertainty enters every gain and the
+covariance, their values stay the setup's), or estimated. The nominal state is one
 flat array laid out the same way, its angle slots kept zero (the rotations
 are held apart, and take the error angles).
 
@@ -61,11 +67,13 @@ class StateLayout:
 
     With calibration follow the 24 kinematic states ``9 L`` entries of the
     residual calibration maps ``A_l`` (row-major, magnetometer by
-    magnetometer) and the magnet's moment scale.
+    magnetometer) and the magnet's moment scale; with ``geometry`` (and
+    calibration) the magnet's offset and the magnetometers' positions.
     """
 
     n_mag: int
     calibrate: bool
+    geometry: bool = False
 
     p_tb = P_TB
     v_tb = V_TB
@@ -86,23 +94,49 @@ class StateLayout:
         return slice(i, i + 1)
 
     @property
+    def magnet_offset(self) -> slice:
+        i = N_STATE + 9 * self.n_mag + 1
+        return slice(i, i + 3)
+
+    @property
+    def mag_positions(self) -> slice:
+        i = N_STATE + 9 * self.n_mag + 4
+        return slice(i, i + 3 * self.n_mag)
+
+    @property
+    def has_geometry(self) -> bool:
+        return bool(self.calibrate and self.geometry)
+
+    @property
     def n(self) -> int:
-        return N_STATE + (9 * self.n_mag + 1 if self.calibrate else 0)
+        if not self.calibrate:
+            return N_STATE
+        return N_STATE + 9 * self.n_mag + 1 + (3 + 3 * self.n_mag if self.geometry else 0)
 
     def cal_entry(self, l: int, i: int, j: int) -> int:
         """Index of ``A_l[i, j]``."""
         return N_STATE + 9 * l + 3 * i + j
 
 
-def calibration_prior(setup) -> np.ndarray:
+def calibration_prior(setup, geometry: bool = False) -> np.ndarray:
     """1-sigma of the calibration states from ``setup.sigma`` (documented defaults where absent).
 
     ``A_l``'s entries have :func:`fgtrack.types.mag_map_prior_sigma`
     (``/setup/sigma/mag_map`` where present, else ``mag_gain`` and, off the
     diagonal, ``mag_orientation``). The moment scale has ``magnet_moment``.
+    With ``geometry``: the magnet's offset ``magnet_position`` and each
+    magnetometer's position ``mag_position`` (per axis; per magnetometer where
+    the setup gives one each), the priors the smoother's geometry
+    calibration has (:mod:`factors.calibration`).
 
     Returns
     -------
-    (9 L + 1,) array
+    (9 L + 1,) or, with ``geometry``, (12 L + 4,) array
     """
-    return np.concatenate([mag_map_prior_sigma(setup).ravel(), [float(setup_sigma(setup, "magnet_moment"))]])
+    out = [mag_map_prior_sigma(setup).ravel(), [float(setup_sigma(setup, "magnet_moment"))]]
+    if geometry:
+        L = setup.n_mag
+        out.append(np.full(3, float(setup_sigma(setup, "magnet_position"))))
+        pos = np.broadcast_to(np.asarray(setup_sigma(setup, "mag_position"), dtype=float), (L,))
+        out.append(np.repeat(pos, 3))
+    return np.concatenate(out)

@@ -241,6 +241,16 @@ class EkfOptions:
         magnetometers and would otherwise read as the magnet's field.
     estimate_moment_scale : bool
         With ``calibrate``: also the moment scale (else it stays 1).
+    geometry : str
+        With ``calibrate``, the magnet's offset from the hand IMU and the
+        magnetometers' positions (priors ``magnet_position``, ``mag_position``
+        of ``setup.sigma``, as the smoother's geometry calibration):
+        ``"none"`` (default): not in the state (their error is then only part
+        of the white model error ``noise.mag_magnet_relative``);
+        ``"consider"``: consider states (a Schmidt update): what the ruler
+        left unknown enters every gain and the covariance as the constant
+        error it is, but the values stay the setup's; ``"estimate"``:
+        estimated like the maps (the smoother's ``calibrate="full"``).
     noise_window : float, s
         With ``noise.mag_noise_from_data``, the magnetometer noise floor is
         measured once a second from the readings of the last this many seconds
@@ -261,6 +271,7 @@ class EkfOptions:
     init: InitOptions = field(default_factory=InitOptions)
     calibrate: bool = True
     estimate_moment_scale: bool = True
+    geometry: str = "none"
     noise_window: float = 10.0
     relinearize_every: int = 2
     rest: RestOptions = field(default_factory=RestOptions)
@@ -272,6 +283,8 @@ class EkfOptions:
         """Raise :class:`InputError` for an unusable option."""
         if self.kinematics not in ("full", "paper"):
             raise InputError(f"kinematics {self.kinematics!r}: expected 'full' or 'paper'")
+        if self.geometry not in ("consider", "estimate", "none"):
+            raise InputError(f"geometry {self.geometry!r}: expected 'consider', 'estimate' or 'none'")
         if self.magnetometers is not None:
             mags = list(self.magnetometers)
             bad = [m for m in mags if not isinstance(m, (int, np.integer)) or not 0 <= m < n_mag]

@@ -31,7 +31,8 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None, progress=No
         (N, 3, 3). ``extra`` (names of :class:`fgtrack.types.Extra` where they are shared):
         ``bias/target_gyr``, ``bias/target_acc``,
         ``bias/base_gyr`` (N, 3); ``cov_diag`` (N, n) the error-state
-        variances (n = 24, plus 9 L + 1 with ``calibrate``; it and
+        variances (n = 24, plus 9 L + 1 with ``calibrate`` and 3 + 3 L more with ``geometry``,
+        :mod:`fgtrack.ekf.layout`; it and
         ``cov_p_tb`` are views of one buffer); ``mag_status`` (N, L) int8 (0 unused, 1 accepted,
         2 rejected, 3 inflated), ``mag_nis`` (N, L) the normalised innovation
         squared of each magnetometer (-1 where unused); ``mag_disturbed``
@@ -44,7 +45,8 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None, progress=No
         located; the position is then held);
         ``visible`` (N,) int8 (the magnet's field showed in the readings); with ``calibrate``,
         ``calibration/mag_gain`` (L, 3, 3) and ``calibration/moment_scale`` () at the last sample,
-        and ``moment_scale_series`` (N,). ``attrs``: ``kinematics``,
+        and ``moment_scale_series`` (N,); with ``geometry="estimate"`` also
+        ``calibration/magnet_position`` (3,) and ``calibration/mag_position`` (L, 3). ``attrs``: ``kinematics``,
         ``magnet_found_at_start`` (0/1), ``calibration_restarts`` (how often a
         calibration far outside its prior was restarted and the magnet located
         afresh, :func:`fgtrack.ekf.recovery.restart_calibration`),
@@ -126,6 +128,10 @@ def _run(ekf: ErrorStateEkf, rec: Recording, progress=None) -> Estimate:
         extra[Extra.CALIBRATION + "mag_gain"] = ekf.x[ekf.layout.cal].reshape(L, 3, 3).copy()
         extra[Extra.CALIBRATION + "moment_scale"] = np.array(x[-1, col["s"][0]])
         extra["moment_scale_series"] = x[:, col["s"][0]]
+        if ekf.layout.has_geometry and not ekf.model.geo_consider:
+            params = ekf.params
+            extra[Extra.CALIBRATION + "magnet_position"] = params.magnet_position.copy()
+            extra[Extra.CALIBRATION + "mag_position"] = params.mag_position.copy()
     floor_max = max(float(np.max(data.noise_floor_sq, initial=0.0)),
                     (ekf.options.noise.mag_noise_uT * ekf.unit_per_uT) ** 2)
     return Estimate(

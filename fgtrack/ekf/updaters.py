@@ -21,7 +21,7 @@ from fgtrack.ekf.state import (ACC_INCLINATION, ACC_NONE, ACC_RELATIVE, F_ACC_MO
 from fgtrack.models.constraints import inside_kernel
 from fgtrack.models.inertial import inclination_kernel, relative_accelerometer_kernel
 from fgtrack.models.jit import njit
-from fgtrack.models.magnetic import magnetometer_kernel
+from fgtrack.models.magnetic import geometry_jacobians, magnetometer_kernel
 from fgtrack.models.noise import magnetometer_variance
 
 
@@ -51,12 +51,21 @@ def fill_magnetometers(model, data, s, k, m):
         scale = model.moment_scale0
     if lost:
         scale = 0.0
+    geometry = model.geo0 < model.n
+    if geometry:
+        g0 = model.geo0
+        magnet_position = model.magnet_position + x[g0:g0 + 3]
+        mag_position = model.mag_position + x[g0 + 3:g0 + 3 + 3 * L].copy().reshape((L, 3))
+    else:
+        magnet_position, mag_position = model.magnet_position, model.mag_position
     y, earth, d_s, zl = np.empty((L, 3)), np.empty((L, 3)), np.empty((L, 3)), np.empty((L, 3))
     d_p, d_bt, d_gb, d_B = np.empty((L, 3, 3)), np.empty((L, 3, 3)), np.empty((L, 3, 3)), np.empty((L, 3, 3))
-    d_mb = np.empty((L, 3, 3))
-    magnetometer_kernel(x[P_TB_0:P_TB_0 + 3], s.R[0], s.R[1], x[B_G_0:B_G_0 + 3], model.mag_position, model.mag_rotation, A,
-                        model.m_t, model.magnet_position, model.field_scale, scale,
+    d_mb, d_pm = np.empty((L, 3, 3)), np.empty((L, 3, 3))
+    magnetometer_kernel(x[P_TB_0:P_TB_0 + 3], s.R[0], s.R[1], x[B_G_0:B_G_0 + 3], mag_position, model.mag_rotation, A,
+                        model.m_t, magnet_position, model.field_scale, scale,
                         y, earth, d_p, d_bt, d_gb, d_B, d_s, zl, d_mb)
+    if geometry:
+        geometry_jacobians(d_p, s.R[0], d_pm)
     H = s.H
     for l in range(L):
         e2 = earth[l, 0] ** 2 + earth[l, 1] ** 2 + earth[l, 2] ** 2
@@ -79,6 +88,10 @@ def fill_magnetometers(model, data, s, k, m):
                 for j in range(3):
                     H[m, model.cal0 + 9 * l + 3 * a + j] = zl[l, j]
                 H[m, model.ms] = 0.0 if lost else d_s[l, a]
+                if geometry and not lost:
+                    _set_block(H, m, model.geo0, d_pm[l], a)
+                    for j in range(3):  # d y_l / d p^b_l = -d y_l / d p_tb
+                        H[m, model.geo0 + 3 + 3 * l + j] = -d_p[l, a, j]
             s.r[m] = data.mag[k, l, a] - y[l, a]
             s.Rv[m] = var
             s.row_id[m] = 3 * l + a

@@ -211,6 +211,23 @@ def magnetometer_model(p_tb, R_bt, R_gb, B_g, params: MagneticParams, jacobians:
 
 
 @njit
+def geometry_jacobians(d_p, R_bt, d_pm):
+    """Jacobians of :func:`magnetometer_kernel`'s readings w.r.t. the geometry, from its ``d_p``.
+
+    Parameters
+    ----------
+    d_p : (L, 3, 3) array, unit of /mag per m
+        ``d y_l / d p_tb``. With a minus sign it is also ``d y_l / d p^b_l``
+        (magnetometer l's own position; the others do not enter ``y_l``).
+    R_bt : (3, 3) array
+    d_pm : (L, 3, 3) array, unit of /mag per m (filled)
+        ``d y_l / d p^t_m = d_p[l] R_bt`` (the magnet's offset in frame t).
+    """
+    for l in range(d_p.shape[0]):
+        mat3_mul(d_p[l], R_bt, d_pm[l])
+
+
+@njit
 def magnetometer_kernel(p_tb, R_bt, R_gb, B_g, mag_position, mag_rotation, calibration, m_t, magnet_position,
                         field_scale, moment_scale, y, earth, d_p, d_bt, d_gb, d_B, d_s, zl, d_mb):
     """:func:`magnetometer_model` for one sample, compiled, with the Jacobians a filter needs.
@@ -247,6 +264,10 @@ def magnetometer_kernel(p_tb, R_bt, R_gb, B_g, mag_position, mag_rotation, calib
         ``R_bl^T z_l`` (z_l the field in frame b): d y_li / d A_l[i, j] = zl_j.
     d_mb : (L, 3, 3) array
         w.r.t. the magnet's moment in frame b, ``s R_bt m_t``: ``A_l R_bl^T k J(r_l)``.
+
+    The readings depend on the magnetometers' positions and the magnet's
+    offset only through ``r_l = p_tb + R_bt p^t_m - p^b_l``, so ``d_p`` gives
+    their Jacobians too (:func:`geometry_jacobians`).
     """
     L = mag_position.shape[0]
     k, s = field_scale, moment_scale
