@@ -770,3 +770,13 @@ def test_geometry_option_is_validated():
     rec = simulate(SimulationOptions(condition=3, seed=0, duration=1.0))
     with pytest.raises(InputError, match="geometry 'ruler'"):
         run_ekf(rec, EkfOptions(geometry="ruler"))
+
+
+@pytest.mark.parametrize("geometry", ["none", "estimate"])
+def test_a_moment_scale_not_estimated_stays_one(geometry):
+    rec = simulate(SimulationOptions(condition=3, seed=0, duration=5.0))
+    est = run_ekf(rec, EkfOptions(estimate_moment_scale=False, geometry=geometry))
+    assert np.all(est.extra["moment_scale_series"] == 1.0)
+    lay = StateLayout(rec.setup.n_mag, True, geometry != "none")
+    assert np.all(est.extra["cov_diag"][:, lay.moment_scale] == 0.0)
+    assert np.ptp(run_ekf(rec, EkfOptions(geometry=geometry)).extra["moment_scale_series"]) > 0.0

@@ -74,7 +74,7 @@ class ErrorStateEkf:
                                        + ([np.zeros(3 + 3 * self.L)] if self.layout.has_geometry else []))
             cal_sigma = calibration_prior(rec.setup, self.layout.has_geometry)
             if not options.estimate_moment_scale:
-                cal_sigma[self.layout.moment_scale] = 0.0
+                cal_sigma[self.layout.moment_scale.start - self.layout.cal.start] = 0.0
         self.model = make_model(self.layout, options, rec.setup, self._params, self.volume, self.unit_per_uT,
                                 self._lost_variance(), cal_prior, cal_sigma)
         self.n_calibration_restarts = 0
