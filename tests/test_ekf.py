@@ -267,6 +267,8 @@ def test_cli_filter_writes_a_valid_estimate(recording_file, tmp_path, capsys):
     assert main(["filter", str(recording_file), "-o", str(out), "--geometry", "consider"]) == 0
     wider = read_estimate(out)
     assert np.all(np.trace(wider.cov_p_tb[300:], axis1=1, axis2=2) > np.trace(est.cov_p_tb[300:], axis1=1, axis2=2))
+    assert main(["filter", str(recording_file), "-o", str(out), "--base-acc-bias", "consider"]) == 0
+    assert read_estimate(out).extra["cov_diag"].shape == (600, est.extra["cov_diag"].shape[1] + 3)
 
 
 @pytest.mark.parametrize("bad", ["0,4", "a", "1,1", "-1"])
@@ -770,6 +772,8 @@ def test_geometry_option_is_validated():
     rec = simulate(SimulationOptions(condition=3, seed=0, duration=1.0))
     with pytest.raises(InputError, match="geometry 'ruler'"):
         run_ekf(rec, EkfOptions(geometry="ruler"))
+    with pytest.raises(InputError, match="base_acc_bias 'estimate'"):
+        run_ekf(rec, EkfOptions(base_acc_bias="estimate"))
 
 
 @pytest.mark.parametrize("geometry", ["none", "estimate"])
@@ -780,3 +784,25 @@ def test_a_moment_scale_not_estimated_stays_one(geometry):
     lay = StateLayout(rec.setup.n_mag, True, geometry != "none")
     assert np.all(est.extra["cov_diag"][:, lay.moment_scale] == 0.0)
     assert np.ptp(run_ekf(rec, EkfOptions(geometry=geometry)).extra["moment_scale_series"]) > 0.0
+
+
+def test_a_consider_base_accelerometer_bias_bounds_the_trunk_tilt_variance(realistic):
+    # The trunk at rest for long: without the bias in the state the inclination updates average the tilt's
+    # variance down without bound; with it as a consider state (prior acc_bias_initial, never updated) the
+    # tilt can be known no better than bias / g, which is what a constant bias allows.
+    rec = realistic[1]
+    k = 1500
+    sig_b = EkfOptions().noise.acc_bias_initial
+    floor = (sig_b / rec.setup.gravity) ** 2
+    tilt = {}
+    for mode in ("none", "consider"):
+        ekf = _run_to(rec, k, EkfOptions(base_acc_bias=mode))
+        C = ekf.R_gb @ ekf.P[TH_GB, TH_GB] @ ekf.R_gb.T         # right perturbation -> frame g
+        tilt[mode] = np.diag(C)[:2]
+        if mode == "consider":
+            bab = ekf.layout.base_acc
+            np.testing.assert_allclose(ekf.P[bab, bab], sig_b**2 * np.eye(3), rtol=1e-12)
+            assert np.all(ekf.x[bab] == 0.0)
+            assert np.abs(ekf.P[TH_GB, bab]).max() > 0.0
+    assert np.all(tilt["none"] < 0.3 * floor), (tilt, floor)
+    assert np.all(tilt["consider"] > 0.8 * floor), (tilt, floor)

@@ -1,4 +1,4 @@
-"""``fgtrack filter RECORDING -o ESTIMATE [--magnetometers 0,1,...] [--kinematics full|paper] [--geometry MODE]``.
+"""``fgtrack filter RECORDING -o ESTIMATE [--magnetometers 0,1,...] [--kinematics full|paper] [--geometry MODE] [--base-acc-bias MODE]``.
 
 Runs the causal EKF (:func:`fgtrack.ekf.run_ekf`) with its documented
 defaults and writes the estimate file (with ``/cov/p_tb``); a trunk-only
@@ -38,6 +38,10 @@ def register(subparsers) -> None:
                         help="the magnet's offset and the magnetometers' positions (setup sigmas): not in the "
                              "state (none, default), consider states whose uncertainty enters the covariance "
                              "(consider), or estimated (estimate)")
+    parser.add_argument("--base-acc-bias", choices=("none", "consider"), default="none",
+                        help="the base accelerometer's bias (prior: the noise model's turn-on bias): not in the "
+                             "state (none, default) or a consider state that bounds the trunk tilt's variance "
+                             "(consider)")
     add_unit_check_option(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bar (it is drawn on a terminal only)")
     parser.set_defaults(func=run)
@@ -70,14 +74,15 @@ def run(args) -> int:
     if rec.trunk_only:
         from fgtrack.orientation import OrientationOptions, run_orientation_ekf
 
-        if args.kinematics != "full" or args.geometry != "none":
-            raise InputError(f"{args.recording}: a trunk-only recording; --kinematics and --geometry apply to the "
-                             "hand-pose EKF only")
+        if args.kinematics != "full" or args.geometry != "none" or args.base_acc_bias != "none":
+            raise InputError(f"{args.recording}: a trunk-only recording; --kinematics, --geometry and "
+                             "--base-acc-bias apply to the hand-pose EKF only")
 
         est = run_orientation_ekf(rec, OrientationOptions(magnetometers=mags))
     else:
         with progress_bar(rec.n, "filter", unit="sample", enabled=not args.quiet) as bar:
-            est = run_ekf(rec, EkfOptions(magnetometers=mags, kinematics=args.kinematics, geometry=args.geometry), progress=bar.update)
+            est = run_ekf(rec, EkfOptions(magnetometers=mags, kinematics=args.kinematics, geometry=args.geometry,
+                                    base_acc_bias=args.base_acc_bias), progress=bar.update)
     elapsed = time.perf_counter() - start
     write_estimate(args.output, est)
     duration = float(rec.time[-1] - rec.time[0]) if rec.n > 1 else 0.0

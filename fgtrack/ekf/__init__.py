@@ -59,6 +59,9 @@ priors of the smoother's geometry calibration): as consider states
 (``"consider"``: their uncertainty enters every gain and the covariance, their
 values stay the setup's) or estimated (``"estimate"``). Off by default
 (``"none"``); the README's limitations give what each does to accuracy and NEES.
+Likewise ``EkfOptions.base_acc_bias="consider"`` carries the base
+accelerometer's bias, which no update can separate from the trunk's tilt, as
+a consider state: the tilt's variance then stays above ``(bias / g)^2``.
 
 **Faults.** A short IMU loss is bridged (:mod:`fgtrack.bridging`) with process
 noise growing with its age; beyond ``GapOptions.hold_s`` the held input is no

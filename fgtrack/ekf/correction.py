@@ -66,7 +66,8 @@ def measurement_update(model, data, s, k):
     hold = model.calibrate and k < s.flags[F_HOLD_CAL]
     # Schmidt (consider) update: the consider states keep their value and variance; the other
     # states' gains and their cross-covariances with them are the full filter's.
-    c0 = model.cal0 if hold else (model.geo0 if model.geo_consider else model.n)
+    # (the geometry, where consider, and the base accelerometer bias: the state's tail)
+    c0 = model.cal0 if hold else (model.geo0 if model.geo_consider else model.bab0)
     if c0 < model.n:
         P_con = s.P[c0:, c0:].copy()
     dx = kalman_update(s.P, w, s.r, mk)

@@ -65,7 +65,8 @@ class ErrorStateEkf:
         self.gravity = rec.setup.gravity
         self.unit_per_uT = 1.0 if rec.setup.mag_unit == "uT" else 1.0 / rec.setup.earth_field_uT
         self.volume = options.volume or MeasurementVolume.around(rec.setup.mag_position, 0.8)
-        self.layout = StateLayout(self.L, options.calibrate, options.geometry != "none")
+        self.layout = StateLayout(self.L, options.calibrate, options.geometry != "none",
+                                  options.base_acc_bias == "consider")
         self.inputs = prepare_inputs(rec, options, self.unit_per_uT)
         self._params = MagneticParams.from_setup(rec.setup)
         cal_prior = cal_sigma = None
@@ -82,7 +83,7 @@ class ErrorStateEkf:
         self.bank = None
         self.n_gap_resets = 0
         if self.layout.calibrate:
-            self.x[self.layout.cal.start:] = self.model.cal_prior
+            self.x[self.layout.calibration] = self.model.cal_prior
         self._start(rec)
 
     def _lost_variance(self) -> float:
@@ -201,6 +202,8 @@ class ErrorStateEkf:
         P[BG_T, BG_T] = P[BG_B, BG_B] = o.noise.gyr_bias_initial**2 * _I3
         P[BA_T, BA_T] = o.noise.acc_bias_initial**2 * _I3
         P[TH_GB, TH_GB] = st.cov_gb
+        P[self.layout.base_acc, self.layout.base_acc] = o.noise.acc_bias_initial**2 * np.eye(
+            self.layout.base_acc.stop - self.layout.base_acc.start)
         self.P = P
         self.reset_earth_field(st.B_g, st.sigma_earth_field)
         self.reset_calibration()
@@ -293,7 +296,7 @@ class ErrorStateEkf:
                 or not np.all(np.isfinite(D)):
             return
         P = self.P
-        cal = np.arange(self.layout.cal.start, self.layout.n)
+        cal = np.arange(self.layout.calibration.start, self.layout.calibration.stop)
         D = D[:, :cal.size]                          # without geometry states: the maps and the scale
         pose = np.r_[P_TB, TH_BT]
         P_c = P[np.ix_(cal, cal)]
@@ -337,7 +340,7 @@ class ErrorStateEkf:
         """Restart the calibration states (maps, moment scale) at their priors, uncorrelated (no-op without them)."""
         if not self.layout.calibrate:
             return
-        c = np.arange(self.layout.cal.start, self.layout.n)
+        c = np.arange(self.layout.calibration.start, self.layout.calibration.stop)
         self.x[c] = self.model.cal_prior
         P = self.P
         P[c, :] = 0.0

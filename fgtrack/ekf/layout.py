@@ -15,10 +15,13 @@ rows     symbol     meaning
 24+9L    s          (``calibrate``) the magnet's moment scale
 +1:+4    p^t_m      (``geometry``) error of the magnet's offset from the hand IMU, frame t [m]
 +4:+4+3L p^b_l      (``geometry``) error of each magnetometer's position, frame b [m]
+last 3   b_ab       (``base_acc_bias``) base accelerometer bias, a consider state [m/s^2]
 =======  =========  ==========================================================
 
 The first 24 are the paper's eight 3-vectors (eq. 2); the base accelerometer
-bias is not estimated (not observable, paper II-D). The geometry block (the
+bias is not estimated (not observable, paper II-D), but it ends the state as a
+consider state where ``EkfOptions.base_acc_bias`` asks for it: the trunk's
+tilt then cannot be claimed better than the bias allows. The geometry block (the
 ruler-measured offsets the smoother calibrates as ``calibrate="geometry"``)
 follows the calibration block where ``EkfOptions.geometry`` asks for it:
 consider states by default (their uncertainty enters every gain and the
@@ -74,6 +77,7 @@ class StateLayout:
     n_mag: int
     calibrate: bool
     geometry: bool = False
+    base_acc_bias: bool = False
 
     p_tb = P_TB
     v_tb = V_TB
@@ -108,10 +112,26 @@ class StateLayout:
         return bool(self.calibrate and self.geometry)
 
     @property
-    def n(self) -> int:
+    def n_calibration(self) -> int:
+        """Entries of the calibration block (maps, moment scale, geometry), 0 without calibration."""
         if not self.calibrate:
-            return N_STATE
-        return N_STATE + 9 * self.n_mag + 1 + (3 + 3 * self.n_mag if self.geometry else 0)
+            return 0
+        return 9 * self.n_mag + 1 + (3 + 3 * self.n_mag if self.geometry else 0)
+
+    @property
+    def calibration(self) -> slice:
+        """The whole calibration block (maps, moment scale and geometry)."""
+        return slice(N_STATE, N_STATE + self.n_calibration)
+
+    @property
+    def base_acc(self) -> slice:
+        """The base accelerometer bias (empty without ``base_acc_bias``)."""
+        i = N_STATE + self.n_calibration
+        return slice(i, i + (3 if self.base_acc_bias else 0))
+
+    @property
+    def n(self) -> int:
+        return self.base_acc.stop
 
     def cal_entry(self, l: int, i: int, j: int) -> int:
         """Index of ``A_l[i, j]``."""

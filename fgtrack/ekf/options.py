@@ -251,6 +251,12 @@ class EkfOptions:
         left unknown enters every gain and the covariance as the constant
         error it is, but the values stay the setup's; ``"estimate"``:
         estimated like the maps (the smoother's ``calibrate="full"``).
+    base_acc_bias : str
+        ``"consider"``: the base accelerometer's bias (prior
+        ``noise.acc_bias_initial`` per axis) as a consider state: not
+        observable apart from the trunk's tilt (paper II-D), it bounds how well
+        the inclination updates can know that tilt, however long the trunk
+        rests; ``"none"`` (default): not in the state.
     noise_window : float, s
         With ``noise.mag_noise_from_data``, the magnetometer noise floor is
         measured once a second from the readings of the last this many seconds
@@ -272,6 +278,7 @@ class EkfOptions:
     calibrate: bool = True
     estimate_moment_scale: bool = True
     geometry: str = "none"
+    base_acc_bias: str = "none"
     noise_window: float = 10.0
     relinearize_every: int = 2
     rest: RestOptions = field(default_factory=RestOptions)
@@ -283,6 +290,8 @@ class EkfOptions:
         """Raise :class:`InputError` for an unusable option."""
         if self.kinematics not in ("full", "paper"):
             raise InputError(f"kinematics {self.kinematics!r}: expected 'full' or 'paper'")
+        if self.base_acc_bias not in ("consider", "none"):
+            raise InputError(f"base_acc_bias {self.base_acc_bias!r}: expected 'consider' or 'none'")
         if self.geometry not in ("consider", "estimate", "none"):
             raise InputError(f"geometry {self.geometry!r}: expected 'consider', 'estimate' or 'none'")
         if self.magnetometers is not None:

@@ -113,6 +113,8 @@ def fill_accelerometers(model, data, s, k, m):
         for i in range(3):
             H[m, :] = 0.0
             _set_block(H, m, TH_GB_0, H_gb, i)
+            if model.bab0 < model.n:
+                H[m, model.bab0 + i] = 1.0         # the base's bias enters additively
             s.r[m] = data.step[k, U_FB + i] - h[i]
             s.Rv[m] = sig_b * sig_b
             s.row_id[m] = 3 * L + i
@@ -136,6 +138,9 @@ def fill_accelerometers(model, data, s, k, m):
             _set_block(H, m, TH_GB_0, H_gb, i)
         _set_block(H, m, TH_BT_0, H_bt, i)
         H[m, BA_T_0 + i] = 1.0                     # the bias enters additively
+        if relative and model.bab0 < model.n:
+            for j in range(3):                     # h = R_bt^T (f_b - b_ab) + b_at
+                H[m, model.bab0 + j] = -s.R[0][j, i]
         s.r[m] = data.step[k, U_FT + i] - h[i]
         s.Rv[m] = var
         s.row_id[m] = 3 * L + 3 + i
