@@ -5,7 +5,8 @@ and place), five seeds each, 70 s trials, 4 magnetometers, the first 10 s
 skipped. Per condition: mean +- std over the trials of the position RMS [mm],
 relative orientation RMS [deg] and global orientation RMS [deg], beside the
 same figures with magnetometer 0 alone (the paper's single-magnetometer case),
-and the mean NEES of p_tb and of q_gb (3 each for a consistent filter). Speed as a ratio to
+and the mean NEES of p_tb (with the 95 % interval of a consistent filter's, given how correlated in
+time the errors are) and of q_gb (3 each for a consistent filter). Speed as a ratio to
 real time on a 70 s trial and on a 10-minute recording (best of a few runs,
 one process: the timings of a 2-core machine running one job), with the CPU
 time of the same runs and the load average (other jobs inflate the wall time).
@@ -66,10 +67,13 @@ def scores(est, rec, skip: float) -> dict:
     from fgtrack.ekf import TH_GB
     from fgtrack.rotations import quat_angle, quat_to_rot
 
+    from fgtrack.evaluation import effective_samples
+
     ref = rec.reference
     m = rec.time >= skip
     d = (est.p_tb - ref.p_tb)[m]
-    nees = np.einsum("ni,nij,nj->n", d, np.linalg.inv(est.cov_p_tb[m]), d)
+    z = np.linalg.solve(np.linalg.cholesky(est.cov_p_tb[m]), d[..., None])[..., 0]
+    nees = np.sum(z * z, axis=1)
     R_err = np.swapaxes(quat_to_rot(est.q_gb[m]), -1, -2) @ quat_to_rot(ref.q_gb[m])
     th = Rotation.from_matrix(R_err).as_rotvec()
     nees_gb = np.sum(th**2 / est.extra["cov_diag"][m][:, TH_GB], axis=1)
@@ -78,8 +82,24 @@ def scores(est, rec, skip: float) -> dict:
         rel_deg=float(np.rad2deg(rms(quat_angle(est.q_bt, ref.q_bt)[m]))),
         glob_deg=float(np.rad2deg(rms(quat_angle(est.q_gb, ref.q_gb)[m]))),
         nees=float(np.mean(nees)),
+        nees_samples=effective_samples(z),
         nees_gb=float(np.mean(nees_gb)),
     )
+
+
+def nees_interval(trials: list) -> tuple:
+    """95 % interval of the mean over trials of each trial's mean NEES (3 dof) for a consistent filter.
+
+    A trial's mean is worth ``K'`` independent samples (:func:`fgtrack.evaluation.effective_samples`: its
+    errors are correlated in time), variance ``2 * 9 / (3 K')``; the mean of the trials' means is taken
+    as a scaled chi-square with the dof of that variance's sum.
+    """
+    from scipy.stats import chi2
+
+    var = sum(18.0 / (3.0 * t["nees_samples"]) for t in trials) / len(trials) ** 2
+    dof = 18.0 / var
+    lo, hi = 3.0 * chi2.ppf([0.025, 0.975], dof) / dof
+    return float(lo), float(hi)
 
 
 def run_trials(conditions, trials: int, duration: float, single: bool) -> dict:
@@ -143,8 +163,8 @@ def _pm(values) -> str:
 def print_table(results: dict, conditions, single: bool) -> bool:
     """The per-condition summary; returns whether every 4-magnetometer target is met."""
     print()
-    head = (f"{'condition':>9} | {'position [mm]':>15} {'relative [deg]':>15} {'global [deg]':>15} {'NEES':>7}"
-            f" {'q_gb':>6}")
+    head = (f"{'condition':>9} | {'position [mm]':>15} {'relative [deg]':>15} {'global [deg]':>15} "
+            f"{'NEES [95 % interval]':>20} {'q_gb':>6}")
     if single:
         head += f" || one magnetometer: {'position':>15} {'relative':>15} {'global':>15}"
     print(head)
@@ -154,15 +174,17 @@ def print_table(results: dict, conditions, single: bool) -> bool:
         vals = {k: [t[k] for t in four] for k in ("pos_mm", "rel_deg", "glob_deg", "nees", "nees_gb")}
         met = all(np.mean(vals[k]) <= TARGETS[k] for k in TARGETS)
         ok &= met
+        lo, hi = nees_interval(four)
         row = (f"{c:>9} | {_pm(vals['pos_mm']):>15} {_pm(vals['rel_deg']):>15} {_pm(vals['glob_deg']):>15} "
-               f"{np.mean(vals['nees']):7.1f} {np.mean(vals['nees_gb']):6.1f}")
+               f"{np.mean(vals['nees']):7.2f} [{lo:.2f}, {hi:.2f}] {np.mean(vals['nees_gb']):6.1f}")
         if single:
             one = results[(c, "one")]
             row += " || " + " " * 19 + " ".join(f"{_pm([t[k] for t in one]):>15}" for k in ("pos_mm", "rel_deg", "glob_deg"))
         print(row + ("" if met else "   <- misses a target"))
     n = len(results[(conditions[0], "four")])
     print(f"NEES: mean over the trials of each trial's mean over its samples (3 dof; consistent: 3, the issue's "
-          f"band [{NEES_BAND[0]:g}, {NEES_BAND[1]:g}]); worst trial position {max(t['pos_mm'] for c in conditions for t in results[(c, 'four')]):.1f} mm "
+          f"band [{NEES_BAND[0]:g}, {NEES_BAND[1]:g}]; the interval: where a consistent filter's mean falls with 95 % "
+          f"probability, given how correlated in time each trial's errors are); worst trial position {max(t['pos_mm'] for c in conditions for t in results[(c, 'four')]):.1f} mm "
           f"({n} trials per condition)")
     print(f"targets: position <= {TARGETS['pos_mm']:g} mm, relative <= {TARGETS['rel_deg']:g} deg, "
           f"global <= {TARGETS['glob_deg']:g} deg (means over trials): {'met' if ok else 'NOT met'}")

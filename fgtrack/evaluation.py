@@ -161,6 +161,12 @@ class EvaluationResult:
       samples, so it is optimistic for errors correlated in time)
     - ``nees_in_interval_fraction``: share of the samples whose NEES lies in the per-sample
       95 % interval ``chi2(3).ppf([.025, .975])`` (~0.95 if consistent)
+    - ``nees_samples_effective``: what the samples are worth as independent ones, given how
+      their errors are correlated in time (:func:`effective_samples`): a constant error,
+      about 1.5
+    - ``nees_interval_95_correlated``: the 95 % interval of the mean NEES of a consistent
+      estimator with errors as correlated as these, ``chi2(3 K').ppf([.025, .975]) / K'``
+      for K' effective samples: what a single trial can tell
     - ``time_offset_s``: offset added to the reference's times (``align_time``), else None
     - ``rel_alignment_q``, ``rel_alignment_deg``: X = q_tt' and its angle (``align_rotation``),
       with q_bt_ref ~ q_bt X; else None
@@ -209,6 +215,8 @@ class EvaluationResult:
     glob_ori_rms_deg: float | None = None
     heading_rms_deg: float | None = None
     inclination_rms_deg: float | None = None
+    nees_samples_effective: float | None = None
+    nees_interval_95_correlated: list | None = None
     series: ErrorSeries | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict:
@@ -293,7 +301,7 @@ def evaluate(
         below_all, below_per, median_per = _snr_stats(snr, SNR_THRESHOLD_DB)
     else:  # no magnet, no signal to speak of
         below_all, below_per, median_per = None, [], []
-    nees = _nees_stats(s) if s.cov_p_tb is not None else (None, None, None)
+    nees = _nees_stats(s) if s.cov_p_tb is not None else (None,) * 5
     return EvaluationResult(
         method=estimate.method,
         n_mag=int(recording.setup.n_mag),
@@ -321,6 +329,8 @@ def evaluate(
         nees_mean=nees[0],
         nees_interval_95=nees[1],
         nees_in_interval_fraction=nees[2],
+        nees_samples_effective=nees[3],
+        nees_interval_95_correlated=nees[4],
         time_offset_s=offset,
         rel_alignment_q=None if X is None else X.tolist(),
         rel_alignment_deg=None if X is None else float(np.degrees(quat_angle(_IDENTITY, X))),
@@ -722,9 +732,9 @@ def format_results(results: Mapping[str, EvaluationResult]) -> str:
                 if r.nees_mean is None:
                     parts.append("n/a")
                 else:
-                    lo, hi = r.nees_interval_95
+                    lo, hi = r.nees_interval_95_correlated or r.nees_interval_95
                     parts.append(f"{r.nees_mean:.2f} [{lo:.2f}, {hi:.2f}]")
-            cells.append((title + " [95% interval]", parts))
+            cells.append((title + " [95% interval, correlated errors]", parts))
             continue
         cells.append((title, [_fmt(v, fmt) for v in values]))
     r0 = results[labels[0]]
@@ -777,33 +787,81 @@ def _snr_stats(snr: np.ndarray, threshold: float):
 
 
 def _nees_stats(s: ErrorSeries):
-    """Mean NEES of p_tb, its 95 % interval for a consistent estimator, share of samples inside theirs."""
+    """Mean NEES of p_tb, its 95 % intervals for a consistent estimator (independent samples; samples as
+    correlated as the errors are), share of samples inside theirs, effective number of samples."""
     from scipy.stats import chi2
 
     c = s.covered & _finite_rows(s.cov_p_tb)
     e = s.p_est[c] - s.p_ref[c]
     P = s.cov_p_tb[c]
+    none = (None,) * 5
     if not e.shape[0]:
-        return None, None, None
-    try:
-        nees = np.einsum("ki,ki->k", e, np.linalg.solve(P, e[..., None])[..., 0])
-    except np.linalg.LinAlgError:  # a singular covariance somewhere: per sample
-        nees = np.array([_nees_one(ek, Pk) for ek, Pk in zip(e, P)])
-    nees = nees[np.isfinite(nees)]
+        return none
+    z = _whitened(e, P)
+    z = z[np.all(np.isfinite(z), axis=1)]
+    nees = np.sum(z * z, axis=1)
     K = nees.size
     if not K:
-        return None, None, None
+        return none
     lo, hi = chi2.ppf([0.025, 0.975], 3 * K) / K
     plo, phi = chi2.ppf([0.025, 0.975], 3)
     inside = float(np.mean((nees >= plo) & (nees <= phi)))
-    return float(np.mean(nees)), [float(lo), float(hi)], inside
+    k_eff = effective_samples(z)
+    clo, chi = 3.0 * chi2.ppf([0.025, 0.975], 3 * k_eff) / (3 * k_eff)
+    return float(np.mean(nees)), [float(lo), float(hi)], inside, float(k_eff), [float(clo), float(chi)]
 
 
-def _nees_one(e, P) -> float:
+def effective_samples(z: np.ndarray) -> float:
+    """How many independent samples a series of whitened errors is worth for its mean NEES.
+
+    Under consistency ``z_k`` (K, d) is zero-mean with unit covariance but may
+    be correlated in time; with ``rho(j)`` its autocorrelation at lag j (about
+    zero, not about the sample mean: a constant error is a correlation, not a
+    mean), the mean NEES has the variance of ``K / tau`` independent samples,
+    ``tau = 1 + 2 sum_j rho(j)^2`` (for Gaussian z, ``cov(|z_k|^2, |z_l|^2)
+    = 2 d rho^2``), summed over lags up to five times the running ``tau``
+    (Sokal's window). An error that stays the same over the series is worth
+    about 1.5 samples, white errors K.
+
+    Parameters
+    ----------
+    z : (K, d) array
+        Whitened errors in time order (``|z_k|^2`` the NEES of sample k).
+
+    Returns
+    -------
+    float
+        Between 1 and K.
+    """
+    K = z.shape[0]
+    if K < 2:
+        return float(K)
+    n = 1 << int(np.ceil(np.log2(2 * K)))
+    f = np.fft.rfft(z, n=n, axis=0)
+    acf = np.fft.irfft(np.sum(f * np.conj(f), axis=1), n=n)[:K]
+    if acf[0] <= 0.0:
+        return float(K)
+    rho2 = (acf / acf[0]) ** 2
+    tau = 1.0
+    for j in range(1, K):
+        tau += 2.0 * rho2[j]
+        if j >= 5.0 * tau:
+            break
+    return float(min(K, max(1.0, K / tau)))
+
+
+def _whitened(e: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """``C_k^-1 e_k`` with ``P_k = C_k C_k^T`` (Cholesky), (K, 3); NaN rows where ``P_k`` is not positive definite."""
     try:
-        return float(e @ np.linalg.solve(P, e))
-    except np.linalg.LinAlgError:
-        return np.nan
+        return np.linalg.solve(np.linalg.cholesky(P), e[..., None])[..., 0]
+    except np.linalg.LinAlgError:  # a singular covariance somewhere: per sample
+        z = np.full(e.shape, np.nan)
+        for k in range(e.shape[0]):
+            try:
+                z[k] = np.linalg.solve(np.linalg.cholesky(P[k]), e[k])
+            except np.linalg.LinAlgError:
+                pass
+        return z
 
 
 def _jsonable(v):

@@ -21,7 +21,8 @@ STABLE_KEYS = [
     "snr_threshold_db", "snr_below_fraction", "snr_below_fraction_per_mag", "snr_median_db_per_mag",
     "nees_mean", "nees_interval_95", "nees_in_interval_fraction", "time_offset_s",
     "rel_alignment_q", "rel_alignment_deg", "glob_alignment_q", "glob_alignment_deg",
-    "glob_ori_rms_deg", "heading_rms_deg", "inclination_rms_deg",
+    "glob_ori_rms_deg", "heading_rms_deg", "inclination_rms_deg", "nees_samples_effective",
+    "nees_interval_95_correlated",
 ]
 
 
@@ -159,9 +160,38 @@ def test_nees_of_a_correctly_scaled_gaussian_is_about_three(rec):
     assert r4.nees_mean == pytest.approx(0.75, abs=0.1) and r4.nees_mean < r4.nees_interval_95[0]
 
 
+def test_the_nees_interval_widens_with_errors_correlated_in_time(rec):
+    # Consistent errors either white or an AR(1) with a 2-s correlation time: the same mean NEES, but
+    # the correlated series is worth far fewer independent samples, and a constant error about one.
+    from fgtrack.evaluation import effective_samples
+
+    rng = np.random.default_rng(5)
+    K = 6000
+    white = rng.normal(size=(K, 3))
+    assert effective_samples(white) > 0.8 * K
+    a = np.exp(-1.0 / 200.0)                     # 2 s at 100 Hz
+    ar = np.empty((K, 3))
+    ar[0] = rng.normal(size=3)
+    for k in range(1, K):
+        ar[k] = a * ar[k - 1] + np.sqrt(1 - a * a) * rng.normal(size=3)
+    k_ar = effective_samples(ar)
+    # exact for an AR(1): tau = 1 + 2 a^2 / (1 - a^2) = 100 samples
+    assert 0.5 * K / 100 < k_ar < 2.0 * K / 100, k_ar
+    assert effective_samples(np.tile(rng.normal(size=3), (K, 1))) < 3.0
+    est = truth_estimate(rec)
+    C = np.eye(3) * 1e-6
+    est.p_tb = est.p_tb + 1e-3 * ar[: est.time.size]
+    est.cov_p_tb = np.broadcast_to(C, (est.time.size, 3, 3)).copy()
+    r = evaluate(make_recording(duration=30.0), est)
+    lo, hi = r.nees_interval_95_correlated
+    lo_w, hi_w = r.nees_interval_95
+    assert lo < lo_w and hi > hi_w and lo < 3.0 < hi
+    assert r.nees_samples_effective < 0.1 * r.n_covered
+
+
 def test_no_covariance_no_nees(rec):
     r = evaluate(rec, truth_estimate(rec))
-    assert r.nees_mean is None and r.nees_interval_95 is None
+    assert r.nees_mean is None and r.nees_interval_95 is None and r.nees_interval_95_correlated is None
 
 
 # --------------------------------------------------------------------------- alignment
