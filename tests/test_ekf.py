@@ -806,3 +806,27 @@ def test_a_consider_base_accelerometer_bias_bounds_the_trunk_tilt_variance(reali
             assert np.abs(ekf.P[TH_GB, bab]).max() > 0.0
     assert np.all(tilt["none"] < 0.3 * floor), (tilt, floor)
     assert np.all(tilt["consider"] > 0.8 * floor), (tilt, floor)
+
+
+def test_an_update_from_a_loose_position_is_iterated():
+    # Noise-free readings, the position 3 cm off with a 3-cm sigma: the plain update linearises the dipole
+    # field at the wrong place; iterated (Gauss-Newton with the prior) it lands much nearer the truth.
+    rec = simulate(SimulationOptions(condition=3, seed=0, duration=6.0, ideal=True))
+    k = 300
+    err = {}
+    for iterations in (1, 3):
+        o = EkfOptions()
+        o = dataclasses.replace(o, gates=dataclasses.replace(o.gates, iterations=iterations))
+        ekf = _run_to(rec, k, o)
+        truth = rec.reference.p_tb[k + 1]
+        ekf.propagate(k + 1)
+        ekf.x[P_TB] += np.array([0.03, -0.02, 0.01])
+        ekf.P[P_TB, :] = 0.0
+        ekf.P[:, P_TB] = 0.0
+        ekf.P[P_TB, P_TB] = 0.03**2 * np.eye(3)
+        before = np.linalg.norm(ekf.x[P_TB] - truth)
+        ekf.update(k + 1)
+        err[iterations] = np.linalg.norm(ekf.x[P_TB] - truth)
+        assert np.all(np.isfinite(ekf.P)) and np.linalg.eigvalsh(0.5 * (ekf.P + ekf.P.T))[0] > -1e-12
+    assert err[1] < before                     # both move towards the truth
+    assert err[3] < 0.5 * err[1], err

@@ -50,6 +50,14 @@ every gain, their values and variances stay at the prior), so that an error of
 the first pose -- a far or weak magnet fits loosely -- is corrected in the pose
 and not absorbed by the calibration.
 
+An update that moves the position by more than
+``GateOptions.iterate_position`` (2 mm: a loose fix, where the dipole field's
+curvature over the step is no longer small against the noise) is iterated:
+its rows are linearised again at the updated state, up to
+``GateOptions.iterations`` times (an iterated EKF, with the first pass's
+gating); in tracking the corrections are smaller and the update is the plain
+one.
+
 **The ruler's geometry.** The magnet's offset from the hand IMU and the
 magnetometers' positions are taken from the setup; their error is a constant
 error of the model, which white model noise cannot describe (the filter

@@ -9,6 +9,8 @@ the orientation update (eq. 3-4): nominal state corrected, error state reset.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from fgtrack.ekf.linalg import cholesky, forward_substitute, row_pattern, sparse_times, subtract_gram, times_sparse_t
@@ -31,12 +33,8 @@ def hold_if_lost(s):
 
 
 @njit
-def measurement_update(model, data, s, k):
-    """Joint MAG + ACC + ZUPT update at sample k, then the orientation update."""
-    hold_if_lost(s)
-    lost = s.flags[F_LOST] != 0
-    # While lost, a visible magnet would be modelled wrongly: no MAG then.
-    use_mag = data.mag_any[k] and not (lost and data.visible[k])
+def _fill_rows(model, data, s, k, use_mag):
+    """Every updater's rows at the current state; returns their number."""
     m = 0
     if use_mag:
         m = fill_magnetometers(model, data, s, k, m)
@@ -44,22 +42,71 @@ def measurement_update(model, data, s, k):
         s.status[:] = MAG_UNUSED
         s.nis[:] = np.nan
     m = fill_accelerometers(model, data, s, k, m)
-    m = fill_zero_velocity(model, data, s, k, m)
+    return fill_zero_velocity(model, data, s, k, m)
+
+
+@njit
+def _innovation_covariance(s, P, m):
+    """``HP = H P`` and ``S = H P H^T + R`` of the first m rows, in the work buffers."""
+    w = s.work
+    row_pattern(s.H, m, w.cols, w.counts)
+    sparse_times(s.H, m, w.cols, w.counts, P, w.HP)
+    times_sparse_t(w.HP, m, s.H, m, w.cols, w.counts, w.S)
+    for i in range(m):
+        w.S[i, i] += s.Rv[i]
+
+
+@njit
+def _update(s, r, mk, c0):
+    """Kalman update of P in place with the first mk (compacted) rows; consider states from c0 on."""
+    n = s.P.shape[0]
+    if c0 < n:
+        P_con = s.P[c0:, c0:].copy()
+    dx = kalman_update(s.P, s.work, r, mk)
+    if c0 < n:
+        s.P[c0:, c0:] = P_con
+        dx[c0:] = 0.0
+    return dx
+
+
+@njit
+def measurement_update(model, data, s, k):
+    """Joint MAG + ACC + ZUPT update at sample k, then the orientation update.
+
+    Where the first update moves the position by more than
+    ``model.iterate_position`` (a loose fix: the dipole's curvature over such
+    a step is no longer small against the noise), it is iterated (an
+    iterated EKF): the rows are linearised again at the updated state,
+    ``dx = K_i (r_i + H_i dx_i)`` with the prior covariance, up to
+    ``model.iterations`` times, with the first pass's gating kept.
+    """
+    hold_if_lost(s)
+    lost = s.flags[F_LOST] != 0
+    # While lost, a visible magnet would be modelled wrongly: no MAG then.
+    use_mag = data.mag_any[k] and not (lost and data.visible[k])
+    iterate = model.iterations > 1 and not lost
+    if iterate:
+        x0, R0, P0 = s.x.copy(), s.R.copy(), s.P.copy()
+    m = _fill_rows(model, data, s, k, use_mag)
     s.flags[F_N_ROWS] = m
     if m == 0:
         return
     w = s.work
-    row_pattern(s.H, m, w.cols, w.counts)
-    sparse_times(s.H, m, w.cols, w.counts, s.P, w.HP)            # H P
+    _innovation_covariance(s, s.P, m)
     S = w.S
-    times_sparse_t(w.HP, m, s.H, m, w.cols, w.counts, S)        # H P H^T
-    for i in range(m):
-        S[i, i] += s.Rv[i]
+    if iterate:
+        s_diag = np.empty(m)
+        for i in range(m):
+            s_diag[i] = S[i, i]
     keep = np.ones(m, dtype=np.bool_)
     if use_mag:
         gate_magnetometers(model, data, s, k, S, keep)
     if s.flags[F_ACC_MODE] == ACC_RELATIVE:
         gate_relative(model, s, S, keep)
+    if iterate:
+        inflation = np.empty(m)              # what the gates added to S (a magnetometer's recovery)
+        for i in range(m):
+            inflation[i] = S[i, i] - s_diag[i]
     mk = _compact(w, s.r, keep, m)
     if mk == 0:
         return
@@ -68,16 +115,47 @@ def measurement_update(model, data, s, k):
     # states' gains and their cross-covariances with them are the full filter's.
     # (the geometry, where consider, and the base accelerometer bias: the state's tail)
     c0 = model.cal0 if hold else (model.geo0 if model.geo_consider else model.bab0)
-    if c0 < model.n:
-        P_con = s.P[c0:, c0:].copy()
-    dx = kalman_update(s.P, w, s.r, mk)
-    if c0 < model.n:
-        s.P[c0:, c0:] = P_con
-        dx[c0:] = 0.0
+    dx = _update(s, s.r, mk, c0)
+    if iterate and _norm3(dx, P_TB_0) > model.iterate_position:
+        flags, status, nis = s.flags.copy(), s.status.copy(), s.nis.copy()
+        mask = _angle_mask(model.n)
+        for _ in range(model.iterations - 1):
+            s.x[:] = x0
+            s.R[:] = R0
+            retract(s.x, s.R, dx, mask)
+            if _fill_rows(model, data, s, k, use_mag) != m:
+                break                        # another set of rows (e.g. the volume's edge crossed)
+            for i in range(m):
+                acc = 0.0
+                for j in range(model.n):
+                    acc += s.H[i, j] * dx[j]
+                s.r[i] += acc
+            _innovation_covariance(s, P0, m)
+            for i in range(m):
+                S[i, i] += inflation[i]
+            _compact(w, s.r, keep, m)
+            s.P[:, :] = P0
+            new = _update(s, s.r, mk, c0)
+            step = 0.0
+            for i in range(3):
+                step += (new[P_TB_0 + i] - dx[P_TB_0 + i]) ** 2
+            dx = new
+            if math.sqrt(step) < 0.1 * model.iterate_position:
+                break
+        s.x[:] = x0
+        s.R[:] = R0
+        s.flags[:] = flags
+        s.status[:] = status
+        s.nis[:] = nis
     s.flags[F_N_UPDATES] += 1
     if s.flags[F_N_UPDATES] % SYMMETRIZE_EVERY == 0:
         symmetrize(s.P)
     inject(model, s, dx)
+
+
+@njit
+def _norm3(v, i0):
+    return math.sqrt(v[i0] ** 2 + v[i0 + 1] ** 2 + v[i0 + 2] ** 2)
 
 
 @njit

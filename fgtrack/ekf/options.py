@@ -137,6 +137,15 @@ class GateOptions:
         After this many restarts the check is off for the rest of the recording
         (a calibration that keeps leaving its prior says the setup's sigmas are
         too small).
+    iterations : int
+        Linearisations of an update that moves the position by more than
+        ``iterate_position`` (an iterated EKF: after a loose fix the dipole's
+        curvature over the step matters); 1: the plain EKF. At most 3 by
+        default; each iteration costs one more evaluation of every row.
+    iterate_position : float, m
+        2 mm: the second-order part of a dipole field over a step d at
+        distance r is about 6 (d / r)^2 of the field, which for d = 2 mm at
+        20 cm from a 100-uT field is a tenth of a 0.2-uT noise.
     """
 
     mag_gate: float = 0.9999
@@ -144,6 +153,8 @@ class GateOptions:
     reacquire_interval: int = 15
     calibration_limit: float = 6.0
     calibration_restarts: int = 3
+    iterations: int = 3
+    iterate_position: float = 0.002
 
 
 @dataclass

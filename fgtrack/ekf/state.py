@@ -45,6 +45,8 @@ class Model(NamedTuple):
     geo0: int                 # first geometry entry (magnet offset, then magnetometer positions); n without
     geo_consider: bool        # the geometry entries are consider states (never updated)
     bab0: int                 # the base accelerometer bias (a consider state); n without
+    iterations: int           # linearisations of an update that moves the position far (iterated EKF)
+    iterate_position: float   # m: how far
     gravity: float
     relinearize_every: int
     hold_s: float
@@ -136,7 +138,8 @@ def make_model(layout: StateLayout, options: EkfOptions, setup, params: Magnetic
         cal0=layout.cal.start, ms=layout.moment_scale.start,
         geo0=layout.magnet_offset.start if layout.has_geometry else layout.n,
         geo_consider=bool(layout.has_geometry and options.geometry == "consider"),
-        bab0=layout.base_acc.start, gravity=float(setup.gravity),
+        bab0=layout.base_acc.start, iterations=max(1, int(g.iterations)),
+        iterate_position=float(g.iterate_position), gravity=float(setup.gravity),
         relinearize_every=max(1, int(options.relinearize_every)), hold_s=float(options.gaps.hold_s),
         velocity_tau=float(options.gaps.velocity_tau), turn_density=float(turn_noise_density(1.0, nz)),
         zupt_var=float(options.rest.zupt_sigma) ** 2, relative_var=float(options.accelerometer.relative_sigma) ** 2,
