@@ -123,7 +123,7 @@ class Solved:
 
 
 def solve_stretch(rec, guess: InitialGuess, options: SmootherOptions, problem: Problem | None = None,
-                  start: gtsam.Values | None = None) -> Solved:
+                  start: gtsam.Values | None = None, lm_extra: dict | None = None) -> Solved:
     """Build the problem of ``rec`` (unless given) and solve it by Levenberg-Marquardt.
 
     Parameters
@@ -135,6 +135,9 @@ def solve_stretch(rec, guess: InitialGuess, options: SmootherOptions, problem: P
         in the stages it has.
     start : gtsam.Values, optional
         Initial values replacing the problem's for the keys it holds.
+    lm_options : dict, optional
+        Further keyword arguments of :func:`fgtrack.smoother.lm.levenberg_marquardt`
+        (its stopping rules, e.g. for a fixed-lag window).
     """
     t0 = time.perf_counter()
     if problem is None:
@@ -142,7 +145,7 @@ def solve_stretch(rec, guess: InitialGuess, options: SmootherOptions, problem: P
     t_build = time.perf_counter() - t0
     run = lambda p, values, its, tol: levenberg_marquardt(p.rest, values, its, options.lambda_initial, tol,
                                                           options.verbose, p.batches, p.ordering,
-                                                          options.on_iteration)
+                                                          options.on_iteration, **(lm_extra or {}))
     values, iterations, qr_steps = problem.values, 0, 0
     if start is not None:
         values = gtsam.Values(values)

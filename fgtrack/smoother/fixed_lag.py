@@ -63,6 +63,12 @@ _STATES = "xvhu"  # per keyframe
 _FIELDS = ("p_tb", "v_tb", "q_bt", "q_gb", "earth_field", "bias_base", "bias_target")
 
 
+#: Stopping rule and scaling of the windows after the first (module docstring): stop also when the next
+#: step's decrease, extrapolated at the rate of the last two, is below 0.3 times the tolerance; Marquardt's
+#: scaling from the window's first linearisation.
+LATER_LM = dict(rate_tolerance=0.3, fixed_scaling=True)
+
+
 def schedule(n: int, dt: float, lag: float, step: float, margin: float, spacing: int = 1) -> list[tuple]:
     """The windows of the fixed-lag mode: (k0, k1, out0, out1) sample ranges.
 
@@ -281,7 +287,7 @@ def smooth_fixed_lag(rec, guess: InitialGuess, options: SmootherOptions) -> Stre
                 problem.rest.add(carried.rekey([_new_key(k, d, prev.problem, problem) for k in carried.keys()]))
             problem.values = start = _start_values(prev_values, prev.problem, problem, d)
             t_build = time.perf_counter() - t0
-            solved = solve_stretch(part, g, later, problem, start)
+            solved = solve_stretch(part, g, later, problem, start, LATER_LM)
             solved.build_seconds += t_build
         lm = solved.lm
         states = read_states(lm.values, solved.problem, part, out1 - k0, out0 - k0)

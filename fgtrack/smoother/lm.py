@@ -129,7 +129,7 @@ def error(graph, values, batches=()) -> float:
 def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int = 30,
                         lambda_initial: float = 1e-5, relative_tolerance: float = 1e-6,
                         verbose: bool = False, batches=(), ordering: gtsam.Ordering | None = None,
-                        on_iteration=None) -> LMResult:
+                        on_iteration=None, rate_tolerance: float = 0.0, fixed_scaling: bool = False) -> LMResult:
     """Minimise ``graph.error`` from ``values``.
 
     Parameters
@@ -152,6 +152,15 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
         Elimination order; default COLAMD.
     on_iteration : callable, optional
         Called with each iteration's record (the entries of ``LMResult.history``).
+    rate_tolerance : float
+        Also converged when the next step's relative decrease, extrapolated
+        from the last two accepted steps' at their rate (``d_k^2 / d_{k-1}``),
+        is below ``rate_tolerance * relative_tolerance``; 0: off. Saves the
+        last step of a run that converges fast (a start close to the
+        solution); a slow, linear tail keeps iterating.
+    fixed_scaling : bool
+        Marquardt's scaling ``diag(J^T J)`` taken at the first linearisation
+        and kept (for a start close to the solution, where it hardly changes).
 
     Returns
     -------
@@ -165,11 +174,13 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     result = LMResult(values=values, iterations=0, initial_cost=cost, final_cost=cost, converged=False)
     lam, nu, solver = lambda_initial, 2.0, "cholesky"
     result.qr_steps = 0
+    last = 0.0  # the previous accepted step's decrease (none yet: no extrapolation)
     for it in range(max_iterations):
         t0 = time.perf_counter()
         own, gfg = linearize(graph, values, batches, split=True)
         result.linearization = (values, gfg)
-        diag = hessian_diagonal(own, layout, batches)
+        if not fixed_scaling or it == 0:
+            diag = hessian_diagonal(own, layout, batches)
         floor = 1e-9 * float(np.max(diag))
         model_cost0 = gfg.error(zero)
         result.iterations = it + 1
@@ -208,8 +219,9 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
             break
         decrease = (cost - new_cost) / max(cost, 1e-300)
         values, cost = new_values, new_cost
-        if decrease < relative_tolerance:
+        if decrease < relative_tolerance or decrease * decrease < rate_tolerance * relative_tolerance * last:
             result.converged = True
             break
+        last = decrease
     result.values, result.final_cost, result.solver = values, cost, solver
     return result
