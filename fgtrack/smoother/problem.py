@@ -391,7 +391,8 @@ def preintegrate(params, acc: np.ndarray, gyr: np.ndarray, time: np.ndarray, k: 
         if deltas is not None and c > k:
             deltas.dt[c], deltas.dR[c] = pim.deltaTij(), pim.deltaRij().matrix()
             deltas.dp[c], deltas.dv[c] = pim.deltaPij(), pim.deltaVij()
-        idx = np.clip(np.arange(c - 1, c + 3), 0, n - 1)  # ends: repeat the edge sample
+        # The four samples around the interval; at the ends the edge sample repeated.
+        idx = slice(c - 1, c + 3) if 1 <= c <= n - 3 else np.clip(np.arange(c - 1, c + 3), 0, n - 1)
         a = weights @ acc[idx]
         w = weights @ gyr[idx]
         dt = (time[c + 1] - time[c]) / weights.shape[0]
@@ -555,11 +556,12 @@ def magnetometer_factors(rec, guess: InitialGuess, layout: CalibrationLayout, op
     sigma = magnetometer_sigma(earth, y_hat - earth, noise, unit)      # (N, L)
     batch = MagnetometerBatch(mp, layout, options.huber_k)
     batch.sigma = sigma
+    rows = row_sigma(sigma.reshape(-1), ~sat.reshape(-1, 3)).reshape(sigma.shape + (3,))  # (N, L, 3), all at once
     for k in range(rec.n):
         mags = np.flatnonzero(ok[k])
         if mags.size:
             pred = None if keyframes is None else keyframes.prediction(k)
-            batch.record(k, int(knot[k]), rec.mag[k, mags], mags, row_sigma(sigma[k, mags], ~sat[k, mags]), pred)
+            batch.record(k, int(knot[k]), rec.mag[k, mags], mags, rows[k, mags].reshape(-1), pred)
     return batch
 
 
