@@ -22,6 +22,8 @@ mag_cal     a(l)    magnetometer l residual map D_l, A_l = I + D_l (9,) row-majo
 
 from __future__ import annotations
 
+import functools
+
 import gtsam
 import numpy as np
 
@@ -57,12 +59,23 @@ def describe(key: int) -> str:
 
 
 def _rows(all_keys: np.ndarray, letters: str, wanted: np.ndarray) -> np.ndarray:
-    """Rows of ``wanted`` among the keys of ``all_keys`` (sorted) whose symbol letter is in ``letters``."""
+    """Rows of ``wanted`` among the keys of ``all_keys`` (sorted) whose symbol letter is in ``letters``.
+
+    Remembered for the last few key sets: an optimiser reads the same keys of
+    Values with the same keys at every iteration.
+    """
+    return _rows_of(all_keys.tobytes(), letters, wanted.tobytes())
+
+
+@functools.lru_cache(maxsize=32)
+def _rows_of(all_bytes: bytes, letters: str, wanted_bytes: bytes) -> np.ndarray:
+    all_keys, wanted = np.frombuffer(all_bytes, dtype=np.uint64), np.frombuffer(wanted_bytes, dtype=np.uint64)
     chars = (all_keys >> np.uint64(56)).astype(np.uint8)
     own = all_keys[np.isin(chars, np.frombuffer(letters.encode(), dtype=np.uint8))]
     rows = np.searchsorted(own, wanted)
     if wanted.size and (own.size == 0 or not np.all(own[np.minimum(rows, own.size - 1)] == wanted)):
         raise KeyError("keys missing from the Values")
+    rows.setflags(write=False)  # shared by every caller with these keys
     return rows
 
 

@@ -32,7 +32,24 @@ Each window's Levenberg-Marquardt stops, like the batch's, when an accepted
 step lowers its cost by less than ``relative_tolerance`` of it; that cost
 includes the carried factor's, which holds the cost of every sample dropped
 before, so the test is the batch test on the data seen so far (tighter in
-the first windows, while the calibration is still moving).
+the first windows, while the calibration is still moving). A later window
+starts next to its solution (half of it solved already) and converges fast:
+typically a large step, one of about 1e-4 relative decrease, then one of a
+few 1e-6 that meets the test. So later windows also stop when the next step's
+decrease, extrapolated at the rate of the last two (``d_k^2 / d_{k-1}``), is
+below 0.3 times the tolerance (:data:`LATER_LM`): that last step is saved,
+while a slow, linear tail (steps shrinking by 2-5x each, as while the
+calibration moves) still iterates to the plain test. Their Marquardt scaling
+``diag(J^T J)`` is their first linearisation's (the damping is about 1e-7 of
+it by then; recomputing it costs about 6 % of an iteration).
+
+Measured (``experiments/fixed_lag.py``, conditions 1-3, seeds 0-2, lag 2 s,
+both stopping rules in the same run): 1792 instead of 2476 LM iterations over
+the 9 trials; CPU time 0.50x the batch smoother's in total (0.28-0.61x per
+trial) instead of 0.66x (0.55-0.82x); position RMS per 10-s stretch 0.86-1.06x
+that of the plain rule (above 1.04x only in condition 2, seed 1, 20-40 s: the
+hand still relative to the trunk, where any change of the iterations moves
+the estimate by several percent either way).
 
 Causality: the estimate of sample k is final when it is given, and depends only
 on data up to ``k + lag``: on the window that gives it (which ends at or before
@@ -63,8 +80,9 @@ _STATES = "xvhu"  # per keyframe
 _FIELDS = ("p_tb", "v_tb", "q_bt", "q_gb", "earth_field", "bias_base", "bias_target")
 
 
-#: Stopping rule and scaling of the windows after the first (module docstring): stop also when the next
-#: step's decrease, extrapolated at the rate of the last two, is below 0.3 times the tolerance; Marquardt's
+#: Levenberg-Marquardt options of the windows after the first (module docstring): stop also when the next
+#: step's decrease, extrapolated at the rate of the last two, is below 0.3 times the tolerance (1.0 cut more
+#: iterations but left some windows on a slow tail, up to 1.5x the error on their output); Marquardt's
 #: scaling from the window's first linearisation.
 LATER_LM = dict(rate_tolerance=0.3, fixed_scaling=True)
 
