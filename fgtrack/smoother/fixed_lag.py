@@ -40,16 +40,18 @@ decrease, extrapolated at the rate of the last two (``d_k^2 / d_{k-1}``), is
 below 0.3 times the tolerance (:data:`LATER_LM`): that last step is saved,
 while a slow, linear tail (steps shrinking by 2-5x each, as while the
 calibration moves) still iterates to the plain test. Their Marquardt scaling
-``diag(J^T J)`` is their first linearisation's (the damping is about 1e-7 of
+``diag(J^T J)`` is their first linearisation's (the damping is 1e-6 to 1e-7 of
 it by then; recomputing it costs about 6 % of an iteration).
 
 Measured (``experiments/fixed_lag.py``, conditions 1-3, seeds 0-2, lag 2 s,
-both stopping rules in the same run): 1792 instead of 2476 LM iterations over
-the 9 trials; CPU time 0.50x the batch smoother's in total (0.28-0.61x per
-trial) instead of 0.66x (0.55-0.82x); position RMS per 10-s stretch 0.86-1.06x
-that of the plain rule (above 1.04x only in condition 2, seed 1, 20-40 s: the
-hand still relative to the trunk, where any change of the iterations moves
-the estimate by several percent either way).
+with and without this rule side by side, three runs): 1884 instead of 2476 LM
+iterations over the 9 trials; CPU time 0.50-0.51x the batch smoother's in
+total (0.25-0.65x per trial) instead of 0.65-0.66x (0.46-0.82x); position RMS
+per 10-s stretch 0.86-1.06x that of the plain rule (above 1.04x only in
+condition 2, seed 1, 20-40 s: the hand still relative to the trunk, where any
+change of the iterations moves the estimate by several percent either way).
+A factor of 0.5 instead of 0.3 saves 4 % more iterations and costs condition
+2, seed 1 another 2-5 %.
 
 Causality: the estimate of sample k is final when it is given, and depends only
 on data up to ``k + lag``: on the window that gives it (which ends at or before
