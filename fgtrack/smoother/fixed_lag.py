@@ -32,7 +32,26 @@ Each window's Levenberg-Marquardt stops, like the batch's, when an accepted
 step lowers its cost by less than ``relative_tolerance`` of it; that cost
 includes the carried factor's, which holds the cost of every sample dropped
 before, so the test is the batch test on the data seen so far (tighter in
-the first windows, while the calibration is still moving).
+the first windows, while the calibration is still moving). A later window
+starts next to its solution (half of it solved already) and converges fast:
+typically a large step, one of about 1e-4 relative decrease, then one of a
+few 1e-6 that meets the test. So later windows also stop when the next step's
+decrease, extrapolated at the rate of the last two (``d_k^2 / d_{k-1}``), is
+below 0.3 times the tolerance (:data:`LATER_LM`): that last step is saved,
+while a slow, linear tail (steps shrinking by 2-5x each, as while the
+calibration moves) still iterates to the plain test. Their Marquardt scaling
+``diag(J^T J)`` is their first linearisation's (the damping is 1e-6 to 1e-7 of
+it by then; recomputing it costs about 6 % of an iteration).
+
+Measured (``experiments/fixed_lag.py``, conditions 1-3, seeds 0-2, lag 2 s,
+with and without this rule side by side, three runs): 1884 instead of 2476 LM
+iterations over the 9 trials; CPU time 0.50-0.51x the batch smoother's in
+total (0.25-0.65x per trial) instead of 0.65-0.66x (0.46-0.82x); position RMS
+per 10-s stretch 0.86-1.06x that of the plain rule (above 1.04x only in
+condition 2, seed 1, 20-40 s: the hand still relative to the trunk, where any
+change of the iterations moves the estimate by several percent either way).
+A factor of 0.5 instead of 0.3 saves 4 % more iterations and costs condition
+2, seed 1 another 2-5 %.
 
 Causality: the estimate of sample k is final when it is given, and depends only
 on data up to ``k + lag``: on the window that gives it (which ends at or before
@@ -61,6 +80,13 @@ from fgtrack.smoother.problem import ImuCache, Problem, build_problem
 
 _STATES = "xvhu"  # per keyframe
 _FIELDS = ("p_tb", "v_tb", "q_bt", "q_gb", "earth_field", "bias_base", "bias_target")
+
+
+#: Levenberg-Marquardt options of the windows after the first (module docstring): stop also when the next
+#: step's decrease, extrapolated at the rate of the last two, is below 0.3 times the tolerance (1.0 cut more
+#: iterations but left some windows on a slow tail, up to 1.5x the error on their output); Marquardt's
+#: scaling from the window's first linearisation.
+LATER_LM = dict(rate_tolerance=0.3, fixed_scaling=True)
 
 
 def schedule(n: int, dt: float, lag: float, step: float, margin: float, spacing: int = 1) -> list[tuple]:
@@ -281,7 +307,7 @@ def smooth_fixed_lag(rec, guess: InitialGuess, options: SmootherOptions) -> Stre
                 problem.rest.add(carried.rekey([_new_key(k, d, prev.problem, problem) for k in carried.keys()]))
             problem.values = start = _start_values(prev_values, prev.problem, problem, d)
             t_build = time.perf_counter() - t0
-            solved = solve_stretch(part, g, later, problem, start)
+            solved = solve_stretch(part, g, later, problem, start, LATER_LM)
             solved.build_seconds += t_build
         lm = solved.lm
         states = read_states(lm.values, solved.problem, part, out1 - k0, out0 - k0)
