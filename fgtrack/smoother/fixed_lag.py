@@ -45,8 +45,8 @@ it by then; recomputing it costs about 6 % of an iteration).
 
 Measured (``experiments/fixed_lag.py``, conditions 1-3, seeds 0-2, lag 2 s,
 with and without this rule side by side, three runs): 1884 instead of 2476 LM
-iterations over the 9 trials; CPU time 0.50-0.51x the batch smoother's in
-total (0.25-0.65x per trial) instead of 0.65-0.66x (0.46-0.82x); position RMS
+iterations over the 9 trials; CPU time 0.48-0.51x the batch smoother's in
+total (0.25-0.71x per trial) instead of 0.65-0.66x (0.46-0.82x); position RMS
 per 10-s stretch 0.86-1.06x that of the plain rule (above 1.04x only in
 condition 2, seed 1, 20-40 s: the hand still relative to the trunk, where any
 change of the iterations moves the estimate by several percent either way).
