@@ -337,7 +337,8 @@ class ErrorStateEkf:
         P[B_G.start, B_G.start] = P[B_G.stop - 1, B_G.stop - 1] = sB**2
 
     def reset_calibration(self) -> None:
-        """Restart the calibration states (maps, moment scale) at their priors, uncorrelated (no-op without them)."""
+        """Restart the calibration states (maps, moment scale, geometry) at their priors, uncorrelated (no-op
+        without them)."""
         if not self.layout.calibrate:
             return
         c = np.arange(self.layout.calibration.start, self.layout.calibration.stop)

@@ -24,8 +24,8 @@ consider state where ``EkfOptions.base_acc_bias`` asks for it: the trunk's
 tilt then cannot be claimed better than the bias allows. The geometry block (the
 ruler-measured offsets the smoother calibrates as ``calibrate="geometry"``)
 follows the calibration block where ``EkfOptions.geometry`` asks for it:
-consider states by default (their uncertainty enters every gain and the
-covariance, their values stay the setup's), or estimated. The nominal state is one
+as consider states (their uncertainty enters every gain and the covariance,
+their values stay the setup's) or estimated. The nominal state is one
 flat array laid out the same way, its angle slots kept zero (the rotations
 are held apart, and take the error angles).
 
