@@ -67,12 +67,13 @@ def scores(est, rec, skip: float) -> dict:
     from fgtrack.ekf import TH_GB
     from fgtrack.rotations import quat_angle, quat_to_rot
 
-    from fgtrack.evaluation import effective_samples
+    from fgtrack.evaluation import effective_samples, whitened_errors
 
     ref = rec.reference
     m = rec.time >= skip
     d = (est.p_tb - ref.p_tb)[m]
-    z = np.linalg.solve(np.linalg.cholesky(est.cov_p_tb[m]), d[..., None])[..., 0]
+    z = whitened_errors(d, est.cov_p_tb[m])
+    z = z[np.all(np.isfinite(z), axis=1)]
     nees = np.sum(z * z, axis=1)
     R_err = np.swapaxes(quat_to_rot(est.q_gb[m]), -1, -2) @ quat_to_rot(ref.q_gb[m])
     th = Rotation.from_matrix(R_err).as_rotvec()

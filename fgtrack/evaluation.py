@@ -797,7 +797,7 @@ def _nees_stats(s: ErrorSeries):
     none = (None,) * 5
     if not e.shape[0]:
         return none
-    z = _whitened(e, P)
+    z = whitened_errors(e, P)
     z = z[np.all(np.isfinite(z), axis=1)]
     nees = np.sum(z * z, axis=1)
     K = nees.size
@@ -850,8 +850,21 @@ def effective_samples(z: np.ndarray) -> float:
     return float(min(K, max(1.0, K / tau)))
 
 
-def _whitened(e: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """``C_k^-1 e_k`` with ``P_k = C_k C_k^T`` (Cholesky), (K, 3); NaN rows where ``P_k`` is not positive definite."""
+def whitened_errors(e: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Whitened errors ``C_k^-1 e_k`` with ``P_k = C_k C_k^T`` (Cholesky): ``|z_k|^2`` is sample k's NEES.
+
+    Parameters
+    ----------
+    e : (K, d) array
+        Errors (estimate - reference), any unit.
+    P : (K, d, d) array
+        Their covariances, that unit squared.
+
+    Returns
+    -------
+    (K, d) array
+        Dimensionless; NaN rows where ``P_k`` is not positive definite.
+    """
     try:
         return np.linalg.solve(np.linalg.cholesky(P), e[..., None])[..., 0]
     except np.linalg.LinAlgError:  # a singular covariance somewhere: per sample

@@ -123,7 +123,7 @@ class Solved:
 
 
 def solve_stretch(rec, guess: InitialGuess, options: SmootherOptions, problem: Problem | None = None,
-                  start: gtsam.Values | None = None, lm_extra: dict | None = None) -> Solved:
+                  start: gtsam.Values | None = None, lm_options: dict | None = None) -> Solved:
     """Build the problem of ``rec`` (unless given) and solve it by Levenberg-Marquardt.
 
     Parameters
@@ -145,7 +145,7 @@ def solve_stretch(rec, guess: InitialGuess, options: SmootherOptions, problem: P
     t_build = time.perf_counter() - t0
     run = lambda p, values, its, tol: levenberg_marquardt(p.rest, values, its, options.lambda_initial, tol,
                                                           options.verbose, p.batches, p.ordering,
-                                                          options.on_iteration, **(lm_extra or {}))
+                                                          options.on_iteration, **(lm_options or {}))
     values, iterations, qr_steps = problem.values, 0, 0
     if start is not None:
         values = gtsam.Values(values)
