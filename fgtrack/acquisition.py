@@ -3,11 +3,24 @@
 With too few magnetometer axes for the unknowns of one sample (one
 magnetometer: 3 readings for the position and the hand's heading about the
 vertical) every sample is explained by a whole family of poses
-(:func:`fgtrack.initialization.pose_candidates`). What singles out the true
-one is the motion over the following samples: the gyroscopes carry both
-orientations and the accelerometers (with the relative-acceleration
-model and the zero-velocity updates) the position, and only the true pose
-keeps predicting the magnetometer's readings as the hand moves and turns.
+(:func:`fgtrack.initialization.pose_candidates`). With more magnetometers
+one sample can still be ambiguous: a far or weak magnet's field is nearly
+the same over the board, so the fit leaves a long valley of nearly equal
+cost, and the dipole's mirror image through the board explains it nearly
+as well (:attr:`fgtrack.initialization.FitResult.alternatives`).
+What singles out the true pose is the motion over the following samples:
+the gyroscopes carry both orientations and the accelerometers (with the
+relative-acceleration model and the zero-velocity updates) the position,
+and only the true pose keeps predicting the magnetometers' readings as the
+hand moves and turns.
+
+With one magnetometer the filter has no fix until the bank decides. With
+two or more it takes the best fit at once and runs it as one hypothesis of
+the bank among its alternatives (``InitOptions.ambiguous_fit_bank``): only
+an alternative that explains the window clearly better replaces it, and if
+the fit is refuted meanwhile (its calibration restarted,
+:func:`fgtrack.ekf.recovery.restart_calibration`) the alternatives run on
+without it.
 
 So the filter spawns one copy of itself per candidate and runs them all on
 the samples that follow -- the windowed fit with IMU-propagated orientations
@@ -23,8 +36,9 @@ e.g. a hand held still relative to the trunk). The test is causal: the copy
 adopted at sample k has seen the data up to k only.
 
 The bank works on :class:`fgtrack.ekf.ErrorStateEkf` objects through their
-public API (``clone``, ``restart_counters``, ``reset_pose``, ``propagate``,
-``update``, the state's properties); this module does not import the filter.
+public API (``clone``, ``restart_counters``, ``reset_pose``,
+``restart_earth_field``, ``propagate``, ``update``, the state's properties);
+this module does not import the filter.
 """
 
 from __future__ import annotations
@@ -32,10 +46,14 @@ from __future__ import annotations
 import numpy as np
 
 from fgtrack.ekf.layout import B_G, TH_GB
+from fgtrack.ekf.state import F_HOLD_CAL
 from fgtrack.initialization import Candidate, PoseFit, pose_candidates
 from fgtrack.models.magnetic import earth_field_reading
 from fgtrack.models.noise import magnetometer_sigma
 from fgtrack.rotations import skew
+
+
+_FOREVER = np.iinfo(np.int64).max // 2
 
 
 class HypothesisBank:
@@ -58,10 +76,19 @@ class HypothesisBank:
         self.hyps = [spawn(main, c) for c in candidates]
         if keep_main:
             self.hyps.append(spawn(main, None))
+        self.main_copy = len(self.hyps) - 1 if keep_main else -1
+        main.n_banks += 1
         n = len(self.hyps)
         self.score = np.zeros(n)
         self.n_scored = np.zeros(n, dtype=int)
         self.alive = np.ones(n, dtype=bool)
+
+    def drop_main_copy(self) -> bool:
+        """Stop running the filter's own fix (it has been refuted); whether any hypothesis is left."""
+        if self.main_copy >= 0:
+            self.alive[self.main_copy] = False
+            self.main_copy = -1
+        return bool(self.alive.any())
 
     def step(self, k: int):
         """Run every live copy through sample k; return the copy to adopt, False to give up, or None."""
@@ -108,11 +135,17 @@ def spawn(main, candidate: Candidate | None):
         up = main.R_gb.T @ np.array([0.0, 0.0, 1.0])
         yaw = up @ P[TH_GB, TH_GB] @ up
         P[TH_GB, TH_GB] += max(0.0, (floor / max(abs(B_g[0]), floor)) ** 2 - yaw) * np.outer(up, up)
-    h.last_attempt = np.iinfo(np.int64).max // 2     # a copy never starts a bank or a re-acquisition
+    h.last_attempt = _FOREVER                         # a copy never starts a bank or a re-acquisition
     h.model = h.model._replace(cal_limit=np.inf)      # nor restarts its calibration: the bank's score judges it
     h.lost = False
+    if candidate is not None and main.options.init.acquisition_hold_calibration:
+        # A candidate's calibration is held at the filter's (consider states) until it is adopted:
+        # a wrong candidate must not be made to fit by the maps.
+        h.state.flags[F_HOLD_CAL] = _FOREVER
     if candidate is not None:
-        h.reset_pose(candidate.p_tb, candidate.R_bt, candidate.cov_pose)
+        if candidate.B_b is not None:
+            h.restart_earth_field(candidate.B_b)
+        h.reset_pose(candidate.p_tb, candidate.R_bt, candidate.cov_pose, candidate.pose_per_calibration)
     return h
 
 

@@ -42,7 +42,7 @@ tell the magnet's field from the earth's.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -127,6 +127,25 @@ class InitOptions:
     acquisition_nis_mean : float
         The adopted copy's mean capped NIS per axis must not exceed this
         (a consistent copy's is about 1).
+    ambiguous_fit_bank : bool
+        With two or more magnetometers, a fix whose sample leaves
+        alternatives (:attr:`FitResult.alternatives`: a runner-up of similar
+        cost, a loose fit of a far or weak magnet) starts a bank of
+        hypotheses (:mod:`fgtrack.acquisition`) from the fix and the
+        alternatives, as with one magnetometer; the filter runs on from the
+        best fit meanwhile, and keeps it if the bank cannot decide.
+    acquisition_hold_calibration : bool
+        A bank's candidates hold the calibration states at the filter's
+        values (consider states) until one is adopted, so that a wrong
+        candidate cannot be made to fit by the maps. The filter's own fix
+        (run as one of the hypotheses when it has one) keeps them free.
+        Off by default: held, the candidates lose to a wrong fix that the
+        maps partly explain, and the calibration's departure from its prior
+        is what refutes such a fix (independent check, `uT 50 Hz` seed 1:
+        5.9 mm free against 7.4 mm held; one magnetometer, seed 1: 25 against 129 mm).
+    acquisition_profile : tuple of float
+        Where a loose fit's profile is sampled, in sigmas along its least
+        determined direction (empty: not sampled).
     correlate_calibration : bool
         A filter started from a fit gives the pose the fit's dependence on the
         calibration it assumed, as covariance with the calibration states
@@ -176,6 +195,9 @@ class InitOptions:
     acquisition_nis_mean: float = 3.0
     acquisition_snr: float = 5.0
     acquisition_earth_floor: float = 0.05
+    ambiguous_fit_bank: bool = True
+    acquisition_hold_calibration: bool = False
+    acquisition_profile: tuple = (-2.0, -1.0, 1.0, 2.0)
     correlate_calibration: bool = True
     refit_earth_field: bool = True
     calibration_hold_s: float = 0.0
@@ -204,6 +226,9 @@ class InitialState:
     pose_per_calibration : (6, 12 L + 4) array or None
         The fit's error in ``(p_tb, dtheta_bt)`` per error of the calibration
         it assumed (:attr:`FitResult.pose_per_calibration`); None without a fit.
+    alternatives : list of Candidate
+        Other poses that explain the first samples about as well
+        (:attr:`FitResult.alternatives`): the start is ambiguous if any.
     """
 
     p_tb: np.ndarray
@@ -218,6 +243,7 @@ class InitialState:
     sigma_earth_field: float = InitOptions.sigma_earth_field
     cov_gb: np.ndarray = None
     pose_per_calibration: np.ndarray | None = None
+    alternatives: list = field(default_factory=list)
 
     def __post_init__(self):
         if self.cov_gb is None:
@@ -452,6 +478,12 @@ class FitResult:
         of the calibration the fit assumes, ``c`` = the maps ``A_l`` (row-major,
         magnetometer by magnetometer) and the moment scale, in the order of the
         filter's calibration states (:func:`calibration_sensitivity`).
+    alternatives : list of Candidate
+        Other poses the sample does not rule out (:func:`_alternatives`):
+        distinct local minima whose cost is within
+        ``InitOptions.acquisition_prune_margin`` of this one's, and, when the
+        fit is loose, points of its profile along its least determined
+        direction. Empty when the fit is unambiguous.
     """
 
     p_tb: np.ndarray
@@ -463,6 +495,7 @@ class FitResult:
     cov_pose: np.ndarray
     magnet_field: float
     pose_per_calibration: np.ndarray | None = None
+    alternatives: list = field(default_factory=list)
 
     def found(self, options: "InitOptions") -> bool:
         """Whether the magnet shows clearly and the fit is good enough to trust."""
@@ -577,7 +610,7 @@ def solve_pose_fit(fit: PoseFit, options: InitOptions | None = None) -> FitResul
     if n_obs < fit.n_unknowns:
         return None
     candidates = _screen(fit, options)
-    best = (None, np.inf, None)
+    refined = []
     chosen = []
     for x0 in candidates:
         p0, psi0, _ = fit.unpack(x0)
@@ -585,23 +618,118 @@ def solve_pose_fit(fit: PoseFit, options: InitOptions | None = None) -> FitResul
         if any(np.linalg.norm(p0 - q) < 0.05 and abs(np.angle(np.exp(1j * (psi0 - s)))) < 0.5 for q, s in chosen):
             continue
         chosen.append((p0, psi0))
-        x, cost, cov = _refine(fit, x0)
-        if cost < best[1]:
-            best = (x, cost, cov)
+        refined.append(_refine(fit, x0))
         if len(chosen) >= options.n_starts:
             break
-    x, cost, cov = best
+    refined.sort(key=lambda r: r[1])
+    # A dipole's field is even in the distance vector: the best fit mirrored through the magnetometers'
+    # centre explains the sample nearly as well when the magnet is far compared with the board's size.
+    x_m = refined[0][0].copy()
+    x_m[:3] = 2.0 * fit.params.mag_position.mean(axis=0) - x_m[:3]
+    refined.append(_refine(fit, x_m))
+    refined.sort(key=lambda r: r[1])
+    x, cost, cov = refined[0]
     p, dpsi, B_b = fit.unpack(x)
     y, earth, _ = fit.predict(p, dpsi, B_b)
-    G = np.zeros((6, fit.n_unknowns))
-    G[:3, :3] = np.eye(3)
-    if fit.fit_heading:
-        G[3:, 3] = fit.heading_axis()
+    G = _pose_map(fit)
     return FitResult(p_tb=p.copy(), R_bt=fit.relative_rotation(dpsi), B_b=np.array(B_b, dtype=float),
                      cost=float(cost), cost_without_magnet=_cost_without_magnet(fit),
                      dof=n_obs - fit.n_unknowns, cov_pose=G @ cov @ G.T,
                      magnet_field=float(np.max(np.linalg.norm((y - earth)[fit.valid.any(axis=1)], axis=-1))),
-                     pose_per_calibration=G @ calibration_sensitivity(fit, x, cov))
+                     pose_per_calibration=G @ calibration_sensitivity(fit, x, cov),
+                     alternatives=_alternatives(fit, options, refined))
+
+
+def _pose_map(fit: PoseFit) -> np.ndarray:
+    """``d (p_tb, dtheta_bt) / d x`` for the fit's parameter vector x, (6, n_unknowns)."""
+    G = np.zeros((6, fit.n_unknowns))
+    G[:3, :3] = np.eye(3)
+    if fit.fit_heading:
+        G[3:, 3] = fit.heading_axis()
+    return G
+
+
+def _candidate(fit: PoseFit, options: InitOptions, x: np.ndarray, cost: float, cov: np.ndarray) -> Candidate:
+    """The pose of parameter vector ``x`` (covariance ``cov``) as a :class:`Candidate`."""
+    p, dpsi, B_b = fit.unpack(x)
+    G = _pose_map(fit)
+    return Candidate(p.copy(), fit.relative_rotation(dpsi), float(cost), pose_covariance(G @ cov @ G.T, options),
+                     None if fit.B_b is not None else np.array(B_b, dtype=float),
+                     G @ calibration_sensitivity(fit, x, cov))
+
+
+def _fit_cost(fit: PoseFit, x: np.ndarray) -> float:
+    """Weighted residual sum of squares at ``x``, the weights evaluated there."""
+    _, _, sig = fit.predict(*fit.unpack(x))
+    r = _residual(x, fit, np.broadcast_to((1.0 / sig)[:, None], fit.y.shape))
+    return float(r @ r)
+
+
+def _alternatives(fit: PoseFit, options: InitOptions, refined: list) -> list[Candidate]:
+    """The poses besides the best that one sample does not rule out (:attr:`FitResult.alternatives`).
+
+    Two kinds, both within ``acquisition_prune_margin`` of the best cost (the
+    bank's own margin, so that none is dropped on its first sample):
+
+    - the other local minima the multi-start refinement found, more than
+      ``acquisition_cluster_radius`` (or 20 deg of relative heading) from the
+      best and from each other;
+    - when the best fit's position is loose (its largest 1-sigma above
+      ``acquisition_cluster_radius``, e.g. a far magnet, where the dipole's
+      field leaves a long valley of nearly equal cost that a Gaussian about
+      the minimum describes badly): points along that direction at
+      ``acquisition_profile`` sigmas, each at the conditional mean of the
+      other unknowns, with a quarter of the variance along it (a Gaussian sum).
+
+    ``refined`` is the refinement's ``(x, cost, cov)``, best first.
+    """
+    x0, cost0, cov0 = refined[0]
+    limit = cost0 + options.acquisition_prune_margin
+    out, kept = [], [fit.unpack(x0)[:2]]
+    for x, cost, cov in refined[1:]:
+        p, psi, _ = fit.unpack(x)
+        same = any(np.linalg.norm(p - q) <= options.acquisition_cluster_radius
+                   and abs(np.angle(np.exp(1j * (psi - s)))) <= np.deg2rad(20.0) for q, s in kept)
+        if cost <= limit and not same:
+            kept.append((p, psi))
+            out.append(_candidate(fit, options, x, cost, cov))
+    w, V = np.linalg.eigh(0.5 * (cov0[:3, :3] + cov0[:3, :3].T))
+    sigma = float(np.sqrt(max(w[-1], 0.0)))
+    if options.acquisition_profile and sigma > options.acquisition_cluster_radius:
+        v = V[:, -1]
+        g = cov0[:, :3] @ v / sigma                     # d x / d (position along v), per sigma
+        for a in options.acquisition_profile:
+            x, cost, cov = _refine_along(fit, x0 + a * g, v, float(v @ x0[:3]) + a * sigma, sigma / 2)
+            if cost <= limit:
+                out.append(_candidate(fit, options, x, cost, cov))
+    return sorted(out, key=lambda c: c.cost)
+
+
+def _refine_along(fit: PoseFit, x0: np.ndarray, v: np.ndarray, target: float, sigma: float):
+    """Least squares with the position's component along ``v`` held at ``target`` [m] (a profile point).
+
+    Returns the solution, the sample's weighted cost there (without the
+    constraint) and the covariance of a component of width ``sigma`` [m]
+    along ``v``: the data's information plus ``v v^T / sigma^2``.
+    """
+    stiff = 1e-4                                        # m: the constraint's sigma while solving
+    row = np.concatenate([v, np.zeros(x0.size - 3)])
+
+    def residual(x, weights):
+        return np.concatenate([_residual(x, fit, weights), [(row @ x - target) / stiff]])
+
+    def jacobian(x, weights):
+        return np.vstack([_jacobian(x, fit, weights), row / stiff])
+
+    x = x0
+    for _ in range(2):
+        _, _, sig = fit.predict(*fit.unpack(x))
+        weights = np.broadcast_to((1.0 / sig)[:, None], fit.y.shape)
+        sol = least_squares(residual, x, jac=jacobian, args=(weights,), method="lm", max_nfev=60)
+        x = sol.x
+    J = sol.jac[:-1]
+    info = J.T @ J + np.outer(row, row) / sigma**2
+    return x, _fit_cost(fit, x), np.linalg.pinv(info, rcond=1e-12)
 
 
 def calibration_sensitivity(fit: PoseFit, x: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -724,7 +852,7 @@ def initial_state(acc_b, acc_t, mag, params: MagneticParams, noise: NoiseParamet
         R_gb, B_g = heading_from_field(R_tilt_b, res.B_b)
         return InitialState(res.p_tb, np.zeros(3), res.R_bt, R_gb, B_g, True, res.cost,
                             pose_covariance(res.cov_pose, options), sigma_v, options.sigma_earth_field,
-                            options.sigma_angle**2 * np.eye(3), res.pose_per_calibration)
+                            options.sigma_angle**2 * np.eye(3), res.pose_per_calibration, res.alternatives)
     # The paper's start: zero position, large covariance; hand heading aligned with the trunk.
     use = np.all(valid, axis=1)
     B_b = earth_field_b(y, params, use) if use.any() else earth_field_b_axes(np.where(valid, y, np.nan), params)
@@ -757,12 +885,19 @@ class Candidate:
     cov_pose : (6, 6) array
         Covariance of ``(p_tb, dtheta_bt)`` given the heading's spread
         (:func:`pose_candidates`), floors of :func:`pose_covariance` applied.
+    B_b : (3,) array or None, unit of /mag
+        The earth field in frame b that goes with the pose, where the fit
+        solved for it (None: the filter's).
+    pose_per_calibration : (6, 12 L + 4) array or None
+        As :attr:`FitResult.pose_per_calibration`, where known.
     """
 
     p_tb: np.ndarray
     R_bt: np.ndarray
     cost: float
     cov_pose: np.ndarray
+    B_b: np.ndarray | None = None
+    pose_per_calibration: np.ndarray | None = None
 
 
 def pose_candidates(fit: PoseFit, options: InitOptions | None = None, n_headings: int = 12,

@@ -20,7 +20,7 @@ from fgtrack.ekf.options import EkfOptions
 from fgtrack.ekf.propagator import propagate
 from fgtrack.ekf.state import (F_ACC_MODE, F_BANK, F_HAVE_LIN, F_HOLD_CAL, F_LAST_ATTEMPT, F_LOST, F_N_REJECTING, F_N_ROWS,
                                F_PENDING_B, F_PENDING_T, F_ZUPT, NEVER, copy_state, make_model, new_state)
-from fgtrack.initialization import initial_state
+from fgtrack.initialization import heading_from_field, initial_state
 from fgtrack.models.constraints import MeasurementVolume
 from fgtrack.models.magnetic import MagneticParams
 from fgtrack.models.noise import magnetometer_sigma
@@ -82,6 +82,8 @@ class ErrorStateEkf:
         self.state = new_state(self.model)
         self.bank = None
         self.n_gap_resets = 0
+        self.n_banks = 0                  # acquisition banks started
+        self.n_banks_adopted = 0          # ... that replaced the filter's fix (or lack of one) by a hypothesis
         if self.layout.calibrate:
             self.x[self.layout.calibration] = self.model.cal_prior
         self._start(rec)
@@ -212,6 +214,10 @@ class ErrorStateEkf:
         self.state.flags[F_HOLD_CAL] = 0
         if st.magnet_found:
             self.hold_calibration(0)
+        if st.magnet_found and st.alternatives and o.init.ambiguous_fit_bank:
+            from fgtrack import acquisition
+
+            self.bank = acquisition.HypothesisBank(self, 0, st.alternatives, keep_main=True)
 
     def start_at(self, p_tb: np.ndarray, v_tb: np.ndarray, R_bt: np.ndarray, R_gb: np.ndarray,
                  sigma_position: float, sigma_angle: float, B_g: np.ndarray | None = None) -> None:
@@ -348,6 +354,18 @@ class ErrorStateEkf:
         P[:, c] = 0.0
         P[c, c] = self.model.cal_sigma**2
 
+    def restart_earth_field(self, B_b: np.ndarray) -> None:
+        """Restart the earth field and the trunk's heading from the field ``B_b`` in frame b (a pose fit's).
+
+        The trunk keeps its inclination; its heading and ``B_g`` are the
+        start's (:func:`fgtrack.initialization.heading_from_field`), with the
+        start's covariances, uncorrelated with the rest.
+        """
+        o = self.options.init
+        R_gb, B_g = heading_from_field(self.R_gb, B_b)
+        self.reset_orientation_gb(R_gb, o.sigma_angle**2)
+        self.reset_earth_field(B_g, o.sigma_earth_field)
+
     def reset_orientation_gb(self, R_gb: np.ndarray, variance: float) -> None:
         """Restart the trunk's orientation with an isotropic error variance [rad^2] (uncorrelated)."""
         self.R_gb = R_gb
@@ -408,12 +426,14 @@ class ErrorStateEkf:
 
     def _step_bank(self, k: int) -> bool:
         """Advance the acquisition bank through sample k; True if the filter adopted a copy (k done)."""
-        res = self.bank.step(k)
+        bank = self.bank
+        res = bank.step(k)
         if res is None:
             return False
         self.bank, self.last_attempt = None, k
-        if res is False:
-            return False
+        if res is False or (bank.main_copy >= 0 and res is bank.hyps[bank.main_copy]):
+            return False                    # the filter's own fix won (or nothing did): it runs on
         self.adopt(res)
+        self.n_banks_adopted += 1
         return True
 

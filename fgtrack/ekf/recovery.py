@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from fgtrack import acquisition
 from fgtrack.ekf.state import NEVER
-from fgtrack.initialization import (PoseFit, earth_field_b, heading_from_field, pose_covariance, solve_pose_fit,
+from fgtrack.initialization import (PoseFit, earth_field_b, pose_covariance, solve_pose_fit,
                                    tilt_rotation)
 
 _UP = np.array([0.0, 0.0, 1.0])
@@ -30,7 +30,7 @@ def try_reacquire(ekf, k: int) -> None:
     ``GateOptions.reacquire_interval`` samples apart.
     """
     o = ekf.options
-    if k - ekf.last_attempt < o.gates.reacquire_interval:
+    if k - ekf.last_attempt < o.gates.reacquire_interval or ekf.bank is not None:
         return
     ekf.last_attempt = k
     inp = ekf.inputs
@@ -58,23 +58,13 @@ def try_reacquire(ekf, k: int) -> None:
         if cost_now <= 2.0 * res.cost + 10.0:
             return
     if free_field:
-        restart_earth_field(ekf, res.B_b)
+        ekf.restart_earth_field(res.B_b)
     ekf.reset_pose(res.p_tb, res.R_bt, pose_covariance(res.cov_pose, o.init), res.pose_per_calibration)
     ekf.lost = False
     ekf.earth_field_trusted = True
-
-
-def restart_earth_field(ekf, B_b: np.ndarray) -> None:
-    """Restart the earth field and the trunk's heading from the field ``B_b`` in frame b (a pose fit's).
-
-    The trunk keeps its inclination; its heading and ``B_g`` are the
-    start's (:func:`fgtrack.initialization.heading_from_field`), with the
-    start's covariances, uncorrelated with the rest.
-    """
-    o = ekf.options.init
-    R_gb, B_g = heading_from_field(ekf.R_gb, B_b)
-    ekf.reset_orientation_gb(R_gb, o.sigma_angle**2)
-    ekf.reset_earth_field(B_g, o.sigma_earth_field)
+    if res.alternatives and o.init.ambiguous_fit_bank and ekf.bank is None:
+        # The sample leaves other poses open: the motion that follows decides, the fix runs on meanwhile.
+        ekf.bank = acquisition.HypothesisBank(ekf, k, res.alternatives, keep_main=True)
 
 
 def restart_calibration(ekf, k: int) -> None:
@@ -94,8 +84,12 @@ def restart_calibration(ekf, k: int) -> None:
     if ekf.n_calibration_restarts >= ekf.options.gates.calibration_restarts:
         ekf.model = ekf.model._replace(cal_limit=np.inf)
     ekf.reset_calibration()
+    bank = ekf.bank
     go_lost(ekf)
     ekf.earth_field_trusted = False
+    if bank is not None and bank.drop_main_copy():
+        # The fix the bank was testing against its alternatives is refuted: they run on without it.
+        ekf.bank = bank
 
 
 def go_lost(ekf) -> None:

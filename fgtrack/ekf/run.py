@@ -50,6 +50,8 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None, progress=No
         ``magnet_found_at_start`` (0/1), ``calibration_restarts`` (how often a
         calibration far outside its prior was restarted and the magnet located
         afresh, :func:`fgtrack.ekf.recovery.restart_calibration`),
+        ``acquisition_banks`` (banks of hypotheses run, :mod:`fgtrack.acquisition`) and
+        ``acquisition_banks_adopted`` (those whose winner replaced the filter's own state),
         ``mag_noise_uT_max``, ``magnetometers``.
 
     Raises
@@ -140,6 +142,7 @@ def _run(ekf: ErrorStateEkf, rec: Recording, progress=None) -> Estimate:
         earth_field=x[:, col["B_g"]], cov_p_tb=cov_p, extra=extra,
         attrs={"kinematics": ekf.options.kinematics, "magnet_found_at_start": int(ekf.init.magnet_found),
                "calibration_restarts": int(ekf.n_calibration_restarts),
+               "acquisition_banks": int(ekf.n_banks), "acquisition_banks_adopted": int(ekf.n_banks_adopted),
                "mag_noise_uT_max": float(np.sqrt(floor_max)) / ekf.unit_per_uT,
                "magnetometers": ",".join(str(m) for m in (ekf.options.magnetometers or range(rec.setup.n_mag)))},
     )
