@@ -240,16 +240,23 @@ def _mag_status(est: Estimate) -> np.ndarray | None:
     return status if status.ndim == 2 and status.shape[0] == est.time.shape[0] else None
 
 
+#: Shading of the fix row by the EKF's ``extra["lost"]`` and ``extra["acquiring"]``.
+_FIX_STYLES = (("lost", "no fix (position held)", "0.45"), ("acquiring", "hypotheses tested", "tab:olive"))
+
+
 def _plot_magnetometer_use(ax, with_status, labels: Sequence[str], t_min: float) -> None:
-    """One band per (estimate, magnetometer): when the estimate used, inflated or excluded its readings."""
+    """One band per (estimate, magnetometer): when the estimate used, inflated or excluded its readings;
+    and, where the estimate records them, one for when it had no fix or tested hypotheses."""
     from matplotlib.patches import Patch
 
     ticks, names, y = [], [], 0.0
+    fix_rows = False
     for k, est in with_status:
         status = _mag_status(est)
         keep = est.time >= t_min
         t, st = est.time[keep], status[keep]
         color = COLORS[k % len(COLORS)]
+        prefix = f"{labels[k]} " if len(with_status) > 1 else ""
         for l in range(st.shape[1]):
             for code, _, alpha in _USE_STYLES:
                 spans = [(a, b - a) for a, b in intervals(t, st[:, l] == code)]
@@ -257,15 +264,30 @@ def _plot_magnetometer_use(ax, with_status, labels: Sequence[str], t_min: float)
                     ax.broken_barh(spans, (y - 0.4, 0.8), facecolors=color if alpha else "k", alpha=alpha or 1.0,
                                    linewidth=0)
             ticks.append(y)
-            names.append(f"{labels[k]} m{l}" if len(with_status) > 1 else f"magnetometer {l}")
+            names.append(f"{prefix}m{l}" if prefix else f"magnetometer {l}")
+            y += 1.0
+        flags = {key: np.asarray(est.extra[key])[keep] for key, _, _ in _FIX_STYLES
+                 if key in est.extra and np.shape(est.extra[key]) == est.time.shape}
+        if flags:
+            fix_rows = True
+            for key, _, fc in _FIX_STYLES:
+                spans = [(a, b - a) for a, b in intervals(t, flags.get(key, np.zeros(t.shape)) != 0)]
+                if spans:
+                    ax.broken_barh(spans, (y - 0.4, 0.8), facecolors=fc, alpha=0.8, linewidth=0)
+            ticks.append(y)
+            names.append(f"{prefix}fix")
             y += 1.0
         y += 0.5
     ax.set_yticks(ticks, names, fontsize=7)
     ax.set_ylim(y - 0.4, -0.6)
     ax.set_ylabel("magnetometer use")
     color = COLORS[with_status[0][0] % len(COLORS)]
-    ax.legend([Patch(facecolor=color if a else "k", alpha=a or 1.0) for _, _, a in _USE_STYLES],
-              [name for _, name, _ in _USE_STYLES], loc="upper right", ncols=3, fontsize=7, framealpha=0.9)
+    handles = [Patch(facecolor=color if a else "k", alpha=a or 1.0) for _, _, a in _USE_STYLES]
+    texts = [name for _, name, _ in _USE_STYLES]
+    if fix_rows:
+        handles += [Patch(facecolor=fc, alpha=0.8) for _, _, fc in _FIX_STYLES]
+        texts += [name for _, name, _ in _FIX_STYLES]
+    ax.legend(handles, texts, loc="upper right", ncols=3, fontsize=7, framealpha=0.9)
 
 
 def _legend(fig, labels: Sequence[str], reference: bool, shade: str | None) -> None:

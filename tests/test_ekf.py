@@ -533,7 +533,7 @@ def test_plot_shows_when_each_magnetometer_was_used(tmp_path):
     fig = plot_timeseries(rec, [est])
     use = fig.axes[-1]
     assert use.get_ylabel() == "magnetometer use"
-    assert [t.get_text() for t in use.get_yticklabels()] == [f"magnetometer {l}" for l in range(rec.setup.n_mag)]
+    assert [t.get_text() for t in use.get_yticklabels()] == [f"magnetometer {l}" for l in range(rec.setup.n_mag)] + ["fix"]
     excluded = [c for c in use.collections if np.allclose(c.get_facecolor()[0][:3], 0.0)]
     spans = [p for c in excluded for p in c.get_paths()]
     assert spans, "the disturbed magnetometer's exclusion is not drawn"
@@ -543,6 +543,30 @@ def test_plot_shows_when_each_magnetometer_was_used(tmp_path):
     assert width > 2.0                                      # seconds: the disturbance, not a stray sample
     save_figure(fig, tmp_path / "use.png")
     assert len(plot_timeseries(rec, [dataclasses.replace(est, extra={})]).axes) == 10
+
+
+def test_plot_shows_when_the_filter_had_no_fix_and_tested_hypotheses(realistic):
+    # One magnetometer: no fix at the start, then a bank of hypotheses locates the magnet; the fix row
+    # of the use panel draws both periods from extra["lost"] and extra["acquiring"].
+    pytest.importorskip("matplotlib")
+    from matplotlib.colors import to_rgb
+
+    from fgtrack.plotting import plot_timeseries
+
+    rec = realistic[1]
+    est = run_ekf(rec, EkfOptions(magnetometers=[0]))
+    lost, acq = est.extra["lost"].astype(bool), est.extra["acquiring"].astype(bool)
+    assert lost[0] and acq.any() and not lost[-1]
+    assert est.attrs["acquisition_banks"] >= 1 and est.attrs["acquisition_banks_adopted"] >= 1
+    t_acq = rec.time[acq]
+    use = plot_timeseries(rec.select_magnetometers([0]), [est]).axes[-1]
+    assert [t.get_text() for t in use.get_yticklabels()] == ["magnetometer 0", "fix"]
+    for colour, expected in (("0.45", lost), ("tab:olive", acq)):
+        spans = [p for c in use.collections if np.allclose(c.get_facecolor()[0][:3], to_rgb(colour)) for p in c.get_paths()]
+        assert spans and all(round(float(np.mean(p.vertices[:, 1]))) == 1 for p in spans)
+        drawn = sum(np.ptp(p.vertices[:, 0]) for p in spans)
+        assert abs(drawn - expected.sum() * rec.dt) < 0.1 * expected.sum() * rec.dt + 0.1
+    assert t_acq.max() - t_acq.min() > 0.5
 
 
 def test_calibration_is_held_at_its_prior_until_the_fix_is_confirmed(realistic):

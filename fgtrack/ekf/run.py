@@ -42,7 +42,8 @@ def run_ekf(recording: Recording, options: EkfOptions | None = None, progress=No
         ``acc_mode`` (N,) int8 (0 none, 1 inclination, 2 relative model);
         ``zupt``, ``still_base``, ``still_target`` (N,) int8; ``lost`` (N,) int8
         (no position fix: start out of reach or with one magnetometer, before the magnet was
-        located; the position is then held);
+        located; the position is then held); ``acquiring`` (N,) int8 (a bank of hypotheses,
+        :mod:`fgtrack.acquisition`, ran through the sample);
         ``visible`` (N,) int8 (the magnet's field showed in the readings); with ``calibrate``,
         ``calibration/mag_gain`` (L, 3, 3) and ``calibration/moment_scale`` () at the last sample,
         and ``moment_scale_series`` (N,); with ``geometry="estimate"`` also
@@ -91,6 +92,7 @@ def _run(ekf: ErrorStateEkf, rec: Recording, progress=None) -> Estimate:
     n, L, nx = rec.n, ekf.L, ekf.layout.n
     out = _outputs(ekf, n)
     data, state = ekf.inputs.data, ekf.state
+    acquiring = np.zeros(n, dtype=np.int8)        # a bank of hypotheses ran through the sample
     k = 0
     while k < n:
         # in stretches, so that a progress report sees the filter move
@@ -102,7 +104,9 @@ def _run(ekf: ErrorStateEkf, rec: Recording, progress=None) -> Estimate:
                 progress(stop - k)
             k = stop
             continue
+        banking = ekf.bank is not None
         ekf.update(k_next)               # its time update is done
+        acquiring[k_next] = banking or ekf.bank is not None
         record(model, ekf.state, out, k_next)
         if progress is not None:
             progress(k_next + 1 - k)
@@ -121,7 +125,7 @@ def _run(ekf: ErrorStateEkf, rec: Recording, progress=None) -> Estimate:
         Extra.BIAS_TARGET_GYR: x[:, col["b_gt"]], Extra.BIAS_TARGET_ACC: x[:, col["b_at"]],
         Extra.BIAS_BASE_GYR: x[:, col["b_gb"]],
         "cov_diag": out_cov, "mag_status": status, "mag_nis": nis, Extra.MAG_DISTURBED: out.disturbed,
-        "acc_mode": out.acc_mode, "zupt": out.zupt, Extra.LOST: out.lost,
+        "acc_mode": out.acc_mode, "zupt": out.zupt, Extra.LOST: out.lost, "acquiring": acquiring,
         "visible": data.visible.astype(np.int8),
         "still_base": inp.still_b.astype(np.int8), "still_target": inp.still_t.astype(np.int8),
     }
