@@ -167,6 +167,16 @@ class InitOptions:
         held, the uncorrected calibration errors pull the pose meanwhile, so
         the first seconds lose accuracy, and what the hold gains later on a
         loose first fit (a far hand at rest) shows only over long recordings.
+    calibration_hold_lost : bool
+        While the filter has no fix (``lost``) the calibration states are
+        held the same way. The readings then hold the magnet's field, which
+        the earth-field-only model leaves out (about 1 uT at the board from a
+        magnet 50 cm away, more than the residual map errors' effect on the
+        earth field): learned from them, the maps take it up,
+        with a confidence the white model-error terms overstate, and carry it
+        into the first fix, which the filter then keeps. Held, they learn
+        from the first fix on (independent check, `far reaches` seed 0:
+        35.9 mm held off, 9.6 mm held).
     """
 
     n_samples: int = 3
@@ -201,6 +211,7 @@ class InitOptions:
     correlate_calibration: bool = True
     refit_earth_field: bool = True
     calibration_hold_s: float = 0.0
+    calibration_hold_lost: bool = True
 
 
 @dataclass

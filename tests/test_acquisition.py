@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from fgtrack.acquisition import HypothesisBank
-from fgtrack.ekf import EkfOptions, ErrorStateEkf, P_TB, run_ekf
+from fgtrack.ekf import EkfOptions, ErrorStateEkf, P_TB, StateLayout, run_ekf
 from fgtrack.initialization import Candidate, InitOptions, PoseFit, solve_pose_fit
 from fgtrack.models.magnetic import MagneticParams, earth_field_reading, magnetometer_model
 from fgtrack.models.noise import NoiseParameters, magnetometer_sigma
@@ -187,15 +187,46 @@ def _independent_check():
 
 
 @pytest.mark.slow
-def test_a_start_without_rest_is_decided_by_the_bank():
-    # The independent simulator's `no initial rest`, seed 0: the hand moves from the first sample, the
-    # start's fit is 12 cm off with alternatives of similar cost. Without the bank the wrong start is absorbed
-    # and replaced only seconds later (16.7 mm RMS); with it, 6.0 mm.
+@pytest.mark.parametrize("scenario, seed", [("no initial rest", 0), ("uT 50 Hz", 2)])
+def test_an_ambiguous_first_fix_is_decided_by_the_bank(scenario, seed):
+    # The independent simulator's trials whose first fix leaves alternatives of similar cost (the hand
+    # moving from the first sample; a far magnet): with the bank 6.0 and 5.6 mm, without it 7.4 and 7.4 mm.
     ic = _independent_check()
-    rec, truth = ic.simulate(ic.SCENARIOS["no initial rest"], seed=0)
-    ekf = ErrorStateEkf(rec, EkfOptions())
-    assert ekf.init.magnet_found and ekf.init.alternatives and ekf.bank is not None
-    on = ic.score(rec, run_ekf(rec), truth)
+    rec, truth = ic.simulate(ic.SCENARIOS[scenario], seed=seed)
+    on_est = run_ekf(rec)
+    assert on_est.attrs["acquisition_banks"] >= 1
+    on = ic.score(rec, on_est, truth)
     off_options = EkfOptions(init=dataclasses.replace(InitOptions(), ambiguous_fit_bank=False))
     off = ic.score(rec, run_ekf(rec, off_options), truth)
-    assert on["pos"] < 10.0 and off["pos"] > 1.5 * on["pos"], (on, off)
+    assert on["pos"] < 10.0 and on["pos"] < 0.9 * off["pos"], (on, off)
+
+
+def test_without_a_fix_the_calibration_is_held():
+    # Condition 1 starts with the hand out of reach: no fix, so the readings hold the magnet's field
+    # unmodelled; the maps and the moment scale keep their prior values and variances until the fix.
+    rec = simulate(SimulationOptions(condition=1, seed=0, duration=12.0))
+    runs = {hold: run_ekf(rec, EkfOptions(init=dataclasses.replace(InitOptions(), calibration_hold_lost=hold)))
+            for hold in (True, False)}
+    lost = runs[True].extra["lost"].astype(bool)
+    assert lost[0] and not lost[-1]
+    lay = StateLayout(rec.setup.n_mag, True)
+    maps = np.arange(lay.cal.start, lay.cal.stop)
+    k_fix = int(np.argmin(lost))
+    held, free = runs[True].extra["cov_diag"][:, maps], runs[False].extra["cov_diag"][:, maps]
+    np.testing.assert_array_equal(held[:k_fix], np.broadcast_to(held[0], held[:k_fix].shape))
+    assert np.all(runs[True].extra["moment_scale_series"][:k_fix] == runs[True].extra["moment_scale_series"][0])
+    assert np.any(free[k_fix - 1] < 0.999 * free[0])            # free, the lost phase's readings teach the maps
+    assert np.any(held[-1] < 0.999 * held[0])                   # after the fix they learn
+
+
+@pytest.mark.slow
+def test_a_far_magnet_seen_without_a_fix_does_not_teach_the_maps():
+    # The independent simulator's `far reaches`, seed 0: the hand 40-50 cm from the board for the first
+    # seconds, its field in the readings while the filter has no fix. Learned from them, the maps carried
+    # the error into a wrong fix that the filter kept (35.9 mm RMS); held meanwhile, 9.6 mm.
+    ic = _independent_check()
+    rec, truth = ic.simulate(ic.SCENARIOS["far reaches"], seed=0)
+    held = ic.score(rec, run_ekf(rec), truth)
+    free = ic.score(rec, run_ekf(rec, EkfOptions(init=dataclasses.replace(InitOptions(), calibration_hold_lost=False))),
+                    truth)
+    assert held["pos"] < 12.0 and free["pos"] > 2.0 * held["pos"], (held, free)

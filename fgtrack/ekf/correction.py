@@ -110,7 +110,8 @@ def measurement_update(model, data, s, k):
     mk = _compact(w, s.r, keep, m)
     if mk == 0:
         return
-    hold = model.calibrate and k < s.flags[F_HOLD_CAL]
+    # Without a fix the readings hold the magnet's field, unmodelled: the maps would take it up.
+    hold = model.calibrate and (k < s.flags[F_HOLD_CAL] or (model.hold_cal_lost and s.flags[F_LOST] != 0))
     # Schmidt (consider) update: the consider states keep their value and variance; the other
     # states' gains and their cross-covariances with them are the full filter's.
     # (the geometry, where consider, and the base accelerometer bias: the state's tail)

@@ -50,6 +50,7 @@ class Model(NamedTuple):
     gravity: float
     relinearize_every: int
     hold_s: float
+    hold_cal_lost: bool       # the calibration is held (consider states) while the filter has no fix
     velocity_tau: float
     turn_density: float       # turn_noise_density per (rad/s)^2
     zupt_var: float
@@ -141,6 +142,7 @@ def make_model(layout: StateLayout, options: EkfOptions, setup, params: Magnetic
         bab0=layout.base_acc.start, iterations=max(1, int(g.iterations)),
         iterate_position=float(g.iterate_position), gravity=float(setup.gravity),
         relinearize_every=max(1, int(options.relinearize_every)), hold_s=float(options.gaps.hold_s),
+        hold_cal_lost=bool(options.init.calibration_hold_lost),
         velocity_tau=float(options.gaps.velocity_tau), turn_density=float(turn_noise_density(1.0, nz)),
         zupt_var=float(options.rest.zupt_sigma) ** 2, relative_var=float(options.accelerometer.relative_sigma) ** 2,
         relative_threshold=float(chdtri(3, 1.0 - g.mag_gate)),
