@@ -141,8 +141,9 @@ class InitOptions:
         (run as one of the hypotheses when it has one) keeps them free.
         Off by default: held, the candidates lose to a wrong fix that the
         maps partly explain, and the calibration's departure from its prior
-        is what refutes such a fix (independent check, `uT 50 Hz` seed 1:
-        5.9 mm free against 7.4 mm held; one magnetometer, seed 1: 25 against 129 mm).
+        is what refutes such a fix (independent check, free against held:
+        `no initial rest` seed 0 5.9 against 14.4 mm, `uT 50 Hz` seeds 1 and 2
+        5.7 and 5.6 against 7.3 mm, one magnetometer seed 1 71 against 222 mm).
     acquisition_profile : tuple of float
         Where a loose fit's profile is sampled, in sigmas along its least
         determined direction (empty: not sampled).
@@ -176,7 +177,7 @@ class InitOptions:
         with a confidence the white model-error terms overstate, and carry it
         into the first fix, which the filter then keeps. Held, they learn
         from the first fix on (independent check, `far reaches` seed 0:
-        35.9 mm held off, 9.6 mm held).
+        35.8 mm not held, 9.6 mm held).
     """
 
     n_samples: int = 3

@@ -190,7 +190,7 @@ def _independent_check():
 @pytest.mark.parametrize("scenario, seed", [("no initial rest", 0), ("uT 50 Hz", 2)])
 def test_an_ambiguous_first_fix_is_decided_by_the_bank(scenario, seed):
     # The independent simulator's trials whose first fix leaves alternatives of similar cost (the hand
-    # moving from the first sample; a far magnet): with the bank 6.0 and 5.6 mm, without it 7.4 and 7.4 mm.
+    # moving from the first sample; a far magnet): with the bank 5.9 and 5.6 mm, without it 7.3 and 7.3 mm.
     ic = _independent_check()
     rec, truth = ic.simulate(ic.SCENARIOS[scenario], seed=seed)
     on_est = run_ekf(rec)
@@ -223,7 +223,7 @@ def test_without_a_fix_the_calibration_is_held():
 def test_a_far_magnet_seen_without_a_fix_does_not_teach_the_maps():
     # The independent simulator's `far reaches`, seed 0: the hand 40-50 cm from the board for the first
     # seconds, its field in the readings while the filter has no fix. Learned from them, the maps carried
-    # the error into a wrong fix that the filter kept (35.9 mm RMS); held meanwhile, 9.6 mm.
+    # the error into a wrong fix that the filter kept (35.8 mm RMS); held meanwhile, 9.6 mm.
     ic = _independent_check()
     rec, truth = ic.simulate(ic.SCENARIOS["far reaches"], seed=0)
     held = ic.score(rec, run_ekf(rec), truth)
