@@ -25,12 +25,18 @@ volume) -- and finally the orientation update.
 
 Without a fix on the magnet (it was out of reach at the start, or too few
 magnetometers to locate it from one sample) the filter runs on the earth field
-alone, holds the position, and tries the multi-start pose fit of
-:mod:`fgtrack.initialization` whenever the magnet shows; the same fit rescues
-it when a big error has the gates rejecting most magnetometers. With fewer
-than 6 valid axes (one magnetometer) one sample leaves a family of poses: the
-filter then runs a copy of itself from each and adopts the one that keeps
-explaining the readings over the following samples (:mod:`fgtrack.acquisition`).
+alone, holds the position and the calibration (consider states: the readings
+hold the magnet's unmodelled field, ``InitOptions.calibration_hold_lost``), and
+tries the multi-start pose fit of :mod:`fgtrack.initialization` whenever the
+magnet shows; the same fit rescues it when a big error has the gates
+rejecting most magnetometers. With fewer than 6 valid axes (one
+magnetometer) one sample leaves a family of poses: the filter then runs a
+copy of itself from each and adopts the one that keeps explaining the
+readings over the following samples (:mod:`fgtrack.acquisition`). With more
+magnetometers a fit whose sample leaves other poses open (a runner-up, the
+dipole's mirror image, a loose fit's profile) is taken at once and run as
+one hypothesis among its alternatives in the same way
+(``InitOptions.ambiguous_fit_bank``).
 An earth field learned before any fix holds the part of a far magnet's field
 that is the same at every magnetometer, so the first fix refits it with the
 pose (three or more magnetometers) and restarts the trunk's heading from it.
