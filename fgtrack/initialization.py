@@ -495,7 +495,8 @@ class FitResult:
         distinct local minima whose cost is within
         ``InitOptions.acquisition_prune_margin`` of this one's, and, when the
         fit is loose, points of its profile along its least determined
-        direction. Empty when the fit is unambiguous.
+        direction. Empty when the fit is unambiguous (and for a sample with
+        clipped axes, the magnet close to the board).
     """
 
     p_tb: np.ndarray
@@ -693,8 +694,13 @@ def _alternatives(fit: PoseFit, options: InitOptions, refined: list) -> list[Can
       ``acquisition_profile`` sigmas, each at the conditional mean of the
       other unknowns, with a quarter of the variance along it (a Gaussian sum).
 
-    ``refined`` is the refinement's ``(x, cost, cov)``, best first.
+    ``refined`` is the refinement's ``(x, cost, cov)``, best first. The result is
+    empty for a sample with clipped axes: the magnet is then close to the board, where one
+    sample is not ambiguous, and the dipole model's error near the magnet makes
+    the clipped axes' one-sided costs no measure of how well a pose explains them.
     """
+    if fit.saturated is not None and np.any(fit.saturated):
+        return []
     x0, cost0, cov0 = refined[0]
     limit = cost0 + options.acquisition_prune_margin
     out, kept = [], [fit.unpack(x0)[:2]]

@@ -99,6 +99,19 @@ def test_a_far_magnet_leaves_its_profile_open(board):
     assert n_loose >= 8
 
 
+def test_a_sample_with_clipped_axes_leaves_no_alternatives(board):
+    # Clipping means the magnet is close to the board; the one-sided costs of the clipped axes under the
+    # dipole model are no measure of the alternatives there.
+    params, unit = board
+    p_true = params.mag_position.mean(axis=0) + 0.35 * np.array([0.6, 0.5, -0.62]) / np.linalg.norm([0.6, 0.5, -0.62])
+    fit = _fit(params, unit, p_true, np.random.default_rng(1))
+    assert solve_pose_fit(fit).alternatives
+    limit = float(np.abs(fit.y).max()) * 0.999
+    saturated = np.where(np.abs(fit.y) >= limit, np.sign(fit.y), 0).astype(int)
+    clipped = dataclasses.replace(fit, valid=fit.valid & (saturated == 0), saturated=saturated, limit=limit)
+    assert saturated.any() and solve_pose_fit(clipped).alternatives == []
+
+
 def _run_to(ekf, k0, k1):
     for k in range(k0, k1 + 1):
         if k:
