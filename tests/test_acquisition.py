@@ -128,66 +128,62 @@ def _candidate(p, R_bt, sigma=0.01):
     return Candidate(p, R_bt, 0.0, np.diag([sigma**2] * 3 + [np.deg2rad(3.0) ** 2] * 3))
 
 
-def test_the_bank_replaces_a_wrong_fix_by_the_alternative_the_window_confirms(trial):
-    rec, k = trial, 300
-    ref = rec.reference
-    ekf = ErrorStateEkf(rec, EkfOptions())
-    _run_to(ekf, 0, k)
-    R_bt = quat_to_rot(ref.q_bt[k])
-    wrong = ref.p_tb[k] + np.array([0.08, -0.05, 0.0])
-    ekf.reset_pose(wrong, R_bt, np.diag([0.01**2] * 3 + [np.deg2rad(3.0) ** 2] * 3))
-    bank = ekf.bank = HypothesisBank(ekf, k, [_candidate(ref.p_tb[k], R_bt)], keep_main=True)
-    adopted = []
-    adopt = ekf.adopt
-    ekf.adopt = lambda h: (adopted.append(h), adopt(h))
-    ekf.update(k)
-    k_end = k + 4 * 60
-    _run_to(ekf, k + 1, k_end)
-    assert ekf.bank is None and not ekf.lost
-    assert len(adopted) == 1 and adopted[0] is bank.hyps[0]        # the alternative, not the filter's own fix
-    assert np.linalg.norm(ekf.x[P_TB] - ref.p_tb[k_end]) < 0.01
-
-
-def test_the_bank_keeps_a_right_fix_against_a_wrong_alternative(trial):
-    rec, k = trial, 300
-    ref = rec.reference
+def _filter_before_update(rec, k):
+    """A filter on ``rec`` through sample k-1 and k's time update, and the true R_bt at k."""
     ekf = ErrorStateEkf(rec, EkfOptions())
     _run_to(ekf, 0, k - 1)
     ekf.propagate(k)
-    R_bt = quat_to_rot(ref.q_bt[k])
+    return ekf, quat_to_rot(rec.reference.q_bt[k])
+
+
+_K, _WINDOW = 300, 4 * 60
+_OFF = np.array([0.08, -0.05, 0.0])
+
+
+def test_the_bank_replaces_a_wrong_fix_by_the_alternative_the_window_confirms(trial):
+    ref = trial.reference
+    ekf, R_bt = _filter_before_update(trial, _K)
+    ekf.reset_pose(ref.p_tb[_K] + _OFF, R_bt, np.diag([0.01**2] * 3 + [np.deg2rad(3.0) ** 2] * 3))
+    bank = ekf.bank = HypothesisBank(ekf, _K, [_candidate(ref.p_tb[_K], R_bt)], keep_main=True)
+    adopted = []
+    adopt = ekf.adopt
+    ekf.adopt = lambda h: (adopted.append(h), adopt(h))
+    ekf.update(_K)
+    _run_to(ekf, _K + 1, _K + _WINDOW)
+    assert ekf.bank is None and not ekf.lost
+    assert len(adopted) == 1 and adopted[0] is bank.hyps[0]        # the alternative, not the filter's own fix
+    assert np.linalg.norm(ekf.x[P_TB] - ref.p_tb[_K + _WINDOW]) < 0.01
+
+
+def test_the_bank_keeps_a_right_fix_against_a_wrong_alternative(trial):
+    ref = trial.reference
+    ekf, R_bt = _filter_before_update(trial, _K)
     adopted = []
     ekf.adopt = lambda h: adopted.append(h)            # the filter's own fix must run on
-    ekf.bank = HypothesisBank(ekf, k, [_candidate(ref.p_tb[k] + np.array([0.08, -0.05, 0.0]), R_bt)],
-                              keep_main=True)
-    ekf.update(k)
-    k_end = k + 4 * 60
-    _run_to(ekf, k + 1, k_end)
+    ekf.bank = HypothesisBank(ekf, _K, [_candidate(ref.p_tb[_K] + _OFF, R_bt)], keep_main=True)
+    ekf.update(_K)
+    _run_to(ekf, _K + 1, _K + _WINDOW)
     assert ekf.bank is None and not adopted
-    assert np.linalg.norm(ekf.x[P_TB] - ref.p_tb[k_end]) < 0.01
+    assert np.linalg.norm(ekf.x[P_TB] - ref.p_tb[_K + _WINDOW]) < 0.01
 
 
 def test_a_refuted_fix_leaves_its_alternatives_running(trial):
     # The filter's fix absorbed by the calibration (restarted) while its bank runs: the bank goes on
     # without the filter's copy and adopts the alternative.
-    rec, k = trial, 300
-    ref = rec.reference
-    ekf = ErrorStateEkf(rec, EkfOptions())
-    _run_to(ekf, 0, k - 1)
-    ekf.propagate(k)
-    R_bt = quat_to_rot(ref.q_bt[k])
-    ekf.bank = HypothesisBank(ekf, k, [_candidate(ref.p_tb[k], R_bt)], keep_main=True)
-    ekf.update(k)
+    ref = trial.reference
+    ekf, R_bt = _filter_before_update(trial, _K)
+    ekf.bank = HypothesisBank(ekf, _K, [_candidate(ref.p_tb[_K], R_bt)], keep_main=True)
+    ekf.update(_K)
     ms = ekf.layout.moment_scale.start
     i = ms - ekf.layout.cal.start
     ekf.x[ms] = ekf.model.cal_prior[i] + 8.0 * ekf.model.cal_sigma[i]
-    ekf.propagate(k + 1)
-    ekf.update(k + 1)
+    ekf.propagate(_K + 1)
+    ekf.update(_K + 1)
     assert ekf.n_calibration_restarts == 1 and ekf.lost
     assert ekf.bank is not None and ekf.bank.main_copy < 0
-    k_end = k + 4 * 60
-    _run_to(ekf, k + 2, k_end)
+    _run_to(ekf, _K + 2, _K + _WINDOW)
     assert not ekf.lost and ekf.bank is None
-    assert np.linalg.norm(ekf.x[P_TB] - ref.p_tb[k_end]) < 0.01
+    assert np.linalg.norm(ekf.x[P_TB] - ref.p_tb[_K + _WINDOW]) < 0.01
 
 
 def _independent_check():
