@@ -690,9 +690,10 @@ def _alternatives(fit: PoseFit, options: InitOptions, refined: list) -> list[Can
     - when the best fit's position is loose (its largest 1-sigma above
       ``acquisition_cluster_radius``, e.g. a far magnet, where the dipole's
       field leaves a long valley of nearly equal cost that a Gaussian about
-      the minimum describes badly): points along that direction at
-      ``acquisition_profile`` sigmas, each at the conditional mean of the
-      other unknowns, with a quarter of the variance along it (a Gaussian sum).
+      the minimum describes badly): the profile along that direction, at
+      ``acquisition_profile`` sigmas (the position's component along it held,
+      the other unknowns fitted again), each with a quarter of the fit's
+      variance along it (a Gaussian sum).
 
     ``refined`` is the refinement's ``(x, cost, cov)``, best first. The result is
     empty for a sample with clipped axes: the magnet is then close to the board, where one
