@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from fgtrack.cli import add_unit_check_option
 from fgtrack.ekf import EkfOptions, run_ekf
 from fgtrack.errors import InputError
@@ -87,4 +89,9 @@ def run(args) -> int:
     write_estimate(args.output, est)
     duration = float(rec.time[-1] - rec.time[0]) if rec.n > 1 else 0.0
     print(f"{args.output}: EKF estimate of {rec.n} samples ({duration:.1f} s) in {elapsed:.2f} s")
+    banks = int(est.attrs.get("acquisition_banks", 0))
+    if banks:
+        lost = np.asarray(est.extra.get("lost", np.zeros(rec.n)))
+        print(f"  {banks} bank(s) of hypotheses tested, {int(est.attrs.get('acquisition_banks_adopted', 0))} "
+              f"replaced the fix; no fix for {lost.mean() * 100:.0f} % of the samples")
     return 0
