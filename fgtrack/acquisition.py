@@ -17,10 +17,10 @@ hand moves and turns.
 With one magnetometer the filter has no fix until the bank decides. With
 two or more it takes the best fit at once and runs it as one hypothesis of
 the bank among its alternatives (``InitOptions.ambiguous_fit_bank``): only
-an alternative that explains the window clearly better replaces it, and if
-the fit is refuted meanwhile (its calibration restarted,
-:func:`fgtrack.ekf.recovery.restart_calibration`) the alternatives run on
-without it.
+an alternative that explains the window clearly better replaces it. If the
+fit is refuted meanwhile (its calibration restarted,
+:func:`fgtrack.ekf.recovery.restart_calibration`) the bank goes with it and the
+magnet is located afresh.
 
 So the filter spawns one copy of itself per candidate and runs them all on
 the samples that follow -- the windowed fit with IMU-propagated orientations
@@ -82,13 +82,6 @@ class HypothesisBank:
         self.score = np.zeros(n)
         self.n_scored = np.zeros(n, dtype=int)
         self.alive = np.ones(n, dtype=bool)
-
-    def drop_main_copy(self) -> bool:
-        """Stop running the filter's own fix (it has been refuted); whether any hypothesis is left."""
-        if self.main_copy >= 0:
-            self.alive[self.main_copy] = False
-            self.main_copy = -1
-        return bool(self.alive.any())
 
     def step(self, k: int):
         """Run every live copy through sample k; return the copy to adopt, False to give up, or None."""

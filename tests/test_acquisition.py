@@ -167,22 +167,23 @@ def test_the_bank_keeps_a_right_fix_against_a_wrong_alternative(trial):
     assert np.linalg.norm(ekf.x[P_TB] - ref.p_tb[_K + _WINDOW]) < 0.01
 
 
-def test_a_refuted_fix_leaves_its_alternatives_running(trial):
-    # The filter's fix absorbed by the calibration (restarted) while its bank runs: the bank goes on
-    # without the filter's copy and adopts the alternative.
+def test_a_refuted_fix_is_located_afresh_without_its_bank(trial):
+    # The filter's fix absorbed by the calibration (restarted) while its bank runs: the alternatives came
+    # from the same sample, so the bank goes too, and a fresh fit of the current readings locates the magnet.
     ref = trial.reference
     ekf, R_bt = _filter_before_update(trial, _K)
-    ekf.bank = HypothesisBank(ekf, _K, [_candidate(ref.p_tb[_K], R_bt)], keep_main=True)
+    old = ekf.bank = HypothesisBank(ekf, _K, [_candidate(ref.p_tb[_K] + _OFF, R_bt)], keep_main=True)
     ekf.update(_K)
     ms = ekf.layout.moment_scale.start
     i = ms - ekf.layout.cal.start
     ekf.x[ms] = ekf.model.cal_prior[i] + 8.0 * ekf.model.cal_sigma[i]
     ekf.propagate(_K + 1)
     ekf.update(_K + 1)
-    assert ekf.n_calibration_restarts == 1 and ekf.lost
-    assert ekf.bank is not None and ekf.bank.main_copy < 0
+    assert ekf.n_calibration_restarts == 1 and ekf.bank is not old
+    assert not ekf.lost                      # located again at once (with a bank of its own if ambiguous)
+    assert np.linalg.norm(ekf.x[P_TB] - ref.p_tb[_K + 1]) < 0.015
     _run_to(ekf, _K + 2, _K + _WINDOW)
-    assert not ekf.lost and ekf.bank is None
+    assert not ekf.lost
     assert np.linalg.norm(ekf.x[P_TB] - ref.p_tb[_K + _WINDOW]) < 0.01
 
 
@@ -196,10 +197,10 @@ def _independent_check():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario, seed", [("no initial rest", 0), ("uT 50 Hz", 2)])
+@pytest.mark.parametrize("scenario, seed", [("uT 50 Hz", 1), ("uT 50 Hz", 2)])
 def test_an_ambiguous_first_fix_is_decided_by_the_bank(scenario, seed):
-    # The independent simulator's trials whose first fix leaves alternatives of similar cost (the hand
-    # moving from the first sample; a far magnet): with the bank 5.9 and 5.6 mm, without it 7.3 and 7.3 mm.
+    # The independent simulator's trials whose first fix leaves alternatives of similar cost (a far magnet
+    # under a steeper earth field): with the bank 5.7 and 5.6 mm, without it 7.3 and 7.3 mm.
     ic = _independent_check()
     rec, truth = ic.simulate(ic.SCENARIOS[scenario], seed=seed)
     on_est = run_ekf(rec)

@@ -84,12 +84,10 @@ def restart_calibration(ekf, k: int) -> None:
     if ekf.n_calibration_restarts >= ekf.options.gates.calibration_restarts:
         ekf.model = ekf.model._replace(cal_limit=np.inf)
     ekf.reset_calibration()
-    bank = ekf.bank
+    # A running bank goes too: its alternatives came from the same sample as the refuted fix, and a
+    # fresh fit of the current readings is the better start.
     go_lost(ekf)
     ekf.earth_field_trusted = False
-    if bank is not None and bank.drop_main_copy():
-        # The fix the bank was testing against its alternatives is refuted: they run on without it.
-        ekf.bank = bank
 
 
 def go_lost(ekf) -> None:
