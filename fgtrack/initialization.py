@@ -142,8 +142,8 @@ class InitOptions:
         Off by default: held, the candidates lose to a wrong fix that the
         maps partly explain, and the calibration's departure from its prior
         is what refutes such a fix (independent check, free against held:
-        `no initial rest` seed 0 5.9 against 14.4 mm, `uT 50 Hz` seeds 1 and 2
-        5.7 and 5.6 against 7.3 mm, one magnetometer seed 1 71 against 222 mm).
+        `uT 50 Hz` seeds 1 and 2 5.7 and 5.6 against 7.3 mm, one magnetometer
+        seed 1 25 against 128 mm).
     acquisition_profile : tuple of float
         Where a loose fit's profile is sampled, in sigmas along its least
         determined direction (empty: not sampled).
