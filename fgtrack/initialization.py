@@ -591,20 +591,40 @@ def _jacobian(x, fit: PoseFit, weights):
     return np.concatenate([out, Jc[fit.saturated != 0]])
 
 
-def _refine(fit: PoseFit, x0: np.ndarray):
+def _solve(fit: PoseFit, x0: np.ndarray, constraint=None):
     """Least squares from one start, the weights re-evaluated once at the first solution.
 
-    Returns the solution, its weighted cost and its covariance (the inverse
-    Gauss-Newton information; huge along directions the data leave free).
+    ``constraint`` ``(row, target, sigma)`` appends the residual ``(row @ x - target) / sigma``
+    (last in ``sol.fun`` and ``sol.jac``). Returns scipy's result.
     """
+    if constraint is None:
+        residual, jacobian = _residual, _jacobian
+    else:
+        row, target, stiff = constraint
+
+        def residual(x, fit, weights):
+            return np.concatenate([_residual(x, fit, weights), [(row @ x - target) / stiff]])
+
+        def jacobian(x, fit, weights):
+            return np.vstack([_jacobian(x, fit, weights), row / stiff])
     x = x0
     for _ in range(2):
         _, _, sig = fit.predict(*fit.unpack(x))
         weights = np.broadcast_to((1.0 / sig)[:, None], fit.y.shape)
-        sol = least_squares(_residual, x, jac=_jacobian, args=(fit, weights), method="lm", max_nfev=60)
+        sol = least_squares(residual, x, jac=jacobian, args=(fit, weights), method="lm", max_nfev=60)
         x = sol.x
+    return sol
+
+
+def _refine(fit: PoseFit, x0: np.ndarray):
+    """Least squares from one start (:func:`_solve`).
+
+    Returns the solution, its weighted cost and its covariance (the inverse
+    Gauss-Newton information; huge along directions the data leave free).
+    """
+    sol = _solve(fit, x0)
     J = sol.jac
-    return x, 2.0 * sol.cost, np.linalg.pinv(J.T @ J, rcond=1e-12)
+    return sol.x, 2.0 * sol.cost, np.linalg.pinv(J.T @ J, rcond=1e-12)
 
 
 def solve_pose_fit(fit: PoseFit, options: InitOptions | None = None) -> FitResult | None:
@@ -731,24 +751,11 @@ def _refine_along(fit: PoseFit, x0: np.ndarray, v: np.ndarray, target: float, si
     constraint) and the covariance of a component of width ``sigma`` [m]
     along ``v``: the data's information plus ``v v^T / sigma^2``.
     """
-    stiff = 1e-4                                        # m: the constraint's sigma while solving
     row = np.concatenate([v, np.zeros(x0.size - 3)])
-
-    def residual(x, weights):
-        return np.concatenate([_residual(x, fit, weights), [(row @ x - target) / stiff]])
-
-    def jacobian(x, weights):
-        return np.vstack([_jacobian(x, fit, weights), row / stiff])
-
-    x = x0
-    for _ in range(2):
-        _, _, sig = fit.predict(*fit.unpack(x))
-        weights = np.broadcast_to((1.0 / sig)[:, None], fit.y.shape)
-        sol = least_squares(residual, x, jac=jacobian, args=(weights,), method="lm", max_nfev=60)
-        x = sol.x
+    sol = _solve(fit, x0, (row, target, 1e-4))           # held to 0.1 mm while solving
     J = sol.jac[:-1]
     info = J.T @ J + np.outer(row, row) / sigma**2
-    return x, _fit_cost(fit, x), np.linalg.pinv(info, rcond=1e-12)
+    return sol.x, _fit_cost(fit, sol.x), np.linalg.pinv(info, rcond=1e-12)
 
 
 def calibration_sensitivity(fit: PoseFit, x: np.ndarray, cov: np.ndarray) -> np.ndarray:
