@@ -154,7 +154,7 @@ class InitOptions:
     refit_earth_field : bool
         The filter's first fix after a start without one fits the earth field
         with the pose (three or more magnetometers) and restarts the trunk's
-        heading from it (:func:`fgtrack.ekf.recovery.restart_earth_field`): the
+        heading from it (:meth:`fgtrack.ekf.ErrorStateEkf.restart_earth_field`): the
         field learned without a fix holds the part of a far magnet's field that
         is the same at every magnetometer.
     calibration_hold_s : float, s
