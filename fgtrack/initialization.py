@@ -130,7 +130,7 @@ class InitOptions:
     ambiguous_fit_bank : bool
         With two or more magnetometers, a fix whose sample leaves
         alternatives (:attr:`FitResult.alternatives`: a runner-up of similar
-        cost, a loose fit of a far or weak magnet) starts a bank of
+        cost, the dipole's mirror image, a loose fit of a far or weak magnet) starts a bank of
         hypotheses (:mod:`fgtrack.acquisition`) from the fix and the
         alternatives, as with one magnetometer; the filter runs on from the
         best fit meanwhile, and keeps it if the bank cannot decide.
