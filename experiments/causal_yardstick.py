@@ -26,6 +26,7 @@ gives each condition and seed (4 magnetometers).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 
@@ -48,9 +49,10 @@ def yardstick(rec, every: float, skip: float, initial=None) -> dict:
     Returns
     -------
     dict
-        ``time`` (J,) s from the start, ``ekf``, ``causal`` and ``smoother`` (the batch smoother of the
-        whole recording) (J,) mm at those samples (NaN where the reference is missing), ``ekf_rms`` and ``causal_rms`` over them, ``ekf_all`` and ``smoother_all``:
-        RMS over every sample from ``skip`` on (:func:`fgtrack.evaluation.evaluate`).
+        ``time`` (J,) s from the start; ``ekf``, ``causal`` and ``smoother`` (the batch smoother of the
+        whole recording) (J,) mm at those samples, NaN where the reference is missing; ``ekf_rms`` and
+        ``causal_rms`` over them; ``ekf_all`` and ``smoother_all``: RMS over every sample from ``skip`` on
+        (:func:`fgtrack.evaluation.evaluate`); ``n`` the samples scored.
     """
     from fgtrack.ekf import run_ekf
     from fgtrack.evaluation import evaluate, interpolate_linear
@@ -69,14 +71,16 @@ def yardstick(rec, every: float, skip: float, initial=None) -> dict:
     if ref.valid is not None:
         near = np.clip(np.searchsorted(ref.time, rec.time), 0, len(ref.time) - 1)
         p_ref[~np.asarray(ref.valid, dtype=bool)[near]] = np.nan
-    guess = from_estimate(ekf, rec.n)
     ks = np.unique(np.r_[np.searchsorted(t, np.arange(skip, t[-1], every)), rec.n - 1])
     e_ekf, e_causal = np.full(ks.size, np.nan), np.full(ks.size, np.nan)
     for j, k in enumerate(ks.tolist()):
         if not np.all(np.isfinite(p_ref[k])):
             continue
-        # The smoother of the samples 0..k alone (it measures the magnetometer noise from them too).
-        est = run_smoother(slice_recording(rec, 0, k + 1), SmootherOptions(), initial=_causal_guess(ekf, guess, k))
+        # The smoother of the samples 0..k alone (it measures the magnetometer noise from them too), started
+        # from the EKF's estimate of those samples: from_estimate fills samples without a fix from the
+        # nearest fix, which must not come after k.
+        guess = from_estimate(_samples_up_to(ekf, k + 1), k + 1)
+        est = run_smoother(slice_recording(rec, 0, k + 1), SmootherOptions(), initial=guess)
         e_causal[j] = 1e3 * np.linalg.norm(est.p_tb[k] - p_ref[k])
         e_ekf[j] = 1e3 * np.linalg.norm(ekf.p_tb[k] - p_ref[k])
     ok = np.isfinite(e_ekf) & np.isfinite(e_causal)
@@ -85,27 +89,18 @@ def yardstick(rec, every: float, skip: float, initial=None) -> dict:
     rms = lambda e: float(np.sqrt(np.mean(e[ok] ** 2)))
     smoother = run_smoother(rec, SmootherOptions(), initial=ekf)
     e_smoother = 1e3 * np.linalg.norm(smoother.p_tb[ks] - p_ref[ks], axis=1)
-    return dict(time=t[ks], ekf=e_ekf, causal=e_causal, smoother=e_smoother, ekf_rms=rms(e_ekf), causal_rms=rms(e_causal),
-                ekf_all=float(evaluate(rec, ekf, skip=skip).pos_rms_mm),
+    return dict(time=t[ks], ekf=e_ekf, causal=e_causal, smoother=e_smoother, ekf_rms=rms(e_ekf),
+                causal_rms=rms(e_causal), ekf_all=float(evaluate(rec, ekf, skip=skip).pos_rms_mm),
                 smoother_all=float(evaluate(rec, smoother, skip=skip).pos_rms_mm), n=int(np.count_nonzero(ok)))
 
 
-def _causal_guess(ekf, guess, k: int):
-    """The smoother's initial guess for the samples 0..k from the EKF's estimate of those samples only.
-
-    :func:`fgtrack.smoother.initial.from_estimate` fills the samples without a fix from the nearest
-    fix, which may come after k: here only the fixes up to k fill them (none: the EKF's held position).
-    """
-    from fgtrack.types import Extra
-
-    g = guess.slice(0, k + 1)
-    lost = np.asarray((ekf.extra or {}).get(Extra.LOST, np.zeros(len(ekf.time))), dtype=bool)[: k + 1]
-    g.p_tb, g.v_tb = np.array(ekf.p_tb[: k + 1], dtype=float), np.array(ekf.v_tb[: k + 1], dtype=float)
-    found = np.flatnonzero(~lost)
-    if lost.any() and found.size:
-        nearest = found[np.clip(np.searchsorted(found, np.arange(k + 1)), 0, found.size - 1)]
-        g.p_tb[lost], g.v_tb[lost] = g.p_tb[nearest[lost]], 0.0
-    return g
+def _samples_up_to(estimate, n: int):
+    """The estimate of the first n samples: every per-sample array (its extras too) cut to n rows."""
+    N = len(estimate.time)
+    cut = lambda v: v[:n] if isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == N else v
+    fields = {f.name: cut(getattr(estimate, f.name)) for f in dataclasses.fields(estimate)}
+    fields["extra"] = {k: cut(v) for k, v in (estimate.extra or {}).items()}
+    return dataclasses.replace(estimate, **fields)
 
 
 def main(argv=None) -> int:
