@@ -52,10 +52,11 @@ def yardstick(rec, every: float, skip: float, initial=None) -> dict:
         ``time`` (J,) s from the start; ``ekf``, ``causal`` and ``smoother`` (the batch smoother of the
         whole recording) (J,) mm at those samples, NaN where the reference is missing; ``ekf_rms`` and
         ``causal_rms`` over them; ``ekf_all`` and ``smoother_all``: RMS over every sample from ``skip`` on
-        (:func:`fgtrack.evaluation.evaluate`); ``n`` the samples scored.
+        (``common.score``, as the other tables); ``n`` the samples scored.
     """
+    from common import score
     from fgtrack.ekf import run_ekf
-    from fgtrack.evaluation import evaluate, interpolate_linear
+    from fgtrack.evaluation import interpolate_linear
     from fgtrack.smoother import SmootherOptions, run_smoother
     from fgtrack.smoother.initial import from_estimate
     from fgtrack.smoother.run import slice_recording
@@ -69,8 +70,9 @@ def yardstick(rec, every: float, skip: float, initial=None) -> dict:
     ref = rec.reference
     p_ref = interpolate_linear(ref.time, ref.p_tb, rec.time)
     if ref.valid is not None:
-        near = np.clip(np.searchsorted(ref.time, rec.time), 0, len(ref.time) - 1)
-        p_ref[~np.asarray(ref.valid, dtype=bool)[near]] = np.nan
+        # A sample counts where the reference sample at or after it is valid.
+        after = np.clip(np.searchsorted(ref.time, rec.time), 0, len(ref.time) - 1)
+        p_ref[~np.asarray(ref.valid, dtype=bool)[after]] = np.nan
     ks = np.unique(np.r_[np.searchsorted(t, np.arange(skip, t[-1], every)), rec.n - 1])
     e_ekf, e_causal = np.full(ks.size, np.nan), np.full(ks.size, np.nan)
     for j, k in enumerate(ks.tolist()):
@@ -90,8 +92,8 @@ def yardstick(rec, every: float, skip: float, initial=None) -> dict:
     smoother = run_smoother(rec, SmootherOptions(), initial=ekf)
     e_smoother = 1e3 * np.linalg.norm(smoother.p_tb[ks] - p_ref[ks], axis=1)
     return dict(time=t[ks], ekf=e_ekf, causal=e_causal, smoother=e_smoother, ekf_rms=rms(e_ekf),
-                causal_rms=rms(e_causal), ekf_all=float(evaluate(rec, ekf, skip=skip).pos_rms_mm),
-                smoother_all=float(evaluate(rec, smoother, skip=skip).pos_rms_mm), n=int(np.count_nonzero(ok)))
+                causal_rms=rms(e_causal), ekf_all=score(rec, ekf, skip)["pos_mm"],
+                smoother_all=score(rec, smoother, skip)["pos_mm"], n=int(np.count_nonzero(ok)))
 
 
 def _samples_up_to(estimate, n: int):
